@@ -1,0 +1,1 @@
+"""The tree (numpy, seeded) and the Taichi world that pushes it."""
