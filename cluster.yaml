@@ -1,0 +1,92 @@
+# Ray cluster launcher config for qgmg dataset generation (AWS).
+#
+#   ray up cluster.yaml                      # start (or update) the cluster
+#   ray dashboard cluster.yaml               # forward the dashboard to localhost:8265
+#   RAY_ADDRESS=http://127.0.0.1:8265 ray job submit --working-dir . -- \
+#       python jobs/generate.py --preset paper --out s3://BUCKET/runs/paper-1
+#   ray down cluster.yaml
+#
+# Outputs must go to shared or object storage (s3://..., or the EFS mount below), never to a
+# node-local path: workers on different nodes write the shards of one run.
+cluster_name: qgmg
+
+# Worker nodes in addition to the head.
+max_workers: 32
+upscaling_speed: 1.0
+idle_timeout_minutes: 10
+
+provider:
+  type: aws
+  region: us-west-2
+  availability_zone: us-west-2a,us-west-2b
+  cache_stopped_nodes: false
+
+auth:
+  ssh_user: ubuntu
+
+available_node_types:
+  # The head schedules and runs the driver only: CPU 0 keeps work on the workers.
+  head:
+    resources: {"CPU": 0}
+    node_config:
+      InstanceType: m6i.xlarge
+      ImageId: ami-0dd6adfad4ad37eec  # Deep Learning AMI (Ubuntu 22.04); pick your region's
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs:
+            VolumeSize: 200
+  # CPU workers: Taichi simulation, query sampling, stage 1 on CPU.
+  cpu_worker:
+    min_workers: 0
+    max_workers: 24
+    resources: {}
+    node_config:
+      InstanceType: c6i.8xlarge
+      ImageId: ami-0dd6adfad4ad37eec
+      InstanceMarketOptions:
+        MarketType: spot
+  # GPU workers: GNN rollouts of stage 1 / stage 2 / evaluation at the paper's sizes, trainers.
+  gpu_worker:
+    min_workers: 0
+    max_workers: 8
+    resources: {}
+    node_config:
+      InstanceType: g5.2xlarge
+      ImageId: ami-0dd6adfad4ad37eec
+
+head_node_type: head
+
+# The package is installed from the copied checkout; `ray job submit --working-dir .` ships the
+# code again per job, so a job always runs the code it was submitted with.
+file_mounts:
+  "/home/ubuntu/qgmg": "."
+
+cluster_synced_files: []
+file_mounts_sync_continuously: false
+rsync_exclude:
+  - "**/.git"
+  - "**/.venv"
+  - "**/runs"
+rsync_filter:
+  - ".gitignore"
+
+initialization_commands: []
+
+# Install qgmg at the cluster's Ray version: the Ray already on the image stays, so every node
+# runs one Ray version (a mismatch between nodes fails at connect time).
+setup_commands:
+  - pip install -q "ray[default]==$(python -c 'import ray; print(ray.__version__)')"
+  - pip install -q torch==2.13.0
+  - pip install -q -e /home/ubuntu/qgmg
+  - pip install -q boto3 s3fs
+
+head_setup_commands: []
+worker_setup_commands: []
+
+head_start_ray_commands:
+  - ray stop
+  - ulimit -n 65536; ray start --head --port=6379 --object-manager-port=8076 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=0.0.0.0
+
+worker_start_ray_commands:
+  - ray stop
+  - ulimit -n 65536; ray start --address=$RAY_HEAD_IP:6379 --object-manager-port=8076
