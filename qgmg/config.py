@@ -48,7 +48,23 @@ class TreeConfig:
     branch_levels: int = num(2, 1, 4)  # recursion depth of branching off the trunk
     branches_per_level: int = num(3, 1, 8)
     branch_angle_deg: float = num(45.0, 5.0, 85.0)  # mean angle between parent and child
+    angle_jitter_deg: float = num(10.0, 0.0, 45.0)  # std of the branch angle
     taper: float = num(0.6, 0.1, 1.0)  # child radius / parent radius at the fork
+    tip_ratio: float = num(0.3, 0.05, 1.0)  # radius at a branch's tip / at its base
+    length_ratio: float = num(0.5, 0.1, 1.5)  # child length / parent length (lowest forks longer)
+    length_jitter: float = num(0.2, 0.0, 0.9)  # +- relative randomisation of branch lengths
+    trunk_fork_lo: float = num(0.3, 0.05, 0.95)  # main branches fork in this fraction of trunk
+    trunk_fork_hi: float = num(0.75, 0.05, 0.95)
+    trunk_lean_deg: float = num(5.0, 0.0, 30.0)  # largest lean of the trunk from vertical
+    curvature: float = num(0.25, 0.0, 5.0)  # random bending of branch axes (rad / sqrt(m))
+    up_pull: float = num(0.4, 0.0, 10.0)  # branches bend toward vertical (1/m)
+    skeleton_step: float = num(0.01, 1e-3, 0.5)  # metres between skeleton polyline points
+    ring_fill: float = num(0.35, 0.0, 1.0)  # ring j of a slice exists while j*h <= r + fill*h
+    thin_radius: float = num(0.7, 0.1, 1.0)  # a slice with no ring: a triangle at this * r,
+    thin_min: float = num(0.35, 0.0, 1.0)  # ... but at least this * h from the axis
+    edge_radius: float = num(1.6, 1.0, 4.0)  # physics edges join particles within this * h
+    count_tolerance: float = num(0.1, 0.0, 1.0)  # allowed relative miss of n_particles
+    pin_height: float = num(0.05, 0.0, 1.0)  # metres of trunk pinned (at least two slices)
 
 
 @dataclass(frozen=True)
@@ -62,13 +78,22 @@ class SimConfig:
     damping: float = num(2.0, 0.0, 1000.0)  # 1/s, velocity damping toward rest
     stiffness: float = num(1.0, 0.0, 1.0)  # shape-matching stiffness at the tips (0..1)
     stiffness_base: float = num(1.0, 0.0, 1.0)  # ... at the trunk (stiffer toward the base)
+    # Shape-matching clusters span slices up to `reach` skeleton hops from a centre slice; reach
+    # shrinks linearly from the trunk to the deepest branches (bigger clusters are stiffer).
+    cluster_reach: int = num(6, 1, 64)  # on the trunk
+    cluster_reach_tip: int = num(3, 1, 64)  # on the deepest branches
+    cluster_stride: float = num(0.67, 0.1, 2.0)  # centres every stride * reach slices
+    pin_weight: float = num(100.0, 1.0, 1e6)  # weight of pinned particles in cluster fits
+    rotation_iters: int = num(1, 1, 20)  # rotation-extraction steps per solver iteration
+    rotation_init_iters: int = num(8, 1, 100)  # ... from identity at the start of a step
     capsule_radius: float = num(0.05, 0.005, 1.0)  # metres (paper: a large cylindrical effector)
     capsule_half_length: float = num(0.15, 0.0, 2.0)  # metres, half the axis segment
+    capsule_axis: str = choice("x", "x", "y", "z")  # fixed orientation of the capsule's axis
+    capsule_clearance: float = num(0.05, 0.0, 5.0)  # metres from the tree at the default reset
     max_action: float = num(0.02, 1e-4, 1.0)  # metres per control step, per axis clip
     velocity_history: int = num(5, 1, 32)  # last N end-effector velocity commands (paper: 5)
     unstable_speed: float = num(20.0, 0.1, 1e4)  # m/s: any particle faster -> env unstable
     unstable_strain: float = num(0.5, 0.01, 10.0)  # relative edge stretch past which -> unstable
-    pin_height: float = num(0.05, 0.0, 1.0)  # metres: particles below are pinned to the base
     arch: str = choice("cpu", "cpu", "cuda", "gpu")
     threads: int = num(2, 1, 256)
 
@@ -93,6 +118,7 @@ class ModelConfig:
     noise_std: float = num(3e-4, 0.0, 1.0)  # random-walk input noise in training (metres)
     bf16: bool = True  # bfloat16 autocast at inference where accuracy holds
     chunk_graphs: int = num(8, 1, 4096)  # inference chunk: smaller tensors stay in cache
+    norm_eps: float = num(1e-8, 0.0, 1.0)  # floor of normalisation stds (constant features)
 
 
 @dataclass(frozen=True)
@@ -102,6 +128,24 @@ class InteractionsConfig:
     n_interactions: int = num(600_000, 1, 10**9)  # paper: 600K
     steps_per_trajectory: int = num(40, 1, 10_000)
     shard_size: int = num(2_000, 1, 10**7)  # interactions per Zarr shard
+    # A trajectory (like the paper's query sampler): pick a free target particle and a random
+    # direction, start the capsule start_gap (m, surface to target) behind it, clear of the tree,
+    # approach, then push on (turned by up to push_turn_deg) to a random depth.
+    start_gap_min: float = num(0.005, 0.0, 1.0)
+    start_gap_max: float = num(0.08, 0.0, 1.0)
+    start_clearance: float = num(0.003, 0.0, 1.0)  # every particle this far outside the capsule
+    max_start_tries: int = num(200, 1, 100_000)
+    approach_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
+    push_distance_min: float = num(0.05, 0.0, 10.0)  # metres past the target
+    push_distance_max: float = num(0.3, 0.0, 10.0)
+    push_turn_deg: float = num(45.0, 0.0, 90.0)
+    # With this probability the capsule backs off from a random step on, so the data also shows
+    # branches swinging back (what MPC sees after it releases a branch).
+    release_prob: float = num(0.5, 0.0, 1.0)
+    release_after_min: float = num(0.4, 0.0, 1.0)  # earliest release, fraction of the steps
+    # Per-step Gaussian jitter of the displacement (m, per axis): MPPI's samples are noisy
+    # around their mean (plan.noise_var = 3.6e-5 m^2, std 6 mm), so the model must see such.
+    action_noise: float = num(0.003, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -114,6 +158,11 @@ class TrainConfig:
     patience: int = num(5, 1, 1000)  # epochs without validation improvement before stopping
     val_frac: float = num(0.1, 0.0, 0.9)
     rollout_steps: int = num(10, 1, 1000)  # steps in the held-out rollout figure and metric
+    lr_final_frac: float = num(0.1, 0.0, 1.0)  # cosine decay of lr to this fraction at max_epochs
+    grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
+    stats_samples: int = num(2_000, 1, 10**7)  # training samples the normalisation stats use
+    val_max_samples: int = num(4_000, 1, 10**7)  # validation samples scored each epoch at most
+    eval_rollouts: int = num(64, 1, 10**6)  # held-out rollouts in the final error metrics
 
 
 @dataclass(frozen=True)
@@ -124,12 +173,23 @@ class PlanConfig:
     horizon: int = num(32, 1, 1000)
     samples: int = num(64, 1, 100_000)
     replan_every: int = num(4, 1, 1000)  # T_replan
-    gamma: float = num(0.95, 0.0, 1.0)
+    gamma: float = num(0.95, 1e-3, 1.0)  # trajectory cost sum_t gamma^(t-H) c_plan (paper)
     iters_first: int = num(5, 1, 100)
     iters_after: int = num(3, 1, 100)
     noise_var: float = num(3.6e-5, 0.0, 1.0)  # variance of the displacement noise (m^2)
-    temperature: float = num(1e-3, 1e-12, 1e6)  # MPPI lambda
+    # MPPI lambda. With cost_scale=range it is relative to the samples' cost spread (c_plan sums
+    # over vertices, so its scale changes ~28x between full and minimal graphs; the paper gives
+    # no lambda): 0.1 weighs the worst sample e^-10 against the best.
+    temperature: float = num(0.1, 1e-12, 1e6)
+    cost_scale: str = choice("range", "range", "none")
+    warm_fill: str = choice("zero", "zero", "repeat")  # the tail of a shifted plan (warm start)
+    resample_omega: bool = False  # with a model generator: resample omega at every replan
     episode_steps: int = num(80, 1, 10_000)  # closed-loop steps per episode
+    # The self-contained query of `qgmg show-episode` and the planning tests: a push of
+    # demo_push_steps from a capsule placed demo_clearance (m) off a random tree particle.
+    demo_push_steps: int = num(40, 1, 10_000)
+    demo_clearance: float = num(0.02, 0.0, 1.0)
+    demo_push_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
 
 
 @dataclass(frozen=True)
@@ -142,6 +202,20 @@ class QueriesConfig:
     t_window_min: int = num(24, 1, 10_000)
     t_window_max: int = num(72, 1, 10_000)
     test_frac: float = num(0.1, 0.0, 0.9)  # held out from both trainers for evaluation
+    # A trajectory: pick a free target particle and a direction, start the capsule this far
+    # (m, surface to target) behind the target, approach along the direction, then push on.
+    start_clearance_min: float = num(0.01, 0.0, 1.0)
+    start_clearance_max: float = num(0.08, 0.0, 1.0)
+    approach_speed: float = num(1.0, 0.0, 1.0)  # fraction of sim.max_action per step
+    # Push depth past the target (m), spread over the rest of the trajectory so every cut-off
+    # sees a different goal; the per-step displacement is clipped to sim.max_action.
+    push_distance_min: float = num(0.05, 0.0, 10.0)
+    push_distance_max: float = num(0.3, 0.0, 10.0)
+    push_turn_deg: float = num(30.0, 0.0, 90.0)  # the push direction turns by up to this
+    max_start_tries: int = num(200, 1, 100_000)  # target/direction draws for a clear start
+    # Query class: the segments whose mean particle displacement s1 -> sG exceeds this
+    # fraction of the largest segment's.
+    class_frac: float = num(0.5, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -158,14 +232,26 @@ class Stage1Config:
 
 @dataclass(frozen=True)
 class Stage2Config:
-    """Algorithm 1: closed-loop simplification."""
+    """Algorithm 1: closed-loop simplification (the paper gives no values for these)."""
 
+    # Stop after this many rejections in a row. One rejection can be MPPI's sampling luck, three
+    # distinct rejected reductions are evidence that none fits; it also caps the wasted tail at
+    # three MPC episodes per query (each is minutes at paper size).
     i_grace: int = num(3, 1, 1000)
+    # Stage 1 already dropped the segments the dynamics do not need, so the rest probably matter:
+    # start by removing at most 2 at a time, never fewer than 1 (a single-segment step is always
+    # possible until omega is all zero), never more than 4 (K/2 at K = 8: larger jumps nearly
+    # always fail and skip the intermediate resolutions the dataset is meant to find).
     k_max0: int = num(2, 1, 64)
     k_max_min: int = num(1, 1, 64)
     k_max_max: int = num(4, 1, 64)
-    eps_tol: float = num(0.006, 0.0, 10.0)  # metres of task cost above the best seen
-    max_iterations: int = num(30, 1, 100_000)
+    # Metres of task cost above the best seen: the paper's reported gap between the generated
+    # models and the full-resolution one is about 0.006 m, i.e. the sub-optimality it accepts.
+    eps_tol: float = num(0.006, 0.0, 10.0)
+    max_iterations: int = num(30, 1, 100_000)  # MPC episodes per query at most
+    # Draws tried to find a candidate not evaluated before (0 = the paper's plain draw): a repeat
+    # costs a whole MPC episode and tells nothing new when the episode is deterministic.
+    redraws: int = num(32, 0, 10_000)
 
 
 @dataclass(frozen=True)
@@ -179,9 +265,14 @@ class GeneratorConfig:
     val_frac: float = num(0.1, 0.0, 0.9)
     latent: int = num(128, 4, 4096)
     mp_steps: int = num(10, 1, 64)
+    mlp_layers: int = num(3, 1, 8)  # the shared core's MLP depth (paper: 3-layer MLPs)
+    time_embed: int = num(32, 2, 1024)  # sinusoidal timestep embedding (the global input), even
     lr: float = num(1e-4, 1e-7, 1.0)
+    grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
     max_epochs: int = num(200, 1, 100_000)
-    patience: int = num(10, 1, 1000)
+    patience: int = num(10, 1, 1000)  # epochs without a new best validation loss before stopping
+    val_repeats: int = num(4, 1, 1000)  # fixed (t, ε) draws per held-out query in the val loss
+    plot_every: int = num(10, 1, 100_000)  # epochs between loss-curve redraws (and at the end)
 
 
 @dataclass(frozen=True)
@@ -206,6 +297,16 @@ class RayConfig:
 
 
 @dataclass(frozen=True)
+class StoreConfig:
+    """Dataset store: Parquet and Zarr compression, Zarr chunking."""
+
+    parquet_compression: str = choice("zstd", "zstd", "snappy", "gzip", "none")
+    parquet_level: int = num(3, 1, 22)  # zstd/gzip level; snappy and none ignore it
+    zarr_level: int = num(3, 1, 22)  # zstd level of every Zarr chunk
+    chunk_bytes: int = num(1 << 20, 1 << 12, 1 << 30)  # target uncompressed bytes per Zarr chunk
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of a run."""
 
@@ -224,6 +325,7 @@ class Config:
     generator: GeneratorConfig = field(default_factory=GeneratorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     ray: RayConfig = field(default_factory=RayConfig)
+    store: StoreConfig = field(default_factory=StoreConfig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,6 +471,16 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("queries.t_window_min must be <= queries.t_window_max")
     if cfg.queries.t_window_max > cfg.queries.trajectory_steps:
         raise ConfigError("queries.t_window_max must be <= queries.trajectory_steps")
+    q = cfg.queries
+    if q.start_clearance_min > q.start_clearance_max:
+        raise ConfigError("queries.start_clearance_min must be <= queries.start_clearance_max")
+    if q.push_distance_min > q.push_distance_max:
+        raise ConfigError("queries.push_distance_min must be <= queries.push_distance_max")
+    if q.queries_per_trajectory > q.t_window_max - q.t_window_min + 1:
+        raise ConfigError(
+            "queries.queries_per_trajectory must be <= the number of cut-offs "
+            "t_window_max - t_window_min + 1 (each query of a trajectory has its own)"
+        )
     if not cfg.stage2.k_max_min <= cfg.stage2.k_max0 <= cfg.stage2.k_max_max:
         raise ConfigError("stage2 needs k_max_min <= k_max0 <= k_max_max")
     if cfg.graph.n_full_vertices > cfg.tree.n_particles:
@@ -399,8 +511,10 @@ def _field_type(owner: Any, f: dataclasses.Field) -> type:
 def _lookup(cfg: Config, key: str) -> tuple[Any, dataclasses.Field]:
     parts = key.split(".")
     sections = {f.name: f for f in dataclasses.fields(cfg)}
-    if len(parts) == 1 and parts[0] in sections and not dataclasses.is_dataclass(
-        getattr(cfg, parts[0])
+    if (
+        len(parts) == 1
+        and parts[0] in sections
+        and not dataclasses.is_dataclass(getattr(cfg, parts[0]))
     ):
         return cfg, sections[parts[0]]
     if len(parts) != 2 or parts[0] not in sections:
@@ -409,9 +523,7 @@ def _lookup(cfg: Config, key: str) -> tuple[Any, dataclasses.Field]:
     sec = getattr(cfg, parts[0])
     names = {f.name: f for f in dataclasses.fields(sec)}
     if parts[1] not in names:
-        raise ConfigError(
-            f"unknown config key {key!r}; {parts[0]} has: {', '.join(sorted(names))}"
-        )
+        raise ConfigError(f"unknown config key {key!r}; {parts[0]} has: {', '.join(sorted(names))}")
     return sec, names[parts[1]]
 
 

@@ -1,0 +1,163 @@
+"""``qgmg info RUN`` and ``qgmg query RUN ...``: what a run holds, and questions about it."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+DEFAULT_LIMIT = 50  # rows printed by `qgmg query` unless --limit says otherwise
+
+
+def register(sub: Any) -> None:
+    """Add the ``info`` and ``query`` subcommands."""
+    p = sub.add_parser("info", help="what a run holds: rows per table, schema, config, sizes")
+    p.add_argument("run", help="run directory or URI")
+    p.add_argument("--verify", action="store_true", help="also recompute every shard checksum")
+    p.add_argument(
+        "--repair",
+        action="store_true",
+        help="with --verify: withdraw the records of bad shards so a restarted job redoes them",
+    )
+    p.set_defaults(func=info_command)
+
+    q = sub.add_parser(
+        "query",
+        help="SQL over a run's tables (DuckDB) or a filter over one table (--table)",
+        description=(
+            "Either SQL over the tables by name, e.g. "
+            '"SELECT method, avg(final_cost) FROM eval GROUP BY method" (needs DuckDB, the '
+            "[query] extra), or --table T [--where EXPR] [--columns a,b] without DuckDB."
+        ),
+    )
+    q.add_argument("run", help="run directory or URI")
+    q.add_argument("sql", nargs="?", default=None, help="SQL; tables are views by name")
+    q.add_argument("--table", default=None, help="read this table through pyarrow.dataset")
+    q.add_argument(
+        "--where", default=None, help="filter, e.g. \"split = 'test' and t_window > 30\""
+    )
+    q.add_argument("--columns", default=None, help="comma-separated columns to keep")
+    q.add_argument("--out", default=None, help="write all rows to FILE.csv or FILE.parquet")
+    q.add_argument("--limit", type=int, default=DEFAULT_LIMIT, help="rows to print (0 = all)")
+    q.set_defaults(func=query_command)
+
+
+def info_command(args: argparse.Namespace) -> int:
+    """Print a run's summary; with --verify exit 1 if any shard fails its checksum."""
+    from qgmg.store.run import Run
+
+    run = Run.open(args.run)
+    print(info_text(run))
+    if not args.verify:
+        if args.repair:
+            raise ValueError("--repair needs --verify")
+        return 0
+    report = run.verify(repair=args.repair)
+    print(f"\nverify: {report.checked} shards checked, {len(report.problems)} bad")
+    for p in report.problems:
+        print(f"  BAD {p.kind} {p.name}/{p.shard_id}: {p.reason} ({p.path})")
+    for path in report.uncommitted:
+        print(f"  withdrawn: {path} (a restarted job will redo it)")
+    if report.orphans:
+        print(f"  {len(report.orphans)} unreferenced data entries (killed writers or replaced):")
+        for path in report.orphans:
+            print(f"    {path}")
+    return 0 if report.ok else 1
+
+
+def info_text(run: Any) -> str:
+    """The text of ``qgmg info`` for an open run."""
+    meta = run.meta
+    git = meta.get("git") or {}
+    commit = git.get("commit", "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
+    versions = ", ".join(f"{k} {v}" for k, v in sorted(meta.get("versions", {}).items()))
+    dims = ", ".join(f"{d.name}={run.dims[d.name]} ({d.config_key})" for d in run.schema.dims)
+    lines = [
+        f"run       {run.uri}",
+        f"schema    v{meta['schema_version']} ({meta.get('schema_digest', '?')[:19]})",
+        f"created   {meta.get('created', '?')}  git {commit}",
+        f"config    preset={run.config.get('preset', '?')}  seed={run.seed}  {dims}",
+        f"sections  {', '.join(k for k, v in run.config.items() if isinstance(v, dict))}",
+        f"versions  {versions}",
+        f"disk      {_size(run.disk_usage())}",
+        "",
+    ]
+    rows = [("table", "shards", "rows", "bytes")]
+    for name in run.tables():
+        shards = run.shards(name, "table")
+        rows.append(
+            (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
+        )
+    rows.append(("", "", "", ""))
+    rows.append(("array group", "shards", "samples", "bytes"))
+    for name in run.groups():
+        shards = run.shards(name, "arrays")
+        rows.append(
+            (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
+        )
+    widths = [max(len(str(r[i])) for r in rows) for i in range(4)]
+    for r in rows:
+        cells = [str(r[0]).ljust(widths[0])] + [
+            str(c).rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)
+        ]
+        lines.append("  ".join(cells).rstrip())
+    return "\n".join(lines)
+
+
+def query_command(args: argparse.Namespace) -> int:
+    """Run SQL (DuckDB) or a --table/--where/--columns read, and print or save the result."""
+    from qgmg.store.run import Run
+    from qgmg.store.show import format_table, write_output
+
+    if (args.sql is None) == (args.table is None):
+        raise ValueError("give either SQL or --table (not both, not neither)")
+    if args.sql is not None and (args.where or args.columns):
+        raise ValueError("--where and --columns go with --table; put them in the SQL instead")
+    if args.limit < 0:
+        raise ValueError(f"--limit must be >= 0, got {args.limit}")
+    run = Run.open(args.run)
+    if args.sql is not None:
+        table = sql_query(run, args.sql)
+    else:
+        columns = (
+            [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
+        )
+        table = run.read_table(args.table, filters=args.where, columns=columns)
+    if args.out:
+        write_output(table, args.out)
+        print(f"wrote {table.num_rows} rows to {args.out}")
+    else:
+        print(format_table(table, limit=args.limit or None))
+    return 0
+
+
+def sql_query(run: Any, sql: str):
+    """The result of ``sql`` over every table of ``run`` (each a DuckDB view by name)."""
+    try:
+        import duckdb
+    except ImportError:
+        raise ValueError(
+            "SQL queries need DuckDB: pip install 'qgmg[query]' "
+            "(or use --table T --where EXPR --columns a,b, which does not)"
+        ) from None
+    # Registered datasets are scanned in-process; the SQL itself may not touch other files.
+    con = duckdb.connect(config={"enable_external_access": False})
+    try:
+        for name in run.tables():
+            con.register(name, run.dataset(name))
+        try:
+            rel = con.sql(sql)
+        except duckdb.Error as e:
+            raise ValueError(f"query failed: {e}\n(tables: {', '.join(run.tables())})") from None
+        if rel is None:
+            raise ValueError("the SQL returned no result; qgmg query answers SELECT statements")
+        return rel.to_arrow_table()
+    finally:
+        con.close()
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"

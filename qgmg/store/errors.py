@@ -1,0 +1,5 @@
+"""The store's error type: a ValueError whose message names the file or column at fault."""
+
+
+class StoreError(ValueError):
+    """A run, shard or request is invalid; the message names the file or column at fault."""

@@ -1,0 +1,98 @@
+"""File systems for runs: a local path by default, any pyarrow or fsspec URI otherwise.
+
+Everything the store writes goes through a ``pyarrow.fs.FileSystem`` so a cluster can put a run
+on shared or object storage. Paths inside a run are '/'-separated and relative to its root.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import posixpath
+import uuid
+
+import pyarrow as pa
+import pyarrow.fs as pafs
+
+
+def resolve(uri: str) -> tuple[pafs.FileSystem, str]:
+    """The file system and root path of a run URI (plain paths are local, made absolute)."""
+    if not isinstance(uri, str) or not uri:
+        raise ValueError(f"run URI must be a non-empty string, got {uri!r}")
+    if "://" not in uri:
+        return pafs.LocalFileSystem(), os.path.abspath(uri).replace(os.sep, "/")
+    try:
+        fs, path = pafs.FileSystem.from_uri(uri)
+        return fs, path.rstrip("/")
+    except pa.ArrowInvalid as e:
+        if "Unrecognized filesystem" not in str(e):
+            raise ValueError(f"run URI {uri!r}: {e}") from None
+    # pyarrow does not know the scheme: let fsspec (memory://, gcsfs, adlfs, ...) handle it.
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(uri)
+    except (ImportError, ValueError) as e:
+        raise ValueError(f"run URI {uri!r}: no pyarrow or fsspec file system ({e})") from None
+    return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path.rstrip("/")
+
+
+def join(*parts: str) -> str:
+    """Join '/'-separated path parts."""
+    return posixpath.join(*parts)
+
+
+def sha256_hex(data: bytes | pa.Buffer | memoryview) -> str:
+    """The sha256 hex digest of a buffer."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_file(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> None:
+    """Write ``data`` to ``path`` (not atomic on its own; callers rename a temp file)."""
+    fs.create_dir(posixpath.dirname(path), recursive=True)
+    with fs.open_output_stream(path) as out:
+        out.write(data)
+
+
+def read_file(fs: pafs.FileSystem, path: str) -> bytes:
+    """The bytes of the file at ``path``; FileNotFoundError naming it if absent."""
+    try:
+        with fs.open_input_stream(path) as f:
+            return f.read()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file") from None
+    except OSError as e:
+        if "not found" in str(e).lower() or "no such file" in str(e).lower():
+            raise FileNotFoundError(f"{path}: no such file") from None
+        raise
+
+
+def temp_name(path: str) -> str:
+    """A unique hidden sibling of ``path`` for writing before an atomic rename."""
+    head, tail = posixpath.split(path)
+    return join(head, f".tmp-{tail}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def write_atomic(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> None:
+    """Write a single file so readers see either the old content or the new, never a part."""
+    tmp = temp_name(path)
+    write_file(fs, tmp, data)
+    fs.move(tmp, path)
+
+
+def file_info(fs: pafs.FileSystem, paths: list[str]) -> list[pafs.FileInfo]:
+    """One batched stat of many paths."""
+    return fs.get_file_info(paths) if paths else []
+
+
+def list_dir(fs: pafs.FileSystem, path: str, recursive: bool = False) -> list[pafs.FileInfo]:
+    """The entries under ``path`` (none if it does not exist)."""
+    return fs.get_file_info(pafs.FileSelector(path, allow_not_found=True, recursive=recursive))
+
+
+def is_file(info: pafs.FileInfo) -> bool:
+    return info.type == pafs.FileType.File
+
+
+def is_dir(info: pafs.FileInfo) -> bool:
+    return info.type == pafs.FileType.Directory
