@@ -12,7 +12,9 @@ import sys
 
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES: tuple[str, ...] = (
+    "qgmg.commands",
     "qgmg.sim.commands",
+    "qgmg.planning.commands",
     "qgmg.store.commands",
 )
 

@@ -23,7 +23,7 @@ from qgmg.store.schema import SchemaError, parse_type, schema_dir, types_match
 from qgmg.store.where import WhereError, parse_where
 
 SCHEMA = load_schema()
-FREE_DIMS = {"N": 3, "P": 7, "T": 4}
+FREE_DIMS = {"N": 3, "P": 7, "T": 4, "M": 5}
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,10 +199,10 @@ def test_arrays_are_compressed_and_chunked_along_samples(tmp_path):
     cfg = _cfg()
     cfg["store"]["chunk_bytes"] = 4096
     run = Run.create(str(tmp_path / "r"), cfg, seed=0)
-    arrays = sample_arrays("interactions", run.dims, n=100)
-    arrays["pos"] = np.zeros_like(arrays["pos"])  # compressible
-    rec = run.write_arrays("interactions", "a0", arrays)
-    meta = json.loads(open(run.path("interactions/a0.zarr/pos/zarr.json")).read())
+    arrays = sample_arrays("queries", run.dims, n=100)
+    arrays["s1_pos"] = np.zeros_like(arrays["s1_pos"])  # compressible
+    rec = run.write_arrays("queries", "a0", arrays)
+    meta = json.loads(open(run.path("queries/a0.zarr/s1_pos/zarr.json")).read())
     rows = 4096 // (7 * 3 * 4)  # samples per ~4 KiB chunk of float32 (P=7, 3)
     assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [rows, 7, 3]
     assert any(c["name"] == "zstd" for c in meta["codecs"])
@@ -311,14 +311,13 @@ def test_missing_column_and_wrong_table_dtype_are_refused(run):
 def test_bad_arrays_are_refused(run):
     good = sample_arrays("interactions", run.dims)
     cases = [
-        ({k: v for k, v in good.items() if k != "action"}, "missing array 'action'"),
-        ({**good, "extra": good["step"]}, r"unknown arrays \['extra'\]"),
-        ({**good, "omega": np.ones((3, 9), np.int8)}, r"'omega'.*size 9, expected K = 8"),
-        ({**good, "omega": np.full((3, 8), 3, np.int8)}, r"'omega': value 3 not in"),
-        ({**good, "vel": good["vel"][:, :5]}, r"'vel'.*axis 1 has size 5, expected P = 7"),
-        ({**good, "step": good["step"].astype(float)}, r"'step': dtype float64, expected int32"),
-        ({**good, "tree_id": np.array(["a", "b", "c"])}, r"'tree_id': dtype <U1"),
-        ({**good, "ee_pos": good["ee_pos"][None]}, r"'ee_pos': shape .* has 3 dims"),
+        ({k: v for k, v in good.items() if k != "actions"}, "missing array 'actions'"),
+        ({**good, "extra": good["particles"]}, r"unknown arrays \['extra'\]"),
+        ({**good, "omega": np.ones((3, 4, 9), np.int8)}, r"'omega'.*size 9, expected K = 8"),
+        ({**good, "omega": np.full((3, 4, 8), 3, np.int8)}, r"'omega': value 3 not in"),
+        ({**good, "pos": good["pos"][:, :, :2]}, r"'pos'.*axis 2 has size 2, expected M = 5"),
+        ({**good, "particles": good["particles"].astype(float)}, r"'particles': dtype float64"),
+        ({**good, "ee_pos": good["ee_pos"][None]}, r"'ee_pos': shape .* has 4 dims"),
     ]
     for arrays, message in cases:
         with pytest.raises(StoreError, match=message):
@@ -694,7 +693,9 @@ def _eval_run(run):
                 "method": method,
                 "omega": [1] * 8 if method == "full" else [0] * 8,
                 "final_cost": cost,
+                "nothing_cost": 0.3,
                 "planning_s": 1.0 + i,
+                "generator_s": 0.0,
                 "episode_s": 2.0 + i,
                 "n_vertices": 48 if method == "full" else 8,
                 "traj_shard": None,

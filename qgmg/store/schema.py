@@ -391,8 +391,13 @@ def _group_spec(spec: dict[str, Any], name: str, path: Path) -> GroupSpec:
         if dtype not in _NUMPY_DTYPES:
             raise SchemaError(f"{path}: array {aname!r}: dtype {dtype!r} not in {_NUMPY_DTYPES}")
         shape = tuple(_req(a, "shape", path))
-        if not shape or shape[0] != "N":
-            raise SchemaError(f"{path}: array {aname!r}: the first dim must be 'N' (samples)")
+        # Arrays run along the sample axis N, except ones declared per_shard (one value for the
+        # whole shard, e.g. which particles a shard stores).
+        if not shape or (shape[0] != "N" and not a.get("per_shard", False)):
+            raise SchemaError(
+                f"{path}: array {aname!r}: the first dim must be 'N' (samples), "
+                "or the array must be declared per_shard"
+            )
         for dim in shape:
             if not (isinstance(dim, int) and dim > 0) and not (
                 isinstance(dim, str) and re.fullmatch(r"[A-Z][A-Za-z0-9]*(\+[0-9]+)?", dim)

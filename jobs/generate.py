@@ -1,0 +1,20 @@
+"""Ray job: the dataset: interactions, the dynamics model, planning queries, stage 1, stage 2.
+
+    python jobs/generate.py --preset local --out runs/NAME
+    ray job submit --working-dir . -- python jobs/generate.py --preset paper --out URI
+
+Rerunning the same command resumes: committed shards are skipped, a finished job does no work.
+"""
+
+import sys
+from pathlib import Path
+
+# Under `ray job submit --working-dir .` the submitted checkout must win over an installed copy.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from qgmg.pipeline import job_main  # noqa: E402
+
+STAGES = ["interactions", "train_dynamics", "queries", "stage1", "stage2"]
+
+if __name__ == "__main__":
+    sys.exit(job_main(STAGES, prog="generate"))

@@ -1,0 +1,252 @@
+"""The evaluation report: cost and planning time per method, the headline, Fig. 3 and Fig. 4.
+
+Everything is computed from the stored ``eval`` table (and, for the resolution distributions,
+``stage2`` and the trained generator), so the report can be rebuilt from a run at any time.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qgmg import config as C
+from qgmg.store import Run
+
+METHODS = ("full", "minimal", "mode", "generator")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def paired(eval_rows: list[dict], column: str) -> dict[str, dict[str, float]]:
+    """``{method: {query_id: value}}`` of one eval column."""
+    out: dict[str, dict[str, float]] = {}
+    for r in eval_rows:
+        out.setdefault(r["method"], {})[r["query_id"]] = float(r[column])
+    return out
+
+
+def bootstrap_ci(
+    values: np.ndarray, stat, n: int, seed: int, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``stat`` over the rows of ``values`` (paired resampling)."""
+    rng = np.random.default_rng(seed)
+    m = len(values)
+    if m == 0:
+        return (math.nan, math.nan)
+    idx = rng.integers(0, m, size=(n, m))
+    stats = np.array([stat(values[i]) for i in idx])
+    lo, hi = np.quantile(stats, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def method_table(cost: dict, time_: dict) -> list[dict[str, Any]]:
+    """Mean (std) final cost and mean planning time per method, in METHODS order."""
+    rows = []
+    for m in METHODS:
+        if m not in cost:
+            continue
+        c, t = np.array(list(cost[m].values())), np.array(list(time_[m].values()))
+        rows.append(
+            {
+                "method": m,
+                "n": len(c),
+                "cost_mean": float(c.mean()),
+                "cost_std": float(c.std(ddof=1)) if len(c) > 1 else 0.0,
+                "planning_s_mean": float(t.mean()),
+                "planning_s_std": float(t.std(ddof=1)) if len(t) > 1 else 0.0,
+            }
+        )
+    return rows
+
+
+def headline(cost: dict, time_: dict, cfg: C.Config) -> dict[str, Any]:
+    """Speedup full/generator and cost gap generator-full with paired bootstrap 95% intervals,
+    and whether resolution matters at all (minimal vs full)."""
+    out: dict[str, Any] = {}
+    n, seed = cfg.eval.bootstrap, cfg.seed
+    if "full" in cost and "generator" in cost:
+        q = sorted(set(cost["full"]) & set(cost["generator"]))
+        tf = np.array([time_["full"][k] for k in q])
+        tg = np.array([time_["generator"][k] for k in q])
+        cf = np.array([cost["full"][k] for k in q])
+        cg = np.array([cost["generator"][k] for k in q])
+        pair_t = np.stack([tf, tg], axis=1)
+        out["speedup"] = float(tf.mean() / tg.mean())
+        out["speedup_ci"] = bootstrap_ci(pair_t, lambda v: v[:, 0].mean() / v[:, 1].mean(), n, seed)
+        out["cost_gap"] = float((cg - cf).mean())
+        out["cost_gap_ci"] = bootstrap_ci(cg - cf, np.mean, n, seed + 1)
+    if "full" in cost and "minimal" in cost:
+        q = sorted(set(cost["full"]) & set(cost["minimal"]))
+        cf = np.array([cost["full"][k] for k in q])
+        cm = np.array([cost["minimal"][k] for k in q])
+        ratio = float(cm.mean() / cf.mean()) if cf.mean() > 0 else math.inf
+        lo, _ = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
+        out["minimal_over_full_cost"] = ratio
+        out["minimal_minus_full_ci"] = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
+        out["resolution_matters"] = bool(ratio >= cfg.eval.matters_ratio and lo > 0)
+    return out
+
+
+def class_frequencies(
+    omegas: list[list[int]], labels: list[str], min_count: int = 1
+) -> dict[str, np.ndarray]:
+    """Per query class, how often each segment is at full resolution (K frequencies)."""
+    by: dict[str, list[list[int]]] = {}
+    for om, lab in zip(omegas, labels, strict=True):
+        by.setdefault(lab, []).append(om)
+    return {lab: np.asarray(v, float).mean(axis=0) for lab, v in by.items() if len(v) >= min_count}
+
+
+def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str], ids: list[str]):
+    """Generator samples for (a subset of) training queries, per class, as Fig. 3's bottom row."""
+    from qgmg.models.generator import ModelGenerator
+    from qgmg.workers import GENERATOR_CKPT
+
+    path = Path(run.path(GENERATOR_CKPT, mkdir=False))
+    if not path.exists():
+        return {}
+    gen = ModelGenerator.load(path)
+    rng = np.random.default_rng(cfg.seed)
+    pick = rng.permutation(len(ids))[: cfg.eval.class_queries]
+    omegas, labs = [], []
+    for i in pick:
+        q = run.load_query(ids[i])
+        samples, _s = gen.sample(q["s1_pos"], q["sg_pos"], cfg.eval.class_samples, seed=int(i))
+        omegas.extend(samples.tolist())
+        labs.extend([labels[i]] * len(samples))
+    return class_frequencies(omegas, labs)
+
+
+def _box_plots(cost: dict, time_: dict, path: Path) -> Path:
+    plt = _plt()
+    ms = [m for m in METHODS if m in cost]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    axes[0].boxplot([list(cost[m].values()) for m in ms], tick_labels=ms)
+    axes[0].set_ylabel("final task cost (m)")
+    axes[0].set_title("task cost (eq. 2)")
+    axes[1].boxplot([list(time_[m].values()) for m in ms], tick_labels=ms)
+    axes[1].set_ylabel("planning time per episode (s)")
+    axes[1].set_title("planning time")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _class_plot(target: dict, learned: dict, k: int, path: Path, top: int = 4) -> Path:
+    plt = _plt()
+    classes = sorted(target, key=lambda c: -len(c))[:top] if target else []
+    cols = max(1, len(classes))
+    fig, axes = plt.subplots(1, cols, figsize=(3.6 * cols, 3.2), squeeze=False)
+    x = np.arange(k)
+    for ax, lab in zip(axes[0], classes, strict=False):
+        ax.bar(x - 0.2, target[lab], 0.4, label="ω* (stage 2)")
+        if lab in learned:
+            ax.bar(x + 0.2, learned[lab], 0.4, label="generator")
+        ax.set_title(f"moved most: segments {lab}")
+        ax.set_xticks(x)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("segment")
+    axes[0][0].set_ylabel("fraction at full resolution")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _fmt_ci(ci) -> str:
+    return f"[{ci[0]:.3g}, {ci[1]:.3g}]"
+
+
+def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any]:
+    """Write ``eval/report.md`` and ``eval/plots/*.png``; print a summary; return the figures."""
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.viz import plot_tree
+
+    rows = run.read_table("eval").to_pylist()
+    if not rows:
+        raise ValueError(f"{run.uri}: the eval table is empty; run the evaluate stage first")
+    cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
+    table = method_table(cost, time_)
+    head = headline(cost, time_, cfg)
+    plots = Path(run.path("eval/plots"))
+    _box_plots(cost, time_, plots / "cost_time.png")
+    plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
+
+    view = run.training_view().to_pylist()
+    labels = [r["query_class_label"] for r in view]
+    target = class_frequencies([r["omega_star"] for r in view], labels)
+    learned = _generator_frequencies(run, cfg, labels, [r["query_id"] for r in view])
+    _class_plot(target, learned, cfg.tree.n_segments, plots / "resolution_by_class.png")
+
+    lines = [
+        f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",
+        "",
+        f"{len({r['query_id'] for r in rows})} held-out test queries, closed-loop MPC with each "
+        "method (paper Fig. 4). Planning time counts all of MPPI, graph encoding and, for "
+        "`generator`, sampling ω.",
+        "",
+        "| method | episodes | final cost, mean (std) m | planning time, mean (std) s |",
+        "| --- | --- | --- | --- |",
+    ]
+    for r in table:
+        lines.append(
+            f"| {r['method']} | {r['n']} | {r['cost_mean']:.4f} ({r['cost_std']:.4f}) | "
+            f"{r['planning_s_mean']:.3f} ({r['planning_s_std']:.3f}) |"
+        )
+    lines.append("")
+    matters = head.get("resolution_matters")
+    if matters is not None:
+        verdict = (
+            "resolution matters in this run"
+            if matters
+            else "resolution does NOT matter in this run: this setup cannot show the method, "
+            "and the speedup below means nothing"
+        )
+        lines += [
+            f"**Sanity:** cost(minimal) / cost(full) = {head['minimal_over_full_cost']:.2f} "
+            f"(minimal − full, 95% CI {_fmt_ci(head['minimal_minus_full_ci'])} m): {verdict}.",
+            "",
+        ]
+    if "speedup" in head:
+        lines += [
+            f"**Headline:** speedup = planning time(full) / planning time(generator) = "
+            f"**{head['speedup']:.2f}×** (95% CI {_fmt_ci(head['speedup_ci'])}); cost gap = "
+            f"cost(generator) − cost(full) = **{head['cost_gap']:+.4f} m** "
+            f"(95% CI {_fmt_ci(head['cost_gap_ci'])}). Paper: 2.1× at 0.006.",
+            "",
+        ]
+    lines += [
+        "![cost and planning time per method](plots/cost_time.png)",
+        "",
+        "## Resolution by query class (paper Fig. 3)",
+        "",
+        "How often each segment is at full resolution in ω* (stage 2) and in generator samples, "
+        "for the query classes (segments that move most) with the most training queries.",
+        "",
+        "![resolution by class](plots/resolution_by_class.png) ![segments](plots/tree.png)",
+        "",
+    ]
+    for lab in sorted(target, key=lambda c: -len(c))[:8]:
+        t = " ".join(f"{v:.2f}" for v in target[lab])
+        g = " ".join(f"{v:.2f}" for v in learned[lab]) if lab in learned else "—"
+        lines.append(f"- class `{lab}`: ω* {t} · generator {g}")
+    text = "\n".join(lines) + "\n"
+    run.write_bytes("eval/report.md", text.encode())
+    summary = {"methods": table, **{k: v for k, v in head.items()}}
+    if echo:
+        print("\n".join(lines[6 : 6 + len(table) + 6]))
+    return summary

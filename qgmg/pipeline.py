@@ -1,0 +1,455 @@
+"""The stages of a run, each resumable, and the chain that runs them in order.
+
+interactions -> train_dynamics -> queries -> stage1 -> stage2 -> train_generator -> evaluate ->
+report. Fan-out stages plan their items deterministically from the config, skip what the store
+already committed and hand the rest to a pool of ``Worker`` actors; trainers run as one Ray task
+each. A finished stage leaves ``stages/<name>.json`` with a fresh token and the tokens of the
+stages it read, so a rerun skips a stage whose inputs are unchanged and whose outputs are intact,
+and redoes it (and, through the tokens, everything after it) otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from qgmg import config as C
+from qgmg import orchestrate as O
+from qgmg.store import Run
+
+STAGES: tuple[str, ...] = (
+    "interactions",
+    "train_dynamics",
+    "queries",
+    "stage1",
+    "stage2",
+    "train_generator",
+    "evaluate",
+    "report",
+)
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    "interactions": (),
+    "train_dynamics": ("interactions",),
+    "queries": (),
+    "stage1": ("queries", "train_dynamics"),
+    "stage2": ("stage1",),
+    "train_generator": ("stage2",),
+    "evaluate": ("queries", "train_dynamics", "train_generator"),
+    "report": ("evaluate",),
+}
+METHODS: tuple[str, ...] = ("full", "minimal", "mode", "generator")
+
+
+@dataclass
+class Context:
+    """What every stage needs: the config, the run, where Ray is, how to report."""
+
+    cfg: C.Config
+    run: Run
+    address: str = O.LOCAL
+    workers: int | None = None  # worker actors; default: the CPUs Ray has / cpus_per_worker
+    log: Callable[[str], None] = print
+    summaries: dict[str, dict] = field(default_factory=dict)
+
+
+def open_run(cfg: C.Config, out: str) -> Run:
+    """Create the run at ``out`` (or reopen it: the same config and seed resume it)."""
+    return Run.create(out, C.to_dict(cfg), cfg.seed)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage bookkeeping
+# --------------------------------------------------------------------------------------------
+
+
+def marker(run: Run, stage: str) -> dict | None:
+    """The completion record of ``stage``, or None if it never finished."""
+    name = f"stages/{stage}.json"
+    return run.read_json(name) if run.exists(name) else None
+
+
+def is_fresh(ctx: Context, stage: str) -> bool:
+    """True when ``stage`` finished on the current outputs of its upstream stages and its own
+    outputs are still all there."""
+    mark = marker(ctx.run, stage)
+    if mark is None:
+        return False
+    for up in UPSTREAM[stage]:
+        up_mark = marker(ctx.run, up)
+        if up_mark is None or mark["inputs"].get(up) != up_mark["token"]:
+            return False
+    return _outputs_intact(ctx.run, stage, mark)
+
+
+def _outputs_intact(run: Run, stage: str, mark: dict) -> bool:
+    out = mark.get("outputs", {})
+    for name, n in out.get("tables", {}).items():
+        if len(run.committed(name)) < n:
+            return False
+    return all(run.exists(rel) for rel in out.get("files", []))
+
+
+def _finish(ctx: Context, stage: str, summary: dict, tables=None, files=None) -> dict:
+    inputs = {}
+    for up in UPSTREAM[stage]:
+        up_mark = marker(ctx.run, up)
+        inputs[up] = None if up_mark is None else up_mark["token"]
+    mark = {
+        "stage": stage,
+        "token": uuid.uuid4().hex,
+        "inputs": inputs,
+        "outputs": {"tables": tables or {}, "files": files or []},
+        "summary": summary,
+        "finished": time.time(),
+    }
+    ctx.run.write_json(f"stages/{stage}.json", mark)
+    ctx.summaries[stage] = summary
+    return summary
+
+
+def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]], done: set[str]):
+    """Run the items not yet committed on a fresh pool of workers; record failures."""
+    import ray
+
+    cfg = ctx.cfg
+    todo = [(i, p) for i, p in items if i not in done]
+    progress = O.Progress(
+        len(items),
+        stage,
+        sink=lambda snap: ctx.run.write_json("progress.json", snap),
+        every_s=cfg.ray.progress_every_s,
+    )
+    progress.skip(len(items) - len(todo))
+    outcomes: list[O.Outcome] = []
+    if todo:
+        n_workers = ctx.workers or max(
+            1, int(ray.cluster_resources().get("CPU", 1) // cfg.ray.cpus_per_worker)
+        )
+        n_workers = min(n_workers, len(todo))
+        device = "cuda" if cfg.ray.gpus_per_worker > 0 else "cpu"
+        pool = O.make_pool(
+            O.PoolSpec(
+                _worker_class(),
+                args=(C.to_dict(cfg), ctx.run.uri, cfg.ray.cpus_per_worker, device),
+                n_workers=n_workers,
+                num_cpus=cfg.ray.cpus_per_worker,
+                num_gpus=cfg.ray.gpus_per_worker,
+                max_restarts=cfg.ray.max_retries,
+            )
+        )
+        try:
+            outcomes = O.fan_out(
+                pool,
+                method,
+                todo,
+                max_in_flight=max(cfg.ray.max_in_flight, n_workers),
+                timeout_s=cfg.ray.task_timeout_s,
+                max_retries=cfg.ray.max_retries,
+                progress=progress,
+            )
+        finally:
+            for actor in pool:
+                ray.kill(actor)
+    progress.close()
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        ctx.run.write_json(
+            f"failures/{stage}.json",
+            [{"item": o.item_id, "error": o.error, "attempts": o.attempts} for o in failed],
+        )
+        ctx.log(f"[{stage}] {len(failed)} item(s) failed; see failures/{stage}.json")
+        for o in failed[:3]:
+            ctx.log(f"  {o.item_id}: {o.error}")
+    return outcomes, failed
+
+
+def _worker_class():
+    from qgmg.workers import Worker
+
+    return Worker
+
+
+# --------------------------------------------------------------------------------------------
+# The stages
+# --------------------------------------------------------------------------------------------
+
+
+def interaction_plan(cfg: C.Config) -> list[tuple[str, dict]]:
+    """Interaction shards: (shard id, payload with the number of trajectories and world batch)."""
+    steps = cfg.interactions.steps_per_trajectory
+    n_traj = math.ceil(cfg.interactions.n_interactions / steps)
+    per_shard = max(1, cfg.interactions.shard_size // steps)
+    items = []
+    for i in range(math.ceil(n_traj / per_shard)):
+        n = min(per_shard, n_traj - i * per_shard)
+        items.append(
+            (
+                f"i{i:05d}",
+                {"shard_id": f"i{i:05d}", "n": n, "batch": min(n, cfg.ray.interaction_batch)},
+            )
+        )
+    return items
+
+
+def stage_interactions(ctx: Context) -> dict:
+    """Random interactions for dynamics training, one Zarr shard per task."""
+    items = interaction_plan(ctx.cfg)
+    _, failed = _fan_out(
+        ctx, "interactions", "interactions", items, ctx.run.committed("interactions")
+    )
+    if failed:
+        raise RuntimeError(f"interactions: {len(failed)} shard(s) failed; rerun to retry them")
+    table = ctx.run.read_table("interactions", columns=["rows", "dropped_unstable"])
+    summary = {
+        "shards": len(items),
+        "interactions": int(np.sum(table.column("rows").to_numpy())),
+        "dropped": int(np.sum(table.column("dropped_unstable").to_numpy())),
+    }
+    return _finish(ctx, "interactions", summary, tables={"interactions": len(items)})
+
+
+def split_of(cfg: C.Config) -> dict[int, str]:
+    """Train/test split by trajectory (queries of one trajectory never straddle the split)."""
+    n = cfg.queries.n_trajectories
+    n_test = min(n - 1, max(1, math.ceil(cfg.queries.test_frac * n))) if n > 1 else 0
+    return {t: ("test" if t >= n - n_test else "train") for t in range(n)}
+
+
+def query_plan(cfg: C.Config) -> list[tuple[str, dict]]:
+    """Queries shards: a few trajectories per task, rolled in one batched world."""
+    split = split_of(cfg)
+    per = cfg.ray.trajectories_per_task
+    ids = list(range(cfg.queries.n_trajectories))
+    items = []
+    for i in range(0, len(ids), per):
+        chunk = ids[i : i + per]
+        sid = f"q{i // per:05d}"
+        payload = {
+            "shard_id": sid,
+            "trajectory_ids": chunk,
+            "split": {str(t): split[t] for t in chunk},
+        }
+        items.append((sid, payload))
+    return items
+
+
+def stage_queries(ctx: Context) -> dict:
+    """Planning queries (s1, sG, actions) from random pushes, train and test split."""
+    items = query_plan(ctx.cfg)
+    outcomes, failed = _fan_out(ctx, "queries", "queries", items, ctx.run.committed("queries"))
+    if failed:
+        raise RuntimeError(f"queries: {len(failed)} shard(s) failed; rerun to retry them")
+    table = ctx.run.read_table("queries", columns=["split"])
+    splits = table.column("split").to_pylist()
+    dropped = {k: sum(o.result[k] for o in outcomes) for k in ("unstable", "still", "no_start")}
+    summary = {
+        "queries": len(splits),
+        "train": splits.count("train"),
+        "test": splits.count("test"),
+        "dropped_this_run": dropped,
+    }
+    if summary["train"] == 0 or summary["test"] == 0:
+        raise RuntimeError(f"queries: need train and test queries, got {summary}")
+    return _finish(ctx, "queries", summary, tables={"queries": len(items)})
+
+
+def _query_ids(run: Run, split: str) -> list[str]:
+    t = run.read_table("queries", filters=f"split = '{split}'", columns=["query_id"])
+    return sorted(t.column("query_id").to_pylist())
+
+
+def stage_stage1(ctx: Context) -> dict:
+    """Stage 1 for every training query."""
+    ids = _query_ids(ctx.run, "train")
+    items = [(q, {"query_id": q}) for q in ids]
+    _, failed = _fan_out(ctx, "stage1", "stage1", items, ctx.run.committed("stage1"))
+    t = ctx.run.read_table("stage1", columns=["omega_prior", "wall_s"])
+    summary = {
+        "queries": t.num_rows,
+        "failed": len(failed),
+        "mean_full_segments": float(np.mean([sum(o) for o in t.column("omega_prior").to_pylist()]))
+        if t.num_rows
+        else 0.0,
+    }
+    return _finish(ctx, "stage1", summary, tables={"stage1": t.num_rows})
+
+
+def stage_stage2(ctx: Context) -> dict:
+    """Stage 2 (Algorithm 1) for every query that has a stage-1 prior."""
+    t = ctx.run.read_table("stage1", columns=["query_id", "omega_prior"])
+    items = [
+        (q, {"query_id": q, "omega_prior": om})
+        for q, om in zip(
+            t.column("query_id").to_pylist(), t.column("omega_prior").to_pylist(), strict=True
+        )
+    ]
+    _, failed = _fan_out(ctx, "stage2", "stage2", items, ctx.run.committed("stage2"))
+    t2 = ctx.run.read_table("stage2", columns=["omega_star", "n_mpc"])
+    stars = t2.column("omega_star").to_pylist()
+    summary = {
+        "queries": t2.num_rows,
+        "failed": len(failed),
+        "mean_full_segments": float(np.mean([sum(o) for o in stars])) if stars else 0.0,
+        "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if stars else 0,
+    }
+    return _finish(ctx, "stage2", summary, tables={"stage2": t2.num_rows})
+
+
+def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int, device: str) -> dict:
+    from qgmg import trainers
+    from qgmg.orchestrate import cap_threads
+
+    cap_threads(threads)
+    return getattr(trainers, fn_name)(C.from_dict(cfg_dict), Run.open(run_uri), device=device)
+
+
+def _run_trainer(ctx: Context, fn_name: str) -> dict:
+    import ray
+
+    cfg = ctx.cfg
+    gpus = (
+        cfg.ray.trainer_gpus if ray.cluster_resources().get("GPU", 0) >= cfg.ray.trainer_gpus else 0
+    )
+    cpus = min(cfg.ray.trainer_cpus, max(1, int(ray.cluster_resources().get("CPU", 1))))
+    task = ray.remote(_trainer_task).options(num_cpus=cpus, num_gpus=gpus, max_retries=1)
+    ref = task.remote(fn_name, C.to_dict(cfg), ctx.run.uri, cpus, "cuda" if gpus else "cpu")
+    return ray.get(ref)
+
+
+def stage_train_dynamics(ctx: Context) -> dict:
+    """Train the GNN dynamics model on the stored interactions."""
+    from qgmg.workers import DYNAMICS_CKPT
+
+    summary = _run_trainer(ctx, "train_dynamics")
+    return _finish(ctx, "train_dynamics", summary, files=[DYNAMICS_CKPT])
+
+
+def stage_train_generator(ctx: Context) -> dict:
+    """Train the diffusion model generator on queries joined with stage-2 omega*."""
+    from qgmg.workers import GENERATOR_CKPT
+
+    summary = _run_trainer(ctx, "train_generator")
+    return _finish(ctx, "train_generator", summary, files=[GENERATOR_CKPT])
+
+
+def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
+    """(query, method) episodes on the held-out queries; ``mode`` from the training omega*."""
+    from qgmg.models.generator import mode_baseline
+
+    cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
+    ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
+    # Only training queries have stage-2 rows, so the view is the training data.
+    stars = ctx.run.training_view().column("omega_star").to_pylist()
+    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
+    omegas = {"full": [1] * k, "minimal": [0] * k, "mode": mode, "generator": None}
+    return [
+        (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m]})
+        for q in ids
+        for m in METHODS
+    ]
+
+
+def stage_evaluate(ctx: Context) -> dict:
+    """Closed-loop MPC on held-out queries with every method."""
+    items = eval_plan(ctx)
+    _, failed = _fan_out(ctx, "evaluate", "evaluate", items, ctx.run.committed("eval", "table"))
+    rows = ctx.run.rows("eval")
+    summary = {"episodes": rows, "failed": len(failed)}
+    return _finish(ctx, "evaluate", summary, tables={"eval": rows})
+
+
+def stage_report(ctx: Context) -> dict:
+    """report.md and plots from the eval table."""
+    from qgmg.evaluate import write_report
+
+    summary = write_report(ctx.run, ctx.cfg)
+    return _finish(ctx, "report", summary, files=["eval/report.md"])
+
+
+STAGE_FUNCS: dict[str, Callable[[Context], dict]] = {
+    "interactions": stage_interactions,
+    "train_dynamics": stage_train_dynamics,
+    "queries": stage_queries,
+    "stage1": stage_stage1,
+    "stage2": stage_stage2,
+    "train_generator": stage_train_generator,
+    "evaluate": stage_evaluate,
+    "report": stage_report,
+}
+
+
+def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = False) -> dict:
+    """Run ``stages`` (default: all) in order, skipping fresh ones; returns per-stage summaries
+    with wall times."""
+    wanted = list(STAGES) if stages is None else stages
+    unknown = [s for s in wanted if s not in STAGES]
+    if unknown:
+        raise ValueError(f"unknown stage(s) {unknown}; expected some of {', '.join(STAGES)}")
+    timings: dict[str, float] = {}
+    for stage in STAGES:
+        if stage not in wanted:
+            continue
+        if not force and is_fresh(ctx, stage):
+            ctx.log(f"[{stage}] up to date, skipped")
+            ctx.summaries[stage] = {"skipped": True}
+            continue
+        ctx.log(f"[{stage}] running")
+        t0 = time.perf_counter()
+        summary = STAGE_FUNCS[stage](ctx)
+        timings[stage] = round(time.perf_counter() - t0, 2)
+        ctx.log(f"[{stage}] done in {timings[stage]:.1f} s: {summary}")
+    return {"stages": ctx.summaries, "stages_s": timings}
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point shared by jobs/*.py and the CLI
+# --------------------------------------------------------------------------------------------
+
+
+def add_job_arguments(parser: Any) -> None:
+    """The options every job takes: config, output URI, Ray address, workers."""
+    C.add_arguments(parser)
+    parser.add_argument("--out", required=True, help="run folder or URI (e.g. runs/NAME, s3://...)")
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="Ray address: 'local' (a private 2-CPU cluster), 'auto' (the cluster this runs in), "
+        "or host:port; default: auto under 'ray job submit', else local",
+    )
+    parser.add_argument("--workers", type=int, default=None, help="worker actors (default: CPUs)")
+    parser.add_argument("--force", action="store_true", help="rerun stages even if up to date")
+
+
+def job_main(
+    stages: list[str] | None, argv: list[str] | None = None, prog: str | None = None
+) -> int:
+    """Parse job arguments, start Ray, run the given stages (None: all)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    add_job_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_from_args(args, stages)
+
+
+def run_from_args(args: Any, stages: list[str] | None) -> int:
+    """Run stages for parsed ``add_job_arguments`` options; prints where the outputs are."""
+    cfg = C.from_arguments(args)
+    address = args.address or O.default_address()
+    O.init_ray(address, num_cpus=cfg.ray.num_cpus, object_store_gib=cfg.ray.object_store_gib)
+    run = open_run(cfg, args.out)
+    ctx = Context(cfg=cfg, run=run, address=address, workers=args.workers)
+    t0 = time.perf_counter()
+    result = run_stages(ctx, stages, force=args.force)
+    result["wall_s"] = round(time.perf_counter() - t0, 2)
+    run.write_json(f"stages/last-{'-'.join(stages) if stages else 'all'}.json", result)
+    print(f"run: {args.out}")
+    if marker(run, "report") is not None and (stages is None or "report" in stages):
+        print(f"report: {run.path('eval/report.md', mkdir=False)}")
+    return 0

@@ -1,0 +1,159 @@
+"""Domain objects <-> store rows and arrays (the one place that knows both shapes).
+
+Queries, stage results and episodes are plain dataclasses in their own modules; the store holds
+Parquet rows and Zarr arrays declared in ``data_schema/``. These functions translate between them
+so workers and trainers never assemble column names by hand.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from qgmg.sim.state import State
+
+if TYPE_CHECKING:
+    from qgmg.optimize.stage1 import Stage1Result
+    from qgmg.optimize.stage2 import Stage2Result
+    from qgmg.planning.episode import EpisodeResult
+    from qgmg.queries import Query
+
+STATE_FIELDS = ("pos", "vel", "ee_pos", "ee_hist", "vel_hist")
+
+
+def state_arrays(prefix: str, states: list[State]) -> dict[str, np.ndarray]:
+    """B=1 states stacked into ``{prefix}_pos`` (N, P, 3), ``{prefix}_vel`` ... arrays."""
+    return {f"{prefix}_{f}": np.concatenate([getattr(s, f) for s in states]) for f in STATE_FIELDS}
+
+
+def state_from(record: dict[str, Any], prefix: str) -> State:
+    """The B=1 State stored under ``prefix`` in one query record (``Run.load_query`` output)."""
+    return State(**{f: np.asarray(record[f"{prefix}_{f}"])[None] for f in STATE_FIELDS})
+
+
+def query_shard(
+    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int
+) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
+    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test."""
+    t_max = max((len(q.actions) for q in queries), default=1)
+    rows, actions = [], np.zeros((len(queries), t_max, 3), np.float32)
+    for i, q in enumerate(queries):
+        disp = np.linalg.norm(q.sg.pos[0] - q.s1.pos[0], axis=1)
+        actions[i, : len(q.actions)] = q.actions
+        rows.append(
+            {
+                "query_id": q.query_id,
+                "run_seed": int(q.seed),
+                "tree_id": int(tree_id),
+                "trajectory_id": int(q.trajectory_id),
+                "t_window": int(q.t_window),
+                "query_class": [int(k) for k in q.query_class],
+                "query_class_label": q.label,
+                "target": int(q.target),
+                "moved_fraction": float((disp > 0).mean()),
+                "max_displacement": float(disp.max()),
+                "split": split[int(q.trajectory_id)],
+                "array_shard": shard_id,
+                "array_index": i,
+            }
+        )
+    arrays = {
+        **state_arrays("s1", [q.s1 for q in queries]),
+        **state_arrays("sg", [q.sg for q in queries]),
+        "actions": actions,
+        "action_len": np.array([len(q.actions) for q in queries], np.int32),
+    }
+    return rows, arrays
+
+
+def query_from(record: dict[str, Any]) -> Query:
+    """A Query rebuilt from ``Run.load_query`` output."""
+    from qgmg.queries import Query
+
+    return Query(
+        query_id=record["query_id"],
+        trajectory_id=int(record["trajectory_id"]),
+        t_window=int(record["t_window"]),
+        s1=state_from(record, "s1"),
+        sg=state_from(record, "sg"),
+        actions=np.asarray(record["actions"], np.float32),
+        query_class=tuple(int(k) for k in record["query_class"]),
+        label=record["query_class_label"],
+        target=int(record["target"]),
+        seed=int(record["run_seed"]),
+    )
+
+
+def stage1_row(query_id: str, res: Stage1Result) -> dict[str, Any]:
+    """One ``stage1`` row."""
+    return {
+        "query_id": query_id,
+        "omega_prior": [int(v) for v in res.omega_prior],
+        "best_objective": float(res.best_objective),
+        "evaluations": int(res.n_evaluations),
+        "generations": int(res.generations),
+        "wall_s": float(res.wall_s),
+        "trace": [float(v) for v in res.trace],
+    }
+
+
+def stage2_row(query_id: str, res: Stage2Result) -> dict[str, Any]:
+    """One ``stage2`` row (the full Algorithm 1 history included)."""
+    return {
+        "query_id": query_id,
+        "omega_star": [int(v) for v in res.omega_star],
+        "c_star": float(res.c_star),
+        "history": [
+            {
+                "omega": [int(v) for v in s.omega],
+                "cost": float(s.cost),
+                "accepted": bool(s.accepted),
+            }
+            for s in res.history
+        ],
+        "n_mpc": int(res.n_mpc),
+        "wall_s": float(res.wall_s),
+        "traj_shard": None,
+        "traj_index": None,
+    }
+
+
+def episode_arrays(episodes: list[EpisodeResult]) -> dict[str, np.ndarray]:
+    """Executed trajectories of some episodes as one ``trajectories`` shard (padded to max T)."""
+    t = max(len(e.actions) for e in episodes)
+    n, p = len(episodes), episodes[0].positions.shape[1]
+    pos = np.zeros((n, t + 1, p, 3), np.float32)
+    ee = np.zeros((n, t + 1, 3), np.float32)
+    acts = np.zeros((n, t, 3), np.float32)
+    cost = np.full((n, t + 1), np.nan)
+    for i, e in enumerate(episodes):
+        m = len(e.actions)
+        pos[i, : m + 1], ee[i, : m + 1], acts[i, :m] = e.positions, e.ee_path, e.actions
+        cost[i, : m + 1] = e.cost_per_step
+    length = np.array([len(e.actions) for e in episodes], np.int32)
+    return {"pos": pos, "ee_pos": ee, "actions": acts, "length": length, "cost": cost}
+
+
+def eval_row(
+    query_id: str,
+    method: str,
+    omega: np.ndarray,
+    ep: EpisodeResult,
+    n_vertices: int,
+    traj_shard: str | None,
+) -> dict[str, Any]:
+    """One ``eval`` row for a (query, method) episode."""
+    return {
+        "query_id": query_id,
+        "method": method,
+        "omega": [int(v) for v in omega],
+        "final_cost": float(ep.final_cost),
+        "nothing_cost": float(ep.nothing_cost),
+        "planning_s": float(ep.planning_s),
+        "generator_s": float(ep.generator_s),
+        "episode_s": float(ep.wall_s),
+        "n_vertices": int(n_vertices),
+        "traj_shard": traj_shard,
+        "traj_index": 0 if traj_shard else None,
+    }

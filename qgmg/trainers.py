@@ -1,0 +1,98 @@
+"""The two trainers over a stored run: dynamics (on interactions) and generator (on omega*).
+
+Each reads what it needs through the store, trains with the model's own library (checkpoints,
+resume, early stopping, pictures in ``models/<name>/``) and returns a JSON-able summary.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from qgmg import config as C
+from qgmg.store import Run
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _jsonable(v)
+        elif isinstance(v, (np.floating, np.integer)):
+            out[k] = v.item()
+        elif isinstance(v, (int, float, str, bool)) or v is None:
+            out[k] = v
+    return out
+
+
+def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
+    """Train the GNN dynamics model on every committed interaction shard of ``run``."""
+    from qgmg.models.train_dynamics import train_dynamics as train
+    from qgmg.sim.tree import make_tree
+
+    shard_ids = sorted(run.committed("interactions"))
+    if not shard_ids:
+        raise ValueError(f"{run.uri}: no interaction shards; run the interactions stage first")
+
+    def shards():
+        return (run.read_arrays("interactions", sid) for sid in shard_ids)
+
+    res = train(shards, make_tree(cfg.tree), cfg, run.path("models/dynamics"), progress=True)
+    return {
+        "shards": len(shard_ids),
+        "epochs": res.epochs,
+        "best_epoch": res.best_epoch,
+        "best_val_loss": float(res.best_val_loss),
+        "stopped_early": bool(res.stopped_early),
+        "metrics": _jsonable(res.metrics),
+        "device": device,
+    }
+
+
+def generator_data(run: Run):
+    """The generator's training examples: train queries' s1, sG positions and their omega*."""
+    from qgmg.models.train_generator import GeneratorData
+
+    view = run.training_view()
+    if view.num_rows == 0:
+        raise ValueError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
+    rows = view.select(["array_shard", "array_index", "query_class_label", "omega_star"])
+    rows = rows.to_pylist()
+    s1, sg = [], []
+    by_shard: dict[str, dict[str, np.ndarray]] = {}
+    for r in rows:
+        sid = r["array_shard"]
+        if sid not in by_shard:  # each shard read once, only the two arrays needed
+            by_shard[sid] = run.read_arrays("queries", sid, ["s1_pos", "sg_pos"])
+        s1.append(by_shard[sid]["s1_pos"][r["array_index"]])
+        sg.append(by_shard[sid]["sg_pos"][r["array_index"]])
+    labels = [r["query_class_label"] for r in rows]
+    codes = {lab: i for i, lab in enumerate(sorted(set(labels)))}
+    return GeneratorData(
+        s1=np.stack(s1).astype(np.float32),
+        sg=np.stack(sg).astype(np.float32),
+        omega_star=np.asarray([r["omega_star"] for r in rows], np.int8),
+        labels=np.asarray([codes[lab] for lab in labels], np.int64),
+    )
+
+
+def train_generator(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
+    """Train the diffusion model generator on the run's training view."""
+    from qgmg.models.train_generator import train_generator as train
+    from qgmg.sim.tree import make_tree
+
+    data = generator_data(run)
+    res = train(
+        data, make_tree(cfg.tree), cfg, run.path("models/generator"), device=device, progress=True
+    )
+    return {
+        "examples": int(len(data.omega_star)),
+        "n_train": res.n_train,
+        "n_val": res.n_val,
+        "best_epoch": res.best_epoch,
+        "best_val": float(res.best_val),
+        "stopped_early": bool(res.stopped_early),
+        "seconds": float(res.seconds),
+        "device": device,
+    }

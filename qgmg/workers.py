@@ -1,0 +1,217 @@
+"""Ray worker actors: each holds a Taichi world, the tree and loaded models, and runs whole units.
+
+One remote call is one unit of work (an interaction shard, a queries shard, one query's stage 1 or
+stage 2, one evaluation episode), never a horizon step. Every unit persists its own result through
+the store and returns small metadata. Seeds come from the run seed and the item id, so a retried
+unit recomputes exactly what the first attempt would have.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qgmg import config as C
+from qgmg import records, seeds
+
+DYNAMICS_CKPT = "models/dynamics/best.pt"
+GENERATOR_CKPT = "models/generator/best.pt"
+FAULT_ENV = "QGMG_FAULT_DIR"  # tests: a folder of one-shot fault markers (see _maybe_fail)
+
+
+class Worker:
+    """A long-lived actor: ``ti.init`` and model loading happen once per process."""
+
+    def __init__(self, cfg_dict: dict, run_uri: str, threads: int = 1, device: str = "cpu"):
+        from qgmg.graph import make_resolution
+        from qgmg.orchestrate import cap_threads
+        from qgmg.sim.runtime import init_taichi
+        from qgmg.sim.tree import make_tree
+        from qgmg.store import Run
+
+        cap_threads(threads)
+        self.cfg = C.from_dict(cfg_dict)
+        init_taichi(self.cfg.sim.arch, threads)
+        self.run = Run.open(run_uri)
+        self.tree = make_tree(self.cfg.tree)
+        self.resolution = make_resolution(self.tree, self.cfg.graph)
+        self.device = device
+        self._worlds: dict[int, Any] = {}
+        self._models: dict[str, tuple[tuple, Any]] = {}
+
+    # ---------------------------------------------------------------- held state
+
+    def world(self, batch: int):
+        """A World of ``batch`` envs, built once per batch size."""
+        from qgmg.sim.world import World
+
+        if batch not in self._worlds:
+            self._worlds[batch] = World(self.tree, self.cfg.sim, batch)
+        return self._worlds[batch]
+
+    def _load(self, name: str, rel: str, loader):
+        path = Path(self.run.path(rel, mkdir=False))
+        if not path.exists():
+            raise FileNotFoundError(f"{rel} is missing from the run: train that model first")
+        st = path.stat()
+        stamp = (st.st_mtime_ns, st.st_size)  # a retrained model replaces the cached one
+        cached = self._models.get(name)
+        if cached is None or cached[0] != stamp:
+            self._models[name] = (stamp, loader(path))
+        return self._models[name][1]
+
+    def dynamics(self):
+        """The trained GNN behind the planner's Dynamics interface."""
+        from qgmg.models.checkpoint import load_checkpoint
+        from qgmg.models.dynamics import GNNDynamics
+
+        def load(path: Path):
+            model, _cfg, _meta = load_checkpoint(path)
+            return GNNDynamics(model, self.resolution, self.cfg.sim, self.tree, device=self.device)
+
+        return self._load("dynamics", DYNAMICS_CKPT, load)
+
+    def generator(self):
+        """The trained diffusion model generator."""
+        from qgmg.models.generator import ModelGenerator
+
+        return self._load(
+            "generator", GENERATOR_CKPT, lambda p: ModelGenerator.load(p, device=self.device)
+        )
+
+    def pid(self, _payload: Any = None) -> int:
+        """This actor's process id (fault-injection tests kill it)."""
+        return os.getpid()
+
+    # ---------------------------------------------------------------- units of work
+
+    def interactions(self, payload: dict) -> dict:
+        """One interaction shard: random pushes with random omega, stored as trajectories."""
+        from qgmg.interactions import collect_interactions
+
+        t0 = time.perf_counter()
+        sid = payload["shard_id"]
+        _maybe_fail(sid)
+        world = self.world(payload["batch"])
+        rng = seeds.rng(self.run.seed, "interactions", sid)
+        arrays = collect_interactions(world, self.resolution, self.cfg, rng, payload["n"])
+        dropped = int(arrays.pop("n_unstable")) + int(arrays.pop("n_no_start"))
+        n_traj, steps = arrays["actions"].shape[:2]
+        rec = self.run.write_arrays("interactions", sid, arrays)
+        row = {
+            "shard_id": sid,
+            "rows": int(n_traj * steps),
+            "path": rec.path,
+            "dropped_unstable": dropped,
+            "n_trajectories": int(n_traj),
+            "seed": seeds.derive(self.run.seed, "interactions", sid),
+            "wall_s": time.perf_counter() - t0,
+        }
+        self.run.write_rows("interactions", sid, [row])
+        return {"shard_id": sid, "rows": row["rows"], "dropped": dropped}
+
+    def queries(self, payload: dict) -> dict:
+        """One queries shard: the queries of a few trajectories, rolled in one batched world."""
+        from qgmg.queries import sample_queries
+
+        sid = payload["shard_id"]
+        _maybe_fail(sid)
+        ids = payload["trajectory_ids"]
+        world = self.world(len(ids))
+        sample = sample_queries(world, self.cfg, self.run.seed, ids)
+        split = {int(t): payload["split"][str(t)] for t in ids}
+        rows, arrays = records.query_shard(sample.queries, sid, split, self.cfg.tree.seed)
+        self.run.write_arrays("queries", sid, arrays)
+        self.run.write_rows("queries", sid, rows)
+        return {
+            "shard_id": sid,
+            "queries": len(rows),
+            "unstable": sample.n_unstable,
+            "still": sample.n_still,
+            "no_start": sample.n_no_start,
+        }
+
+    def stage1(self, payload: dict) -> dict:
+        """Stage 1 (CMA-ES on dynamics accuracy) for one query."""
+        from qgmg.optimize.stage1 import stage1
+
+        qid = payload["query_id"]
+        _maybe_fail(qid)
+        query = records.query_from(self.run.load_query(qid))
+        res = stage1(query, self.dynamics(), self.cfg, seeds.derive(self.run.seed, "stage1", qid))
+        self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
+        return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
+
+    def stage2(self, payload: dict) -> dict:
+        """Stage 2 (Algorithm 1, closed-loop MPC in the world) for one query."""
+        from qgmg.optimize.stage2 import stage2
+        from qgmg.planning.episode import run_episode
+
+        qid = payload["query_id"]
+        _maybe_fail(qid)
+        query = records.query_from(self.run.load_query(qid))
+        prior = np.asarray(payload["omega_prior"], np.int8)
+        world, dyn = self.world(1), self.dynamics()
+        # Common random numbers: every candidate omega plans with the same MPPI noise, so
+        # their costs differ by the resolution and not by the draw.
+        mpc_seed = seeds.derive(self.run.seed, "stage2-mpc", qid)
+
+        def evaluate(omega: np.ndarray) -> float:
+            ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
+            return ep.final_cost
+
+        res = stage2(evaluate, prior, self.cfg.stage2, seeds.derive(self.run.seed, "stage2", qid))
+        self.run.write_rows("stage2", qid, [records.stage2_row(qid, res)])
+        return {"query_id": qid, "omega_star": res.omega_star.tolist(), "n_mpc": res.n_mpc}
+
+    def evaluate(self, payload: dict) -> dict:
+        """One evaluation episode: a held-out query planned with one method's omega."""
+        from qgmg.planning.episode import run_episode
+
+        qid, method = payload["query_id"], payload["method"]
+        sid = f"{qid}--{method}"
+        _maybe_fail(sid)
+        query = records.query_from(self.run.load_query(qid))
+        world, dyn = self.world(1), self.dynamics()
+        mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)  # the same noise for every method
+        if method == "generator":
+            gen = self.generator()
+            gen_seed = seeds.derive(self.run.seed, "eval-generator", qid)
+
+            def sample(state, goal) -> np.ndarray:
+                omegas, _s = gen.sample(state, goal, 1, seed=gen_seed)
+                return omegas[0]
+
+            ep = run_episode(
+                world, dyn, query.s1, query.sg, None, self.cfg.plan, seed=mpc_seed, generator=sample
+            )
+            omega = ep.omegas[0]
+        else:
+            omega = np.asarray(payload["omega"], np.int8)
+            ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
+        self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
+        n_vertices = self.resolution.n_vertices(omega)
+        row = records.eval_row(qid, method, omega, ep, n_vertices, sid)
+        self.run.write_rows("eval", sid, [row])
+        return {"shard_id": sid, "final_cost": ep.final_cost, "planning_s": ep.planning_s}
+
+
+def _maybe_fail(item_id: str) -> None:
+    """Fault injection for tests: die (``os._exit``) or raise once for a marked item.
+
+    A file ``<QGMG_FAULT_DIR>/die-<item>`` makes the first attempt at that item kill its worker
+    process; ``raise-<item>`` makes every attempt raise. Unset in normal runs: a no-op.
+    """
+    root = os.environ.get(FAULT_ENV)
+    if not root:
+        return
+    die, fail = Path(root) / f"die-{item_id}", Path(root) / f"raise-{item_id}"
+    if die.exists():
+        die.unlink()
+        os._exit(17)
+    if fail.exists():
+        raise RuntimeError(f"injected failure for {item_id}")
