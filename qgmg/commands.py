@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import shutil
@@ -64,7 +65,9 @@ def submit_command(job: str, job_args: list[str], address: str | None, wait: boo
         known = sorted(p.stem for p in (ROOT / "jobs").glob("*.py"))
         raise ValueError(f"no job {job!r}; expected one of {', '.join(known)}")
     ray = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
-    cmd = [ray, "job", "submit", "--working-dir", str(ROOT)]
+    # The virtualenv, local runs and git history never travel with the job's code.
+    env = json.dumps({"excludes": [".venv", "runs", ".git", "*.png"]})
+    cmd = [ray, "job", "submit", "--working-dir", str(ROOT), "--runtime-env-json", env]
     if address:
         cmd += ["--address", address]
     if not wait:

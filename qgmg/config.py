@@ -82,10 +82,10 @@ class SimConfig:
     # shrinks linearly from the trunk to the deepest branches (bigger clusters are stiffer).
     cluster_reach: int = num(6, 1, 64)  # on the trunk
     cluster_reach_tip: int = num(3, 1, 64)  # on the deepest branches
-    cluster_stride: float = num(0.67, 0.1, 2.0)  # centres every stride * reach slices
+    cluster_stride: float = num(1.0, 0.1, 2.0)  # centres every stride * reach slices
     pin_weight: float = num(100.0, 1.0, 1e6)  # weight of pinned particles in cluster fits
     rotation_iters: int = num(1, 1, 20)  # rotation-extraction steps per solver iteration
-    rotation_init_iters: int = num(8, 1, 100)  # ... from identity at the start of a step
+    polar_iters: int = num(12, 1, 100)  # Newton steps of the exact fit at a step's start
     capsule_radius: float = num(0.05, 0.005, 1.0)  # metres (paper: a large cylindrical effector)
     capsule_half_length: float = num(0.15, 0.0, 2.0)  # metres, half the axis segment
     capsule_axis: str = choice("x", "x", "y", "z")  # fixed orientation of the capsule's axis
@@ -130,14 +130,16 @@ class InteractionsConfig:
     shard_size: int = num(2_000, 1, 10**7)  # interactions per Zarr shard
     # A trajectory (like the paper's query sampler): pick a free target particle and a random
     # direction, start the capsule start_gap (m, surface to target) behind it, clear of the tree,
-    # approach, then push on (turned by up to push_turn_deg) to a random depth.
+    # approach, then push on (turned by up to push_turn_deg) at a random speed.
     start_gap_min: float = num(0.005, 0.0, 1.0)
     start_gap_max: float = num(0.08, 0.0, 1.0)
     start_clearance: float = num(0.003, 0.0, 1.0)  # every particle this far outside the capsule
     max_start_tries: int = num(200, 1, 100_000)
     approach_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
-    push_distance_min: float = num(0.05, 0.0, 10.0)  # metres past the target
-    push_distance_max: float = num(0.3, 0.0, 10.0)
+    # Push speed, fraction of sim.max_action per step (0.1-0.5: 2-10 mm per step, 4-20 cm/s, so
+    # a 40-step push goes 8-40 cm past the target; faster pushes make branches whip).
+    push_speed_min: float = num(0.1, 0.0, 1.0)
+    push_speed_max: float = num(0.5, 0.0, 1.0)
     push_turn_deg: float = num(45.0, 0.0, 90.0)
     # With this probability the capsule backs off from a random step on, so the data also shows
     # branches swinging back (what MPC sees after it releases a branch).
@@ -145,7 +147,7 @@ class InteractionsConfig:
     release_after_min: float = num(0.4, 0.0, 1.0)  # earliest release, fraction of the steps
     # Per-step Gaussian jitter of the displacement (m, per axis): MPPI's samples are noisy
     # around their mean (plan.noise_var = 3.6e-5 m^2, std 6 mm), so the model must see such.
-    action_noise: float = num(0.003, 0.0, 1.0)
+    action_noise: float = num(0.002, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -228,6 +230,9 @@ class Stage1Config:
     w_dyn: float = num(0.005, 0.0, 100.0)
     max_generations: int = num(30, 1, 100_000)
     threshold: float = num(0.5, 0.0, 1.0)  # continuous omega >= threshold -> full resolution
+    # Graphs per forward in the population rollout; 0 = the whole population as one flat batch
+    # (a generation's distinct omegas are at most popsize graphs, smaller than most chunks).
+    batch_graphs: int = num(0, 0, 100_000)
 
 
 @dataclass(frozen=True)
@@ -280,7 +285,11 @@ class EvalConfig:
     """Evaluation on held-out queries (paper: 100)."""
 
     n_test: int = num(100, 1, 10**6)
-    bootstrap: int = num(2000, 10, 10**6)
+    bootstrap: int = num(2000, 10, 10**6)  # resamples for the 95% intervals
+    # Resolution "matters" when minimal's cost is at least this multiple of full's (issue 9's bar).
+    matters_ratio: float = num(1.5, 1.0, 100.0)
+    class_samples: int = num(4, 1, 1000)  # generator samples per training query for Fig. 3
+    class_queries: int = num(200, 1, 10**6)  # training queries sampled for Fig. 3, at most
 
 
 @dataclass(frozen=True)
@@ -294,6 +303,11 @@ class RayConfig:
     task_timeout_s: float = num(3600.0, 1.0, 10**6)
     max_retries: int = num(3, 0, 100)
     object_store_gib: float = num(1.0, 0.1, 1024.0)
+    trajectories_per_task: int = num(4, 1, 4096)  # query trajectories rolled in one batched world
+    interaction_batch: int = num(16, 1, 4096)  # envs of the world that collects interactions
+    trainer_cpus: int = num(2, 1, 256)  # CPUs a trainer task asks for
+    trainer_gpus: float = num(0.0, 0.0, 8.0)  # GPUs a trainer task asks for (cluster: 1)
+    progress_every_s: float = num(5.0, 0.1, 3600.0)  # summary line period when not a terminal
 
 
 @dataclass(frozen=True)
@@ -347,6 +361,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.horizon": 12,
         "plan.samples": 32,
         "plan.episode_steps": 24,
+        "plan.demo_push_steps": 16,
         "queries.n_trajectories": 40,
         "queries.queries_per_trajectory": 3,
         "stage1.max_generations": 10,
@@ -355,6 +370,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
         "generator.max_epochs": 150,
+        "generator.batch": 16,  # ~100 training queries: batches of 64 would give 2 steps/epoch
+        "generator.patience": 20,
         "eval.n_test": 12,
         "eval.bootstrap": 1000,
     },
@@ -378,6 +395,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.episode_steps": 8,
         "plan.iters_first": 2,
         "plan.iters_after": 1,
+        "plan.demo_push_steps": 6,
         "queries.n_trajectories": 2,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 12,

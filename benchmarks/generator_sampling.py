@@ -1,0 +1,65 @@
+"""Time ω sampling of the diffusion model generator (all T denoising steps) on this machine.
+
+Sampling cost does not depend on the weights, so an untrained generator of the preset's sizes is
+timed. Prints seconds per ``sample`` call (graph building included) for one query and n samples,
+and for a flat batch of Q queries, at the given torch thread count.
+
+    .venv/bin/python benchmarks/generator_sampling.py --preset local --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from qgmg import config as C
+from qgmg.models.generator import ModelGenerator, Normaliser, QueryLayout
+from qgmg.sim.tree import make_tree
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    C.add_arguments(ap)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--samples", default="1,8", help="comma-separated n per query")
+    ap.add_argument("--queries", type=int, default=8, help="Q of the flat multi-query batch")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = C.from_arguments(args)
+    tree = make_tree(cfg.tree)
+    layout = QueryLayout.from_tree(tree, cfg)
+    rng = np.random.default_rng(0)
+    s1 = tree.rest + rng.normal(0, 0.002, tree.rest.shape).astype(np.float32)
+    sg = s1 + rng.normal(0, 0.01, tree.rest.shape).astype(np.float32)
+    norm = Normaliser.fit(layout, layout.query_positions(s1, sg))
+    gen = ModelGenerator.create(layout, norm, cfg, device=args.device, seed=0)
+    g = cfg.generator
+    print(
+        f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
+        f"{2 * layout.n_vertices} nodes, {len(layout.edges()[0])} edges) K={layout.n_segments} "
+        f"latent={g.latent} mp_steps={g.mp_steps} T={g.diffusion_steps} threads={args.threads} "
+        f"device={args.device}"
+    )
+    gen.sample(s1, sg, 1, seed=0)  # warm-up (allocator, first-call overheads)
+    for n in (int(x) for x in args.samples.split(",")):
+        times = [gen.sample(s1, sg, n, seed=r)[1] for r in range(args.repeats)]
+        med = statistics.median(times)
+        print(
+            f"  1 query x n={n:<3d}: {med * 1e3:8.1f} ms per sample() call "
+            f"({med / g.diffusion_steps * 1e3:.2f} ms per denoising step)"
+        )
+    q = args.queries
+    s1q, sgq = np.repeat(s1[None], q, 0), np.repeat(sg[None], q, 0)
+    start = time.perf_counter()
+    gen.sample_queries(s1q, sgq, 1, seed=0)
+    print(f"  {q} queries x n=1 in one flat batch: {(time.perf_counter() - start) * 1e3:8.1f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,656 @@
+"""The query-guided model generator: a DDPM over ω conditioned on the query graph z_{1-G}.
+
+ε_θ(ω, s_1, s_G, t) (paper, Algorithm "Procedure for ε_θ") runs the shared Encode-Process-Decode
+core on z_{1-G}: the full-resolution vertices of s_1 and of s_G, the k-NN edges within each, and
+correspondence edges between every z_1 vertex and its z_G twin (both directions, displacement and
+direction as attributes). Each vertex gets its position and the noisy ω of its segment; the global
+input is a sinusoidal embedding of the diffusion step. The per-vertex scalar outputs are averaged
+over each segment's vertices (both copies) to give the K noise predictions.
+
+Schedule and sampler follow Ho et al. (DDPM) with the cosine β schedule of Nichol & Dhariwal:
+ω ∈ {0,1} is mapped to {-1,1}, sampling uses the posterior q(x_{t-1} | x_t, x̂_0) with the
+fixed-small variance β̃_t and x̂_0 clipped to [-1,1]; the final sample is thresholded at 0.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from qgmg import config as C
+from qgmg.graph.resolution import Resolution
+from qgmg.models.gnn import EncodeProcessDecode
+
+# Checkpoint identity, the same keys as the dynamics checkpoints (qgmg.models.checkpoint).
+FORMAT = "qgmg.generator"
+FORMAT_VERSION = 1  # of the checkpoint layout written by ModelGenerator.checkpoint
+DATA_SCHEMA_VERSION = 1  # of the (s_1, s_G, ω*) examples the generator was trained on
+
+# Edge types of z_{1-G}: within s_1 or s_G (k-NN), correspondence z_1 -> z_G, and z_G -> z_1.
+EDGE_WITHIN, EDGE_FORWARD, EDGE_BACKWARD = 0, 1, 2
+N_EDGE_TYPES = 3
+# Edge features, as BuildGraph's: d = x_sender - x_receiver (3) scaled per edge type, |d| (1),
+# the unit direction d/|d| (3), one-hot type (3).
+EDGE_IN = 3 + 1 + 3 + N_EDGE_TYPES
+
+
+# --------------------------------------------------------------------------------------------
+# DDPM schedule, forward noising and the posterior sampling step
+# --------------------------------------------------------------------------------------------
+
+
+def cosine_alpha_bar(t: np.ndarray, steps: int, s: float) -> np.ndarray:
+    """Closed-form ᾱ_t = f(t)/f(0), f(t) = cos²(((t/T + s)/(1 + s))·π/2) (Nichol & Dhariwal)."""
+    t = np.asarray(t, dtype=np.float64)
+
+    def f(u: np.ndarray | float) -> np.ndarray:
+        return np.cos((u / steps + s) / (1.0 + s) * math.pi / 2.0) ** 2
+
+    return f(t) / f(0.0)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A DDPM noise schedule; row t-1 of every (T,) tensor belongs to diffusion step t ∈ [1, T]."""
+
+    betas: torch.Tensor  # β_t, float64
+    alphas: torch.Tensor  # α_t = 1 - β_t
+    alpha_bars: torch.Tensor  # ᾱ_t = Π_{i<=t} α_i (recomputed from the capped β)
+    alpha_bars_prev: torch.Tensor  # ᾱ_{t-1}, with ᾱ_0 = 1
+    posterior_variance: torch.Tensor  # β̃_t = (1 - ᾱ_{t-1})/(1 - ᾱ_t) β_t, fixed small (0 at t=1)
+
+    @property
+    def steps(self) -> int:
+        """T, the number of diffusion steps."""
+        return int(self.betas.shape[0])
+
+    def to(self, device: torch.device | str) -> Schedule:
+        """The same schedule with its tensors on ``device`` (avoids a copy per sampling step)."""
+        return Schedule(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
+
+    def at(self, name: str, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """Values of schedule tensor ``name`` at steps t (B,), shaped (B, 1) like ``like``."""
+        values: torch.Tensor = getattr(self, name)
+        return values.to(like.device)[t - 1].to(like.dtype).unsqueeze(-1)
+
+
+def cosine_schedule(steps: int, s: float = 0.008, beta_max: float = 0.999) -> Schedule:
+    """β_t = min(1 - ᾱ_t/ᾱ_{t-1}, beta_max) from the closed-form cosine ᾱ, t = 1..T."""
+    if int(steps) != steps or steps < 1:
+        raise ValueError(f"diffusion steps must be an integer >= 1, got {steps!r}")
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(f"cosine offset s must be in [0, 1], got {s}")
+    if not 0.0 < beta_max < 1.0:
+        raise ValueError(f"beta_max must be in (0, 1), got {beta_max}")
+    ab = cosine_alpha_bar(np.arange(steps + 1), steps, s)
+    betas = np.minimum(1.0 - ab[1:] / ab[:-1], beta_max)
+    alphas = 1.0 - betas
+    alpha_bars = np.cumprod(alphas)
+    prev = np.concatenate([[1.0], alpha_bars[:-1]])
+    post_var = (1.0 - prev) / (1.0 - alpha_bars) * betas
+    t64 = [
+        torch.tensor(a, dtype=torch.float64) for a in (betas, alphas, alpha_bars, prev, post_var)
+    ]
+    return Schedule(*t64)
+
+
+def schedule_from_config(cfg: C.GeneratorConfig) -> Schedule:
+    """The cosine schedule named by a ``GeneratorConfig``."""
+    return cosine_schedule(cfg.diffusion_steps, cfg.cosine_s, cfg.beta_max)
+
+
+def _check_steps(sched: Schedule, t: torch.Tensor, rows: int) -> None:
+    if t.dtype != torch.int64 or t.shape != (rows,):
+        raise ValueError(f"t must be an int64 tensor of shape ({rows},), got {t.dtype} {t.shape}")
+    if rows and (int(t.min()) < 1 or int(t.max()) > sched.steps):
+        raise ValueError(f"diffusion steps t must lie in [1, {sched.steps}]")
+
+
+def q_sample(
+    sched: Schedule, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
+) -> torch.Tensor:
+    """Forward noising x_t = √ᾱ_t x_0 + √(1 - ᾱ_t) ε, a draw of q(x_t | x_0); x0 (B, K), t (B,)."""
+    if noise.shape != x0.shape or x0.ndim != 2:
+        raise ValueError(f"x0 and noise must both be (B, K), got {x0.shape} and {noise.shape}")
+    _check_steps(sched, t, x0.shape[0])
+    ab = sched.at("alpha_bars", t, x0)
+    return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
+
+
+def predict_x0(
+    sched: Schedule, x_t: torch.Tensor, t: torch.Tensor, eps: torch.Tensor
+) -> torch.Tensor:
+    """x̂_0 = (x_t - √(1 - ᾱ_t) ε̂) / √ᾱ_t, the clean sample implied by a noise prediction."""
+    ab = sched.at("alpha_bars", t, x_t)
+    return (x_t - (1.0 - ab).sqrt() * eps) / ab.sqrt()
+
+
+def posterior_step(
+    sched: Schedule,
+    x_t: torch.Tensor,
+    t: torch.Tensor,
+    eps: torch.Tensor,
+    noise: torch.Tensor,
+    clip: bool = True,
+) -> torch.Tensor:
+    """One DDPM reverse step: x_{t-1} = μ̃_t(x_t, x̂_0) + √β̃_t · noise, x̂_0 optionally clipped.
+
+    Without clipping this equals the paper's update (1/√α_t)(x_t - β_t/√(1-ᾱ_t) ε̂) + σ_t x.
+    """
+    if x_t.shape != eps.shape or x_t.shape != noise.shape or x_t.ndim != 2:
+        raise ValueError(
+            f"x_t, eps and noise must all be (B, K), got {x_t.shape}, {eps.shape}, {noise.shape}"
+        )
+    _check_steps(sched, t, x_t.shape[0])
+    x0 = predict_x0(sched, x_t, t, eps)
+    if clip:
+        x0 = x0.clamp(-1.0, 1.0)
+    beta = sched.at("betas", t, x_t)
+    ab = sched.at("alpha_bars", t, x_t)
+    ab_prev = sched.at("alpha_bars_prev", t, x_t)
+    alpha = sched.at("alphas", t, x_t)
+    mean = (ab_prev.sqrt() * beta / (1.0 - ab)) * x0 + (
+        alpha.sqrt() * (1.0 - ab_prev) / (1.0 - ab)
+    ) * x_t
+    var = sched.at("posterior_variance", t, x_t)
+    return mean + var.sqrt() * noise
+
+
+def to_signed(omega: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """ω ∈ {0,1} -> x_0 = 2ω - 1 ∈ {-1,1} as float32."""
+    return torch.as_tensor(np.asarray(omega), dtype=torch.float32) * 2.0 - 1.0
+
+
+def to_binary(x: torch.Tensor) -> np.ndarray:
+    """A denoised sample thresholded at 0 -> ω as int8 (x > 0 means full resolution)."""
+    return (x > 0).to(torch.int8).cpu().numpy()
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
+    """Sinusoidal embedding (B, dim) of integer steps t (B,): [sin(t·f_i), cos(t·f_i)]."""
+    if dim < 2 or dim % 2:
+        raise ValueError(f"the timestep embedding size must be even and >= 2, got {dim}")
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device) / half)
+    args = t.to(torch.float32).unsqueeze(-1) * freqs
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+
+
+def mode_baseline(omega_star: np.ndarray) -> np.ndarray:
+    """The most frequent row of ω* (N, K) as (K,) int8; ties go to the fewest full segments, then
+    the lexicographically smallest ω (the cheaper model first, and always the same answer)."""
+    arr = np.asarray(omega_star)
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"omega_star must be a non-empty (N, K) array, got shape {arr.shape}")
+    if not np.isin(arr, (0, 1)).all():
+        raise ValueError("omega_star must hold only 0/1 values")
+    rows, counts = np.unique(arr.astype(np.int8), axis=0, return_counts=True)
+    # np.unique sorts rows lexicographically; lexsort keys: last is primary.
+    order = np.lexsort((np.arange(len(rows)), rows.sum(1), -counts))
+    return rows[order[0]].astype(np.int8)
+
+
+# --------------------------------------------------------------------------------------------
+# z_{1-G}: the query graph, its normalisation and flat batching
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class QueryLayout:
+    """The fixed structure of z_{1-G} for one tree: full-resolution vertices and their edges.
+
+    Rows 0..V-1 are the z_1 vertices, rows V..2V-1 their z_G twins (same particles, same order).
+    """
+
+    particles: np.ndarray  # (V,) int64 particle of each vertex, ordered by segment
+    segment: np.ndarray  # (V,) int64 segment of each vertex
+    mesh_senders: np.ndarray  # (Em,) int64 BuildGraph's full-resolution k-NN edges (both ways)
+    mesh_receivers: np.ndarray  # (Em,) int64
+    n_segments: int  # K
+    n_particles: int  # P of the tree the point clouds come from
+
+    def __post_init__(self) -> None:
+        v = len(self.particles)
+        if v == 0 or self.segment.shape != (v,):
+            raise ValueError("a query layout needs V >= 1 vertices, each with a segment")
+        if self.mesh_senders.shape != self.mesh_receivers.shape:
+            raise ValueError("mesh senders and receivers must have the same shape")
+        if len(self.mesh_senders) and max(self.mesh_senders.max(), self.mesh_receivers.max()) >= v:
+            raise ValueError(f"mesh edges index past the V={v} vertices")
+        if int(self.particles.max()) >= self.n_particles:
+            raise ValueError(
+                f"vertex particle {self.particles.max()} is not in a tree of {self.n_particles}"
+            )
+        missing = np.setdiff1d(np.arange(self.n_segments), self.segment)
+        if len(missing):
+            raise ValueError(f"segments {missing.tolist()} have no vertex; expected all K")
+
+    @classmethod
+    def from_tree(
+        cls, tree: Any, cfg: C.Config, resolution: Resolution | None = None
+    ) -> QueryLayout:
+        """BuildGraph's full-resolution topology of ``tree`` (ω = 1^K) as a query layout."""
+        from qgmg.graph.build import GraphBuilder
+        from qgmg.graph.resolution import make_resolution
+
+        res = resolution if resolution is not None else make_resolution(tree, cfg.graph)
+        topo = GraphBuilder(tree, res, cfg.graph, cfg.sim).topology(
+            np.ones(res.n_segments, dtype=np.int8)
+        )
+        return cls(
+            particles=np.asarray(topo.particles, dtype=np.int64),
+            segment=np.asarray(topo.segment, dtype=np.int64),
+            mesh_senders=np.asarray(topo.senders, dtype=np.int64),
+            mesh_receivers=np.asarray(topo.receivers, dtype=np.int64),
+            n_segments=int(tree.n_segments),
+            n_particles=int(tree.n_particles),
+        )
+
+    @property
+    def n_vertices(self) -> int:
+        """V, vertices per state (z_{1-G} has 2V nodes)."""
+        return int(self.particles.shape[0])
+
+    def edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(senders, receivers, type) of one z_{1-G}: mesh of z_1, mesh of z_G, twins both ways."""
+        v = self.n_vertices
+        s, r = self.mesh_senders, self.mesh_receivers
+        twin = np.arange(v, dtype=np.int64)
+        senders = np.concatenate([s, s + v, twin, twin + v])
+        receivers = np.concatenate([r, r + v, twin + v, twin])
+        types = np.concatenate(
+            [
+                np.full(2 * len(s), EDGE_WITHIN),
+                np.full(v, EDGE_FORWARD),
+                np.full(v, EDGE_BACKWARD),
+            ]
+        ).astype(np.int64)
+        return senders, receivers, types
+
+    def check_clouds(self, s1: Any, sg: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Point clouds as (Q, P, 3) float32 (a (P, 3) pair or B=1 States become Q = 1)."""
+        a, b = _positions(s1, "s1"), _positions(sg, "sG")
+        a = a[None] if a.ndim == 2 else a
+        b = b[None] if b.ndim == 2 else b
+        want = f"(P, 3) or (Q, P, 3) with P = {self.n_particles}"
+        for name, x in (("s1", a), ("sG", b)):
+            if x.ndim != 3 or x.shape[1:] != (self.n_particles, 3):
+                raise ValueError(f"{name} point cloud must be {want}, got shape {x.shape}")
+            if not np.isfinite(x).all():
+                raise ValueError(f"{name} point cloud holds non-finite values")
+        if a.shape[0] != b.shape[0]:
+            raise ValueError(
+                f"s1 and sG must hold the same number of queries, got {a.shape[0]} and {b.shape[0]}"
+            )
+        return a, b
+
+    def query_positions(self, s1: Any, sg: Any) -> np.ndarray:
+        """Node positions (Q, 2V, 3) float32 of z_{1-G}: the z_1 vertices, then their z_G twins."""
+        a, b = self.check_clouds(s1, sg)
+        return np.concatenate([a[:, self.particles], b[:, self.particles]], axis=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Checkpoint-safe form (tensors and ints only)."""
+        return {
+            "particles": torch.from_numpy(self.particles),
+            "segment": torch.from_numpy(self.segment),
+            "mesh_senders": torch.from_numpy(self.mesh_senders),
+            "mesh_receivers": torch.from_numpy(self.mesh_receivers),
+            "n_segments": self.n_segments,
+            "n_particles": self.n_particles,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> QueryLayout:
+        """Inverse of ``to_dict``."""
+        arr = {k: d[k].numpy().astype(np.int64) for k in ("particles", "segment")}
+        return cls(
+            mesh_senders=d["mesh_senders"].numpy().astype(np.int64),
+            mesh_receivers=d["mesh_receivers"].numpy().astype(np.int64),
+            n_segments=int(d["n_segments"]),
+            n_particles=int(d["n_particles"]),
+            **arr,
+        )
+
+
+def _positions(x: Any, name: str) -> np.ndarray:
+    if hasattr(x, "pos"):  # a State: (B, P, 3); B = 1 is one cloud
+        pos = np.asarray(x.pos, dtype=np.float32)
+        return pos[0] if pos.ndim == 3 and pos.shape[0] == 1 else pos
+    try:
+        return np.asarray(x, dtype=np.float32)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be an array of particle positions or a State") from e
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """Input scaling fitted on training queries: positions centred and scaled, edges per type."""
+
+    pos_centre: tuple[float, float, float]
+    pos_scale: float  # RMS distance of vertices from the centre
+    within_scale: float  # RMS length of the k-NN edges
+    corr_scale: float  # RMS displacement between twins (what moved between s_1 and s_G)
+
+    @classmethod
+    def fit(cls, layout: QueryLayout, positions: np.ndarray) -> Normaliser:
+        """Statistics of query node positions (N, 2V, 3) (the training split)."""
+        if positions.ndim != 3 or positions.shape[0] == 0:
+            raise ValueError(f"cannot fit a normaliser on positions of shape {positions.shape}")
+        v = layout.n_vertices
+        pos = positions.astype(np.float64)
+        centre = pos.reshape(-1, 3).mean(0)
+        pos_scale = max(float(np.sqrt(((pos - centre) ** 2).sum(-1).mean())), 1e-6)
+        s, r = layout.mesh_senders, layout.mesh_receivers
+        within = ((pos[:, s] - pos[:, r]) ** 2).sum(-1) if len(s) else np.ones(1)
+        corr = ((pos[:, v:] - pos[:, :v]) ** 2).sum(-1)
+        floor = 1e-6 * pos_scale  # a set of still queries must not divide by zero
+        return cls(
+            pos_centre=(float(centre[0]), float(centre[1]), float(centre[2])),
+            pos_scale=pos_scale,
+            within_scale=max(float(np.sqrt(within.mean())), floor),
+            corr_scale=max(float(np.sqrt(corr.mean())), floor),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain floats (checkpoint-safe)."""
+        return {
+            "pos_centre": list(self.pos_centre),
+            "pos_scale": self.pos_scale,
+            "within_scale": self.within_scale,
+            "corr_scale": self.corr_scale,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normaliser:
+        """Inverse of ``to_dict``."""
+        c = [float(x) for x in d["pos_centre"]]
+        return cls(
+            (c[0], c[1], c[2]),
+            float(d["pos_scale"]),
+            float(d["within_scale"]),
+            float(d["corr_scale"]),
+        )
+
+
+@dataclass
+class FlatBatch:
+    """G query graphs z_{1-G} concatenated into one flat graph, as tensors ready for ε_θ."""
+
+    static_nodes: torch.Tensor  # (N, 3 + 1 + K): position, start/goal flag, segment one-hot
+    node_graph: torch.Tensor  # (N,) int64 graph of each node
+    node_slot: torch.Tensor  # (N,) int64 graph * K + segment: where its ω sits in x_t.flatten()
+    slot_count: torch.Tensor  # (G * K,) float32 nodes per (graph, segment), for segment means
+    edges: torch.Tensor  # (E, EDGE_IN)
+    senders: torch.Tensor  # (E,) int64
+    receivers: torch.Tensor  # (E,) int64
+    n_graphs: int
+
+
+class BatchBuilder:
+    """Flat batches of z_{1-G} for one layout and normaliser (index tensors prepared once)."""
+
+    def __init__(
+        self, layout: QueryLayout, norm: Normaliser, device: torch.device | str = "cpu"
+    ) -> None:
+        self.layout = layout
+        self.norm = norm
+        self.device = torch.device(device)
+        dev = self.device
+        s, r, types = layout.edges()
+        self.senders = torch.from_numpy(s).to(dev)
+        self.receivers = torch.from_numpy(r).to(dev)
+        self.edge_type = torch.from_numpy(types).to(dev)
+        self.edge_scale = torch.tensor(
+            [norm.within_scale, norm.corr_scale, norm.corr_scale], device=dev
+        )[self.edge_type].unsqueeze(-1)
+        self.type_onehot = nn.functional.one_hot(self.edge_type, N_EDGE_TYPES).to(torch.float32)
+        v, k = layout.n_vertices, layout.n_segments
+        seg = np.concatenate([layout.segment, layout.segment])
+        self.node_segment = torch.from_numpy(seg).to(dev)
+        flag = torch.cat([torch.zeros(v), torch.ones(v)]).unsqueeze(-1).to(dev)
+        onehot = nn.functional.one_hot(self.node_segment, k).to(torch.float32)
+        self.node_static = torch.cat([flag, onehot], dim=-1)  # (2V, 1 + K)
+        self.centre = torch.tensor(norm.pos_centre, dtype=torch.float32, device=dev)
+        self.seg_count = torch.bincount(self.node_segment, minlength=k).to(torch.float32)
+
+    def build(self, positions: np.ndarray | torch.Tensor, repeats: int = 1) -> FlatBatch:
+        """A FlatBatch of queries (Q, 2V, 3), each repeated ``repeats`` times (n ω samples)."""
+        pos = torch.as_tensor(positions, dtype=torch.float32).to(self.device)
+        v2, k = 2 * self.layout.n_vertices, self.layout.n_segments
+        if pos.ndim != 3 or pos.shape[1:] != (v2, 3):
+            raise ValueError(f"query positions must be (Q, {v2}, 3), got {tuple(pos.shape)}")
+        # Edge features of each distinct query once; repeats share them.
+        d = pos.index_select(1, self.senders) - pos.index_select(1, self.receivers)
+        d = d / self.edge_scale
+        length = d.norm(dim=-1, keepdim=True)
+        direction = d / length.clamp_min(1e-6)
+        onehot = self.type_onehot.expand(pos.shape[0], -1, -1)
+        edges = torch.cat([d, length, direction, onehot], dim=-1)
+        nodes = torch.cat(
+            [
+                (pos - self.centre) / self.norm.pos_scale,
+                self.node_static.expand(pos.shape[0], -1, -1),
+            ],
+            dim=-1,
+        )
+        if repeats > 1:
+            edges = edges.repeat_interleave(repeats, 0)
+            nodes = nodes.repeat_interleave(repeats, 0)
+        g = nodes.shape[0]
+        base = torch.arange(g, device=self.device) * v2
+        senders = (self.senders.unsqueeze(0) + base.unsqueeze(1)).reshape(-1)
+        receivers = (self.receivers.unsqueeze(0) + base.unsqueeze(1)).reshape(-1)
+        node_graph = torch.arange(g, device=self.device).repeat_interleave(v2)
+        node_slot = node_graph * k + self.node_segment.repeat(g)
+        return FlatBatch(
+            static_nodes=nodes.reshape(g * v2, -1),
+            node_graph=node_graph,
+            node_slot=node_slot,
+            slot_count=self.seg_count.repeat(g),
+            edges=edges.reshape(-1, EDGE_IN),
+            senders=senders,
+            receivers=receivers,
+            n_graphs=g,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# ε_θ and the model generator
+# --------------------------------------------------------------------------------------------
+
+
+class EpsilonTheta(nn.Module):
+    """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, a scalar per vertex, segment means."""
+
+    def __init__(self, n_segments: int, cfg: C.GeneratorConfig) -> None:
+        super().__init__()
+        if cfg.time_embed % 2:
+            raise ValueError(f"generator.time_embed must be even, got {cfg.time_embed}")
+        self.n_segments = int(n_segments)
+        self.time_embed = int(cfg.time_embed)
+        self.core = EncodeProcessDecode(
+            node_in=3 + 1 + 1 + self.n_segments,  # position, ω of its segment, flag, one-hot
+            edge_in=EDGE_IN,
+            out_dim=1,
+            latent=cfg.latent,
+            mp_steps=cfg.mp_steps,
+            mlp_layers=cfg.mlp_layers,
+            global_in=cfg.time_embed,
+        )
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, batch: FlatBatch) -> torch.Tensor:
+        """Noise prediction (G, K) for noisy ω x_t (G, K) at steps t (G,)."""
+        g, k = batch.n_graphs, self.n_segments
+        if x_t.shape != (g, k):
+            raise ValueError(f"x_t must be (G, K) = ({g}, {k}), got {tuple(x_t.shape)}")
+        omega_v = x_t.reshape(-1).index_select(0, batch.node_slot).unsqueeze(-1)
+        s = batch.static_nodes
+        nodes = torch.cat([s[:, :3], omega_v, s[:, 3:]], dim=-1)
+        glob = timestep_embedding(t, self.time_embed)
+        out = self.core(nodes, batch.edges, batch.senders, batch.receivers, glob, batch.node_graph)
+        sums = torch.zeros(g * k, device=out.device, dtype=out.dtype)
+        sums = sums.index_add(0, batch.node_slot, out[:, 0])
+        return (sums / batch.slot_count).reshape(g, k)
+
+
+class ModelGenerator:
+    """M_θ(s_1, s_G): ω samples from the trained diffusion model, plus its checkpoint I/O."""
+
+    def __init__(
+        self,
+        net: EpsilonTheta,
+        layout: QueryLayout,
+        norm: Normaliser,
+        cfg: C.Config,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if net.n_segments != layout.n_segments:
+            raise ValueError(f"net has K={net.n_segments}, the layout K={layout.n_segments}")
+        self.cfg = cfg
+        self.layout = layout
+        self.norm = norm
+        self.device = torch.device(device)
+        self.schedule = schedule_from_config(cfg.generator).to(self.device)
+        self.net = net.to(self.device)
+        self.batches = BatchBuilder(layout, norm, self.device)
+
+    @classmethod
+    def create(
+        cls,
+        layout: QueryLayout,
+        norm: Normaliser,
+        cfg: C.Config,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> ModelGenerator:
+        """A fresh (untrained) generator; its initial weights are seeded by ``seed``."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = EpsilonTheta(layout.n_segments, cfg.generator)
+        return cls(net, layout, norm, cfg, device)
+
+    @property
+    def n_segments(self) -> int:
+        """K, the length of the sampled ω."""
+        return self.layout.n_segments
+
+    @torch.inference_mode()
+    def denoise(self, positions: np.ndarray, n: int, gen: torch.Generator) -> torch.Tensor:
+        """All T reverse steps for n samples of each query (Q, 2V, 3) at once -> x_0 (Q, n, K)."""
+        if int(n) != n or n < 1:
+            raise ValueError(f"the number of samples n must be an integer >= 1, got {n!r}")
+        self.net.eval()
+        q, k = positions.shape[0], self.n_segments
+        batch = self.batches.build(positions, repeats=int(n))  # built once for all T steps
+        rows = q * int(n)
+        # Noise is drawn on the CPU so a seed gives the same samples on any device.
+        x = torch.randn(rows, k, generator=gen).to(self.device)
+        for step in range(self.schedule.steps, 0, -1):
+            t = torch.full((rows,), step, dtype=torch.int64, device=self.device)
+            eps = self.net(x, t, batch)
+            noise = torch.randn(rows, k, generator=gen).to(self.device)
+            x = posterior_step(self.schedule, x, t, eps, noise)
+        return x.reshape(q, int(n), k)
+
+    def sample_queries(
+        self, s1: Any, sg: Any, n: int, *, seed: int | None = None
+    ) -> tuple[np.ndarray, float]:
+        """n ω samples (Q, n, K) int8 for each of Q queries (Q, P, 3), one flat batch; seconds."""
+        start = time.perf_counter()
+        gen = torch.Generator()
+        if seed is None:
+            gen.seed()
+        else:
+            gen.manual_seed(int(seed))
+        x = self.denoise(self.layout.query_positions(s1, sg), n, gen)
+        omegas = to_binary(x)
+        return omegas, time.perf_counter() - start
+
+    def sample(
+        self, s1: Any, sg: Any, n: int, *, seed: int | None = None
+    ) -> tuple[np.ndarray, float]:
+        """n ω samples (n, K) int8 for one query (s1, sG: (P, 3) arrays or B=1 States) and the
+        seconds it took, graph building included (it is part of planning time)."""
+        a, b = self.layout.check_clouds(s1, sg)
+        if a.shape[0] != 1:
+            raise ValueError(f"sample takes one query, got {a.shape[0]} (use sample_queries)")
+        omegas, seconds = self.sample_queries(a, b, n, seed=seed)
+        return omegas[0], seconds
+
+    def to(self, device: torch.device | str) -> ModelGenerator:
+        """Move the network and the batch index tensors to ``device`` (returns self)."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        self.schedule = self.schedule.to(self.device)
+        self.batches = BatchBuilder(self.layout, self.norm, self.device)
+        return self
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The checkpoint payload: weights, config JSON, normalisation, layout, schema version."""
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "data_schema_version": DATA_SCHEMA_VERSION,
+            "config": C.dumps(self.cfg),
+            "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+            "normaliser": self.norm.to_dict(),
+            "layout": self.layout.to_dict(),
+        }
+
+    def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+        """Write the checkpoint atomically (temp file + rename); ``extra`` adds trainer state."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = self.checkpoint()
+        if extra:
+            payload.update(extra)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(path)
+
+    @classmethod
+    def from_checkpoint(
+        cls, ckpt: dict[str, Any], device: torch.device | str = "cpu"
+    ) -> ModelGenerator:
+        """Rebuild a generator from a loaded checkpoint dict."""
+        if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+            raise ValueError(f"not a {FORMAT} checkpoint")
+        for key, want in (
+            ("format_version", FORMAT_VERSION),
+            ("data_schema_version", DATA_SCHEMA_VERSION),
+        ):
+            if ckpt.get(key) != want:
+                raise ValueError(
+                    f"generator checkpoint has {key} {ckpt.get(key)!r}; this code reads {want}"
+                )
+        cfg = C.from_dict(json.loads(ckpt["config"]))
+        layout = QueryLayout.from_dict(ckpt["layout"])
+        net = EpsilonTheta(layout.n_segments, cfg.generator)
+        net.load_state_dict(ckpt["state_dict"])
+        return cls(net, layout, Normaliser.from_dict(ckpt["normaliser"]), cfg, device)
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str = "cpu") -> ModelGenerator:
+        """Load a checkpoint written by ``save`` (weights_only: no pickled code runs)."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no generator checkpoint at {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # a truncated or foreign file: say which
+            raise ValueError(f"{path}: not a readable checkpoint ({e})") from e
+        try:
+            return cls.from_checkpoint(ckpt, device)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from e

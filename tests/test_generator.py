@@ -1,0 +1,402 @@
+"""The diffusion model generator: schedule, noising, sampler, ε_θ, training, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from qgmg import config as C
+from qgmg.graph import GraphBuilder, make_resolution
+from qgmg.models.generator import (
+    EDGE_BACKWARD,
+    EDGE_FORWARD,
+    EDGE_WITHIN,
+    EpsilonTheta,
+    ModelGenerator,
+    Normaliser,
+    QueryLayout,
+    cosine_schedule,
+    mode_baseline,
+    posterior_step,
+    q_sample,
+    timestep_embedding,
+    to_signed,
+)
+from qgmg.models.train_generator import GeneratorData, split_indices, train_generator
+from qgmg.sim.tree import make_tree
+
+# Small, fast generator for the learning tests (1 thread): ~15-20 s per training run.
+_LEARN = {
+    "generator.latent": 32,
+    "generator.mp_steps": 2,
+    "generator.batch": 16,
+    "generator.lr": 3e-3,
+    "generator.max_epochs": 30,
+    "generator.patience": 30,
+    "generator.plot_every": 100,
+}
+# Query classes of the multi-class set: which segments move (and so are at full resolution).
+_CLASSES = [[k] for k in range(1, 8)] + [[2, 5], [3, 6], [1, 7]]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def tree():
+    return make_tree(C.preset("tiny").tree)
+
+
+@pytest.fixture(scope="module")
+def layout(tree):
+    return QueryLayout.from_tree(tree, C.preset("tiny"))
+
+
+def _queries(tree, n: int, seed: int, moves) -> tuple[np.ndarray, np.ndarray]:
+    """n (s1, sG) pairs near rest; in query i the segments ``moves[i]`` shift rigidly 3-8 cm."""
+    rng = np.random.default_rng(seed)
+    shape = (n, tree.n_particles, 3)
+    s1 = (tree.rest[None] + rng.normal(0, 0.002, shape)).astype(np.float32)
+    sg = (s1 + rng.normal(0, 0.001, shape)).astype(np.float32)
+    for i in range(n):
+        for k in moves[i]:
+            d = rng.normal(size=3)
+            d *= rng.uniform(0.03, 0.08) / np.linalg.norm(d)
+            sg[i, tree.segment == k] += d.astype(np.float32)
+    return s1, sg
+
+
+def _multiclass(tree, n: int, seed: int) -> GeneratorData:
+    """ω* = exactly the segments that move between s1 and sG."""
+    labels = np.random.default_rng(seed).integers(0, len(_CLASSES), n)
+    moves = [_CLASSES[c] for c in labels]
+    s1, sg = _queries(tree, n, seed + 1, moves)
+    om = np.zeros((n, tree.n_segments), np.int8)
+    for i, m in enumerate(moves):
+        om[i, m] = 1
+    return GeneratorData(s1, sg, om, labels)
+
+
+# ---- schedule, noising, sampler ------------------------------------------------------------
+
+
+def test_cosine_schedule_matches_closed_form():
+    steps, s, cap = 100, 0.008, 0.999
+    sched = cosine_schedule(steps, s, cap)
+
+    def abar(t):
+        return (
+            math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2
+            / math.cos(s / (1 + s) * math.pi / 2) ** 2
+        )
+
+    want_beta = [min(1 - abar(t) / abar(t - 1), cap) for t in range(1, steps + 1)]
+    np.testing.assert_allclose(sched.betas.numpy(), want_beta, rtol=1e-12, atol=1e-15)
+    assert sched.betas[-1] == pytest.approx(cap)  # ᾱ_T = 0 would make β_T = 1: capped
+    assert (sched.betas[:-1] < cap).all() and (sched.betas > 0).all()
+    # Uncapped steps telescope back to the closed form; the capped last step leaves ᾱ_T > 0.
+    want_ab = [abar(t) for t in range(1, steps)]
+    np.testing.assert_allclose(sched.alpha_bars[:-1].numpy(), want_ab, rtol=1e-9, atol=1e-12)
+    assert 0 < float(sched.alpha_bars[-1]) < 1e-4
+    assert (torch.diff(sched.alpha_bars) < 0).all()
+    assert float(sched.posterior_variance[0]) == 0.0  # the last reverse step adds no noise
+
+
+def test_forward_noising_matches_q_in_mean_and_variance():
+    sched = cosine_schedule(100)
+    gen = torch.Generator().manual_seed(0)
+    x0 = to_signed(np.array([1, 0, 1, 1, 0, 0, 1, 0]))
+    n = 100_000
+    for step in (1, 10, 50, 90, 100):
+        t = torch.full((n,), step, dtype=torch.int64)
+        noise = torch.randn(n, 8, generator=gen)
+        x = q_sample(sched, x0.expand(n, -1), t, noise).double()
+        ab = float(sched.alpha_bars[step - 1])
+        np.testing.assert_allclose(x.mean(0).numpy(), math.sqrt(ab) * x0.numpy(), atol=0.012)
+        np.testing.assert_allclose(x.var(0).numpy(), np.full(8, 1 - ab), rtol=0.03, atol=2e-5)
+
+
+def test_posterior_step_without_clipping_is_the_papers_update():
+    sched = cosine_schedule(50)
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(64, 8, generator=gen)
+    eps = torch.randn(64, 8, generator=gen)
+    z = torch.randn(64, 8, generator=gen)
+    t = torch.randint(2, 51, (64,), generator=gen)
+    got = posterior_step(sched, x, t, eps, z, clip=False)
+    a = sched.alphas[t - 1].float()[:, None]
+    b = sched.betas[t - 1].float()[:, None]
+    ab = sched.alpha_bars[t - 1].float()[:, None]
+    sigma = sched.posterior_variance[t - 1].float().sqrt()[:, None]
+    want = (x - b / (1 - ab).sqrt() * eps) / a.sqrt() + sigma * z
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+class _Oracle(nn.Module):
+    """An ε_θ that knows the clean ω: ε = (x_t - √ᾱ_t x_0)/√(1-ᾱ_t)."""
+
+    def __init__(self, x0: torch.Tensor, sched) -> None:
+        super().__init__()
+        self.n_segments = x0.shape[-1]
+        self.x0, self.sched = x0, sched
+
+    def forward(self, x_t, t, batch):
+        ab = self.sched.at("alpha_bars", t, x_t)
+        x0 = self.x0.expand(x_t.shape[0], -1)
+        return (x_t - ab.sqrt() * x0) / (1 - ab).sqrt()
+
+
+def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
+    cfg = C.preset("tiny", {"generator.diffusion_steps": 100})
+    omega = np.array([1, 0, 0, 1, 1, 0, 1, 0], np.int8)
+    s1, sg = _queries(tree, 1, 3, [[3]])
+    norm = Normaliser.fit(layout, layout.query_positions(s1, sg))
+    gen = ModelGenerator.create(layout, norm, cfg)
+    gen.net = _Oracle(to_signed(omega), gen.schedule)
+    samples, seconds = gen.sample(s1[0], sg[0], 16, seed=0)
+    assert samples.dtype == np.int8 and samples.shape == (16, 8)
+    assert (samples == omega).all() and seconds > 0
+
+
+def test_timestep_embedding_is_distinct_per_step():
+    emb = timestep_embedding(torch.arange(1, 101), 32)
+    assert emb.shape == (100, 32)
+    d = torch.cdist(emb, emb) + torch.eye(100) * 10
+    assert float(d.min()) > 1e-3
+    with pytest.raises(ValueError, match="even"):
+        timestep_embedding(torch.arange(3), 7)
+
+
+def test_mode_baseline_picks_most_frequent_with_deterministic_ties():
+    om = np.array([[1, 0, 1], [0, 1, 0], [1, 0, 1], [0, 0, 1]])
+    assert mode_baseline(om).tolist() == [1, 0, 1]
+    assert mode_baseline(om).dtype == np.int8
+    # Tie between [1,1,0] and [0,0,1] (two each): the one with fewer full segments wins,
+    # then the lexicographically smaller one; row order does not matter.
+    tie = np.array([[1, 1, 0], [0, 0, 1], [1, 1, 0], [0, 0, 1]])
+    assert mode_baseline(tie).tolist() == [0, 0, 1]
+    assert mode_baseline(tie[::-1]).tolist() == [0, 0, 1]
+    assert mode_baseline(np.array([[0, 1], [1, 0]])).tolist() == [0, 1]
+    with pytest.raises(ValueError, match=r"\(N, K\)"):
+        mode_baseline(np.zeros(3))
+    with pytest.raises(ValueError, match="0/1"):
+        mode_baseline(np.array([[2, 0]]))
+
+
+# ---- z_{1-G} and ε_θ -----------------------------------------------------------------------
+
+
+def test_query_layout_is_buildgraph_full_resolution_plus_twin_edges(tree, layout):
+    cfg = C.preset("tiny")
+    res = make_resolution(tree, cfg.graph)
+    topo = GraphBuilder(tree, res, cfg.graph, cfg.sim).topology(np.ones(8, np.int8))
+    v = layout.n_vertices
+    assert np.array_equal(layout.particles, res.vertices(np.ones(8, np.int8)))
+    assert np.array_equal(layout.segment, tree.segment[layout.particles])
+    s, r, types = layout.edges()
+    within = types == EDGE_WITHIN
+    assert within.sum() == 2 * topo.n_edges
+    assert np.array_equal(s[: topo.n_edges], topo.senders)
+    assert np.array_equal(s[topo.n_edges : 2 * topo.n_edges], topo.senders + v)
+    fwd, bwd = types == EDGE_FORWARD, types == EDGE_BACKWARD
+    assert np.array_equal(r[fwd] - s[fwd], np.full(v, v))  # z_1 vertex -> its z_G twin
+    assert np.array_equal(s[bwd] - r[bwd], np.full(v, v))
+    s1, sg = _queries(tree, 2, 0, [[2], [4]])
+    pos = layout.query_positions(s1, sg)
+    assert pos.shape == (2, 2 * v, 3)
+    assert np.array_equal(pos[1, v:], sg[1, layout.particles])
+
+
+def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
+    cfg = C.preset("tiny")
+    s1, sg = _queries(tree, 3, 5, [[1], [2, 6], [7]])
+    pos = layout.query_positions(s1, sg)
+    gen = ModelGenerator.create(layout, Normaliser.fit(layout, pos), cfg, seed=0)
+    x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([1, 7, 20])
+    with torch.no_grad():
+        together = gen.net(x, t, gen.batches.build(pos))
+        alone = [
+            gen.net(x[i : i + 1], t[i : i + 1], gen.batches.build(pos[i : i + 1]))
+            for i in (0, 1, 2)
+        ]
+        repeated = gen.net(x[[1, 1]], t[[1, 1]], gen.batches.build(pos[1:2], repeats=2))
+    assert together.shape == (3, 8)
+    torch.testing.assert_close(together, torch.cat(alone), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(repeated, together[[1, 1]], atol=1e-5, rtol=1e-5)
+    # Changing one query's ω leaves the other queries' predictions alone (no leakage across
+    # the graphs of a flat batch).
+    x2 = x.clone()
+    x2[0] += 1.0
+    with torch.no_grad():
+        moved = gen.net(x2, t, gen.batches.build(pos))
+    torch.testing.assert_close(moved[1:], together[1:], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(moved[0], together[0])
+
+
+def test_eps_theta_rejects_odd_time_embedding():
+    with pytest.raises(ValueError, match="time_embed"):
+        EpsilonTheta(8, C.preset("tiny", {"generator.time_embed": 7}).generator)
+
+
+# ---- learning ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained(tree, tmp_path_factory):
+    cfg = C.preset("tiny", _LEARN)
+    data = _multiclass(tree, 200, seed=11)
+    out = tmp_path_factory.mktemp("generator")
+    return cfg, data, out, train_generator(data, tree, cfg, out, progress=False)
+
+
+def test_generator_learns_which_segments_move(tree, trained):
+    cfg, data, out, result = trained
+    test = _multiclass(tree, 40, seed=1234)
+    samples, seconds = result.generator.sample_queries(test.s1, test.sg, 1, seed=0)
+    exact = (samples[:, 0] == test.omega_star).all(1).mean()
+    mode = mode_baseline(data.omega_star)
+    mode_exact = (test.omega_star == mode).all(1).mean()
+    assert exact >= 0.9, f"generator exact-match {exact:.3f} on held-out queries"
+    assert mode_exact <= exact - 0.5, f"mode baseline {mode_exact:.3f} vs generator {exact:.3f}"
+    h = result.history
+    assert h[result.best_epoch - 1]["val"] < 0.5 * h[0]["val"]
+    assert result.n_val == 20 and result.n_train == 180
+    assert (out / "best.pt").exists() and (out / "last.pt").exists()
+    assert (out / "generator_loss.png").stat().st_size > 1000
+
+
+def test_checkpoint_round_trip(tree, trained):
+    cfg, data, out, result = trained
+    loaded = ModelGenerator.load(out / "best.pt")
+    assert loaded.cfg == cfg and loaded.norm == result.generator.norm
+    assert np.array_equal(loaded.layout.mesh_senders, result.generator.layout.mesh_senders)
+    for k, v in result.generator.net.state_dict().items():
+        torch.testing.assert_close(loaded.net.state_dict()[k], v, atol=0, rtol=0)
+    a, _ = loaded.sample(data.s1[0], data.sg[0], 8, seed=3)
+    b, _ = result.generator.sample(data.s1[0], data.sg[0], 8, seed=3)
+    assert np.array_equal(a, b)
+    blob = torch.load(out / "best.pt", weights_only=True)
+    assert blob["format_version"] == 1 and blob["data_schema_version"] == 1
+    assert C.from_dict(json.loads(blob["config"])) == cfg
+    blob["format_version"] = 99
+    torch.save(blob, out / "future.pt")
+    with pytest.raises(ValueError, match="format_version"):
+        ModelGenerator.load(out / "future.pt")
+    with pytest.raises(FileNotFoundError):
+        ModelGenerator.load(out / "missing.pt")
+
+
+def test_resume_refuses_another_config_or_other_data(tree, trained):
+    cfg, data, out, _ = trained
+    with pytest.raises(ValueError, match="generator.latent"):
+        train_generator(data, tree, C.override(cfg, {"generator.latent": 16}), out, progress=False)
+    other = GeneratorData(data.s1, data.sg, 1 - data.omega_star, data.labels)
+    with pytest.raises(ValueError, match="other examples"):
+        train_generator(other, tree, cfg, out, progress=False)
+
+
+def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
+    cfg3 = C.preset("tiny", {"generator.max_epochs": 3, "generator.plot_every": 100})
+    cfg2 = C.override(cfg3, {"generator.max_epochs": 2})
+    data = _multiclass(tree, 24, seed=5)
+    straight = train_generator(data, layout, cfg3, tmp_path / "a", progress=False)
+    first = train_generator(data, layout, cfg2, tmp_path / "b", progress=False)
+    assert len(first.history) == 2 and not first.resumed
+    resumed = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
+    assert resumed.resumed and len(resumed.history) == 3
+    for h_a, h_b in zip(straight.history, resumed.history, strict=True):
+        assert h_a["train"] == pytest.approx(h_b["train"], rel=1e-6)
+        assert h_a["val"] == pytest.approx(h_b["val"], rel=1e-6)
+    again = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
+    assert len(again.history) == 3  # nothing left to do: no new epoch
+
+
+def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
+    cfg = C.preset("tiny", _LEARN)
+    n = 160
+    s1, sg = _queries(tree, n + 1, seed=21, moves=[[5]] * (n + 1))
+    a = np.zeros(8, np.int8)
+    a[5] = 1
+    b = a.copy()
+    b[1] = 1
+    om = np.stack([a if i % 2 == 0 else b for i in range(n)])
+    result = train_generator(GeneratorData(s1[:n], sg[:n], om), tree, cfg, tmp_path, progress=False)
+    samples, _ = result.generator.sample(s1[n], sg[n], 100, seed=0)
+    frac_a = (samples == a).all(1).mean()
+    frac_b = (samples == b).all(1).mean()
+    assert 0.3 <= frac_a <= 0.7 and 0.3 <= frac_b <= 0.7, (frac_a, frac_b)
+    assert frac_a + frac_b >= 0.9
+
+
+# ---- bad inputs ----------------------------------------------------------------------------
+
+
+def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
+    _, data, _, result = trained
+    gen = result.generator
+    p = tree.n_particles
+    with pytest.raises(ValueError, match=f"P = {p}"):
+        gen.sample(data.s1[0][:-1], data.sg[0][:-1], 2)
+    with pytest.raises(ValueError, match="s1 point cloud"):
+        gen.sample(data.s1[0][:, :2], data.sg[0], 2)
+    with pytest.raises(ValueError, match="one query"):
+        gen.sample(data.s1[:2], data.sg[:2], 2)
+    with pytest.raises(ValueError, match="same number of queries"):
+        gen.sample_queries(data.s1[:2], data.sg[:3], 2)
+    with pytest.raises(ValueError, match="n must be"):
+        gen.sample(data.s1[0], data.sg[0], 0)
+    bad = data.s1[0].copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        gen.sample(bad, data.sg[0], 1)
+    cfg = C.preset("tiny")
+    with pytest.raises(ValueError, match=r"\(N, K\) = \(4, 8\)"):
+        train_generator(
+            GeneratorData(data.s1[:4], data.sg[:4], data.omega_star[:4, :7]),
+            tree,
+            cfg,
+            tmp_path,
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="0/1"):
+        GeneratorData(data.s1[:4], data.sg[:4], data.omega_star[:4] * 2).check(p, 8)
+    with pytest.raises(ValueError, match="sG must have the shape"):
+        GeneratorData(data.s1[:4], data.sg[:3], data.omega_star[:4]).check(p, 8)
+    with pytest.raises(ValueError, match="Tree or a QueryLayout"):
+        train_generator(data, make_resolution(tree, cfg.graph), cfg, tmp_path, progress=False)
+
+
+def test_split_holds_out_a_fraction_of_every_class():
+    labels = np.repeat(np.arange(4), [10, 20, 30, 3])
+    tr, va = split_indices(len(labels), 0.1, seed=0, labels=labels)
+    assert len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == len(labels)
+    assert np.bincount(labels[va], minlength=4).tolist() == [1, 2, 3, 0]
+    assert np.array_equal(va, split_indices(len(labels), 0.1, seed=0, labels=labels)[1])
+    # Many small classes: the total is still 10%, shared by largest remainder.
+    small = np.repeat(np.arange(10), 3)
+    tr, va = split_indices(30, 0.1, seed=0, labels=small)
+    assert len(va) == 3 and len(np.unique(small[va])) == 3
+    assert len(np.unique(small[tr])) == 10  # every class keeps training examples
+    with pytest.raises(ValueError, match="val_frac"):
+        split_indices(10, 1.0, 0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_sampling_matches_cpu(trained):
+    _, data, out, _ = trained
+    cpu = ModelGenerator.load(out / "best.pt")
+    gpu = ModelGenerator.load(out / "best.pt", device="cuda")
+    a, _ = cpu.sample(data.s1[0], data.sg[0], 32, seed=1)
+    b, _ = gpu.sample(data.s1[0], data.sg[0], 32, seed=1)
+    assert (a == b).mean() > 0.95  # float differences may flip a sample sitting on 0
