@@ -43,6 +43,18 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "evaluate": ("queries", "train_dynamics", "train_generator"),
     "report": ("evaluate",),
 }
+# What each stage writes: the shards it clears and the files it removes when redone on new inputs
+# (when merely interrupted, it resumes over what it already committed instead).
+OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
+    "interactions": {"shards": ("interactions",)},
+    "train_dynamics": {"files": ("models/dynamics",)},
+    "queries": {"shards": ("queries",)},
+    "stage1": {"shards": ("stage1",)},
+    "stage2": {"shards": ("stage2",)},
+    "train_generator": {"files": ("models/generator",)},
+    "evaluate": {"shards": ("eval", "trajectories")},
+    "report": {"files": ("eval/report.md", "eval/plots")},
+}
 METHODS: tuple[str, ...] = ("full", "minimal", "mode", "generator")
 
 
@@ -74,17 +86,33 @@ def marker(run: Run, stage: str) -> dict | None:
     return run.read_json(name) if run.exists(name) else None
 
 
-def is_fresh(ctx: Context, stage: str) -> bool:
-    """True when ``stage`` finished on the current outputs of its upstream stages and its own
-    outputs are still all there."""
-    mark = marker(ctx.run, stage)
-    if mark is None:
-        return False
+def inputs_match(ctx: Context, stage: str, mark: dict) -> bool:
+    """True when every upstream stage's current token is the one ``stage`` last finished on."""
     for up in UPSTREAM[stage]:
         up_mark = marker(ctx.run, up)
         if up_mark is None or mark["inputs"].get(up) != up_mark["token"]:
             return False
-    return _outputs_intact(ctx.run, stage, mark)
+    return True
+
+
+def is_fresh(ctx: Context, stage: str) -> bool:
+    """True when ``stage`` finished on the current outputs of its upstream stages and its own
+    outputs are still all there."""
+    mark = marker(ctx.run, stage)
+    return (
+        mark is not None
+        and inputs_match(ctx, stage, mark)
+        and _outputs_intact(ctx.run, stage, mark)
+    )
+
+
+def invalidate(ctx: Context, stage: str) -> None:
+    """Withdraw a stage's outputs (its inputs changed): shards cleared, model folders removed."""
+    out = OUTPUTS[stage]
+    for name in out.get("shards", ()):
+        ctx.run.clear(name)
+    for rel in out.get("files", ()):
+        ctx.run.remove(rel)
 
 
 def _outputs_intact(run: Run, stage: str, mark: dict) -> bool:
@@ -395,10 +423,15 @@ def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = F
     for stage in STAGES:
         if stage not in wanted:
             continue
+        mark = marker(ctx.run, stage)
         if not force and is_fresh(ctx, stage):
             ctx.log(f"[{stage}] up to date, skipped")
             ctx.summaries[stage] = {"skipped": True}
             continue
+        if mark is not None and (force or not inputs_match(ctx, stage, mark)):
+            ctx.log(f"[{stage}] inputs changed: withdrawing its old outputs")
+            invalidate(ctx, stage)
+        ctx.run.remove(f"stages/{stage}.json")  # nothing downstream may trust it until it ends
         ctx.log(f"[{stage}] running")
         t0 = time.perf_counter()
         summary = STAGE_FUNCS[stage](ctx)

@@ -760,3 +760,18 @@ def test_qgmg_query_without_duckdb_says_how_to_get_it(run, cli, capsys, monkeypa
     assert "pip install 'qgmg[query]'" in capsys.readouterr().err
     assert cli(["query", run.uri, "--table", "eval", "--where", "method = 'minimal'"]) == 0
     assert "(1 row)" in capsys.readouterr().out
+
+
+def test_clear_withdraws_every_shard_and_remove_deletes_free_files(run):
+    run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
+    run.write_rows("eval", "e1", sample_rows("eval", 1, run.dims))
+    run.write_json("stages/eval.json", {"done": True})
+    assert run.clear("eval") == 2
+    assert run.committed("eval") == set() and run.rows("eval") == 0
+    assert run.read_table("eval").num_rows == 0
+    assert run.remove("stages/eval.json") and not run.exists("stages/eval.json")
+    assert not run.remove("stages/eval.json")
+    with pytest.raises(StoreError, match="written only by the store"):
+        run.remove("manifest")
+    with pytest.raises(StoreError, match="unknown table"):
+        run.clear("nope")

@@ -474,6 +474,51 @@ class Run:
         report.orphans = self._orphans()
         return report
 
+    def remove(self, name: str) -> bool:
+        """Delete the file or folder ``name`` (relative to the run) if it exists; True if it did.
+
+        For free-form files (stage markers, model folders); shards go through ``clear``.
+        """
+        path = self._abs(self._user_path(name))
+        info = sfs.file_info(self.fs, [path])[0]
+        if sfs.is_dir(info):
+            self.fs.delete_dir(path)
+        elif sfs.is_file(info):
+            self.fs.delete_file(path)
+        else:
+            return False
+        return True
+
+    def clear(self, name: str, kind: str | None = None) -> int:
+        """Withdraw every committed shard of a table and/or array group (records first, so no
+        instant has a record naming missing data); returns how many were withdrawn.
+
+        A stage redone on new inputs clears its old outputs instead of resuming over them.
+        """
+        kinds = (
+            [kind]
+            if kind
+            else [
+                k
+                for k, names in (("table", self.schema.tables), ("arrays", self.schema.groups))
+                if name in names
+            ]
+        )
+        if not kinds:
+            raise StoreError(f"unknown table or array group {name!r}")
+        n = 0
+        for k in kinds:
+            for rec in self._records(k, name):
+                self.fs.delete_file(self._abs(record_path(k, name, rec.shard_id)))
+                data = self._abs(rec.path)
+                info = sfs.file_info(self.fs, [data])[0]
+                if sfs.is_dir(info):
+                    self.fs.delete_dir(data)
+                elif sfs.is_file(info):
+                    self.fs.delete_file(data)
+                n += 1
+        return n
+
     def disk_usage(self) -> int:
         """Bytes of every file under the run root."""
         return sum(i.size or 0 for i in sfs.list_dir(self.fs, self.root, True) if sfs.is_file(i))

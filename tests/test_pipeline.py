@@ -1,0 +1,144 @@
+"""The tiny pipeline end to end on a local 2-CPU Ray: rows, faults, resume, report.
+
+One run is built once for the module (with injected faults); the tests then read it, rerun it,
+delete parts of it and kill a driver mid-stage.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qgmg import config as C
+from qgmg import orchestrate as O
+from qgmg import pipeline as P
+from qgmg.store import Run
+
+ray = pytest.importorskip("ray")
+ROOT = Path(__file__).resolve().parents[1]
+OVERRIDES = ["queries.n_trajectories=4", "interactions.n_interactions=120"]
+
+
+def _cfg() -> C.Config:
+    return C.preset("tiny", OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """A finished tiny run, with one worker death and one failing item injected on the way."""
+    faults = tmp_path_factory.mktemp("faults")
+    os.environ["QGMG_FAULT_DIR"] = str(faults)  # inherited by the local Ray's workers
+    (faults / "die-q00000").write_text("1")  # the first queries shard kills its worker once
+    O.init_ray("local", num_cpus=2, object_store_gib=0.3)
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    cfg = _cfg()
+    ctx = P.Context(cfg=cfg, run=P.open_run(cfg, str(out)), log=lambda m: None)
+    P.run_stages(ctx, ["interactions", "train_dynamics", "queries"])
+    train = P._query_ids(ctx.run, "train")
+    assert len(train) >= 3
+    (faults / f"raise-{train[0]}").write_text("1")  # stage 1 of this query always raises
+    (faults / f"die-{train[1]}").write_text("1")  # stage 1 of this one kills its worker once
+    result = P.run_stages(ctx)
+    yield ctx, out, train, result
+    ray.shutdown()
+    os.environ.pop("QGMG_FAULT_DIR", None)
+
+
+def test_every_table_holds_exactly_the_expected_rows(built, taichi):
+    from qgmg.queries import sample_queries
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.world import World
+
+    ctx, _out, train, _ = built
+    run, cfg = ctx.run, ctx.cfg
+    # The queries a fresh world samples for the same trajectories, each exactly once.
+    world = World(make_tree(cfg.tree), cfg.sim, cfg.ray.trajectories_per_task)
+    expected = sample_queries(world, cfg, cfg.seed, range(cfg.queries.n_trajectories))
+    ids = run.read_table("queries").column("query_id").to_pylist()
+    assert sorted(ids) == sorted(q.query_id for q in expected.queries)
+    assert len(set(ids)) == len(ids)
+    # Stage 1 and 2: every training query once, except the one whose stage 1 raised.
+    s1 = run.read_table("stage1").column("query_id").to_pylist()
+    s2 = run.read_table("stage2").column("query_id").to_pylist()
+    assert sorted(s1) == sorted(train[1:]) and sorted(s2) == sorted(train[1:])
+    # Interactions: the planned shards, and evaluation: every (test query, method) once.
+    assert run.committed("interactions") == {sid for sid, _ in P.interaction_plan(cfg)}
+    ev = run.read_table("eval", columns=["query_id", "method"]).to_pylist()
+    test = P._query_ids(run, "test")[: cfg.eval.n_test]
+    assert sorted((r["query_id"], r["method"]) for r in ev) == sorted(
+        (q, m) for q in test for m in P.METHODS
+    )
+
+
+def test_a_failing_item_is_recorded_with_its_error(built):
+    ctx, _out, train, _ = built
+    failures = ctx.run.read_json("failures/stage1.json")
+    assert [f["item"] for f in failures] == [train[0]]
+    assert "injected failure" in failures[0]["error"]
+
+
+def test_the_report_has_all_four_methods_and_the_eval_tables_numbers(built):
+    ctx, out, _train, result = built
+    text = (out / "eval" / "report.md").read_text()
+    rows = ctx.run.read_table("eval").to_pylist()
+    for method in P.METHODS:
+        cost = np.mean([r["final_cost"] for r in rows if r["method"] == method])
+        plan = np.mean([r["planning_s"] for r in rows if r["method"] == method])
+        line = next(x for x in text.splitlines() if x.startswith(f"| {method} |"))
+        assert f"{cost:.4f}" in line and f"{plan:.3f}" in line
+    for png in ("cost_time.png", "resolution_by_class.png", "tree.png"):
+        assert (out / "eval" / "plots" / png).stat().st_size > 1000
+    assert "Sanity" in text and "Headline" in text
+
+
+def _manifest_times(out: Path) -> dict[str, float]:
+    return {str(p): p.stat().st_mtime_ns for p in (out / "manifest").rglob("*.json")}
+
+
+def test_rerunning_a_finished_pipeline_does_no_work(built):
+    ctx, out, _train, _ = built
+    before = _manifest_times(out)
+    result = P.run_stages(ctx)
+    assert all(s == {"skipped": True} for s in result["stages"].values())
+    assert result["stages_s"] == {}
+    assert _manifest_times(out) == before
+
+
+def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built):
+    ctx, out, _train, _ = built
+    import shutil
+
+    shutil.rmtree(out / "models" / "generator")
+    result = P.run_stages(ctx)
+    assert set(result["stages_s"]) == {"train_generator", "evaluate", "report"}
+    assert (out / "models" / "generator" / "best.pt").exists()
+
+
+@pytest.mark.slow
+def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(built):
+    ctx, out, train, _ = built
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    cmd = [sys.executable, str(ROOT / "jobs" / "stage2.py"), "--preset", "tiny", "--out", str(out)]
+    env = {**os.environ, "QGMG_FAULT_DIR": ""}
+    proc = subprocess.Popen([*cmd, *sets, "--force"], env=env, start_new_session=True)
+    run = Run.open(str(out))
+    deadline = time.monotonic() + 240
+    # Withdrawn at the start (--force), then committed again one query at a time.
+    while time.monotonic() < deadline and proc.poll() is None:
+        if 1 <= len(run.committed("stage2")) < len(train) - 1:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local Ray it started
+    proc.wait()
+    done = {r.shard_id: r.time for r in run.shards("stage2")}
+    assert 1 <= len(done) < len(train) - 1, "the driver was not killed mid-stage"
+    rerun = subprocess.run([*cmd, *sets], env=env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    after = {r.shard_id: r.time for r in run.shards("stage2")}
+    assert sorted(after) == sorted(train[1:])  # finished, each query once
+    assert all(after[s] == t for s, t in done.items())  # committed shards were not redone
