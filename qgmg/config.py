@@ -96,6 +96,9 @@ class SimConfig:
     unstable_strain: float = num(0.5, 0.01, 10.0)  # relative edge stretch past which -> unstable
     arch: str = choice("cpu", "cpu", "cuda", "gpu")
     threads: int = num(2, 1, 256)
+    # The env loop is padded to this many (mostly idle) items: Taichi's CPU backend runs a
+    # shorter parallel loop on one thread.
+    parallel_items: int = num(2048, 1, 1_000_000)
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,9 @@ class ModelConfig:
     bf16: bool = True  # bfloat16 autocast at inference where accuracy holds
     chunk_graphs: int = num(8, 1, 4096)  # inference chunk: smaller tensors stay in cache
     norm_eps: float = num(1e-8, 0.0, 1.0)  # floor of normalisation stds (constant features)
+    # A global latent per graph updated from the mean node latent at every processor step: the
+    # physics spreads a push over the whole tree within one control step, beyond mp_steps hops.
+    global_update: bool = True
 
 
 @dataclass(frozen=True)
@@ -161,6 +167,11 @@ class TrainConfig:
     val_frac: float = num(0.1, 0.0, 0.9)
     rollout_steps: int = num(10, 1, 1000)  # steps in the held-out rollout figure and metric
     lr_final_frac: float = num(0.1, 0.0, 1.0)  # cosine decay of lr to this fraction at max_epochs
+    # Per-vertex loss on normalised accelerations: "l2" squared error (learning-to-simulate), or
+    # "norm" the Euclidean error itself, which matches the mean vertex error the model is judged
+    # by and is not dominated by the few vertices under the capsule (accelerations are heavy-tailed).
+    loss: str = choice("norm", "norm", "l2")
+    min_improvement: float = num(0.0, 0.0, 1.0)  # relative val-loss drop that counts as a new best
     grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
     stats_samples: int = num(2_000, 1, 10**7)  # training samples the normalisation stats use
     val_max_samples: int = num(4_000, 1, 10**7)  # validation samples scored each epoch at most

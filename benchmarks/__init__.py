@@ -1,0 +1,1 @@
+"""Benchmarks: print figures (``python -m benchmarks.<name> --json``); never timed tests."""

@@ -1,0 +1,61 @@
+"""CLI: ``qgmg show-tree`` and ``qgmg show-push`` (pictures of the tree and the world)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _config(args):
+    from qgmg import config as C
+
+    cfg = C.from_arguments(args)
+    if args.seed is not None:
+        cfg = C.override(cfg, {"tree.seed": args.seed})
+    return cfg
+
+
+def _show_tree(args) -> int:
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.viz import plot_tree
+
+    tree = make_tree(_config(args).tree)
+    path = plot_tree(tree, args.out)
+    counts = ", ".join(f"{k}:{int((tree.segment == k).sum())}" for k in range(tree.n_segments))
+    print(f"{path}: {tree.n_particles} particles, segments {counts}")
+    return 0
+
+
+def _show_push(args) -> int:
+    from qgmg.sim.runtime import init_taichi
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.viz import plot_push, run_push
+
+    cfg = _config(args)
+    init_taichi(cfg.sim.arch, cfg.sim.threads)
+    tree = make_tree(cfg.tree)
+    run = run_push(tree, cfg.sim, segment=args.segment, push_steps=args.steps)
+    path = plot_push(tree, cfg.sim, run, args.out)
+    print(
+        f"{path}: pushed {100 * run.max_disp:.1f} cm, residual after release "
+        f"{1000 * run.residual:.2f} mm, unstable={run.unstable}"
+    )
+    return 1 if run.unstable else 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the sim subcommands."""
+    from qgmg.config import add_arguments
+
+    p = sub.add_parser("show-tree", help="picture of the tree coloured by segment")
+    add_arguments(p)
+    p.add_argument("--seed", type=int, default=None, help="tree seed (overrides tree.seed)")
+    p.add_argument("--out", default="tree.png", help="output PNG")
+    p.set_defaults(func=_show_tree)
+
+    p = sub.add_parser("show-push", help="frames of the capsule pushing a branch and its release")
+    add_arguments(p)
+    p.add_argument("--seed", type=int, default=None, help="tree seed (overrides tree.seed)")
+    p.add_argument("--segment", default="branch0.tip", help="segment whose tip is pushed")
+    p.add_argument("--steps", type=int, default=8, help="control steps of pushing")
+    p.add_argument("--out", default="push.png", help="output PNG")
+    p.set_defaults(func=_show_push)

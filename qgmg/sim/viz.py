@@ -1,0 +1,233 @@
+"""Pictures of the tree and the world (matplotlib, Agg): segments, and a push and its release."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from qgmg.config import Config, SimConfig
+from qgmg.sim.tree import Tree
+
+_VIEWS = {"front (x-z)": (0, 2), "side (y-z)": (1, 2)}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def segment_colors(k: int) -> np.ndarray:
+    """(k, 4) RGBA: distinct colours for k segments."""
+    plt = _plt()
+    cmap = plt.get_cmap("tab10" if k <= 10 else "tab20")
+    return np.array([cmap(i % cmap.N) for i in range(k)])
+
+
+def _label(ax, x: float, y: float, text: str) -> None:
+    import matplotlib.patheffects as pe
+
+    ax.text(
+        x,
+        y,
+        text,
+        ha="center",
+        va="center",
+        fontsize=11,
+        fontweight="bold",
+        path_effects=[pe.withStroke(linewidth=3, foreground="white")],
+    )
+
+
+def plot_tree(tree: Tree, path: str | Path, title: str | None = None) -> Path:
+    """Front and side views of the tree coloured by segment, with segment ids at centroids."""
+    plt = _plt()
+    colors = segment_colors(tree.n_segments)
+    fig, axes = plt.subplots(1, 2, figsize=(10.5, 7), constrained_layout=True)
+    size = 4 + 600 * tree.radius**2 / max(float(tree.radius.max()) ** 2, 1e-12)
+    for ax, (name, (i, j)) in zip(axes, _VIEWS.items(), strict=True):
+        order = np.argsort(tree.rest[:, 1 - i])  # far particles first
+        ax.scatter(
+            tree.rest[order, i],
+            tree.rest[order, j],
+            s=size[order],
+            c=colors[tree.segment[order]],
+            edgecolors="none",
+        )
+        pins = tree.pinned
+        ax.scatter(tree.rest[pins, i], tree.rest[pins, j], s=14, marker="s", c="k", label="pinned")
+        for k in range(tree.n_segments):
+            c = tree.rest[tree.segment == k].mean(0)
+            _label(ax, c[i], c[j], str(k))
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[i] + " (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    handles = [
+        plt.Line2D([], [], ls="", marker="o", color=colors[k], label=f"{k}: {n}")
+        for k, n in enumerate(tree.segment_names)
+    ]
+    axes[1].legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=9)
+    fig.suptitle(
+        title
+        or f"tree seed {tree.seed}: {tree.n_particles} particles, {tree.n_segments} segments, "
+        f"spacing {tree.spacing * 100:.1f} cm"
+    )
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class PushRun:
+    """Frames of a push: particle positions and capsule centres at chosen control steps."""
+
+    pos: list[np.ndarray]  # per frame (P, 3)
+    ee: list[np.ndarray]  # per frame (3,)
+    labels: list[str]
+    particle: int  # the pushed particle
+    max_disp: float  # largest displacement of the pushed particle (m)
+    residual: float  # largest particle distance from rest at the end (m)
+    unstable: bool
+
+
+def run_push(
+    tree: Tree,
+    cfg: SimConfig,
+    segment: str = "branch0.tip",
+    push_steps: int = 8,
+    settle_steps: int = 60,
+) -> PushRun:
+    """Push the tip of ``segment`` for ``push_steps``, pull back, and let the branch settle."""
+    from qgmg.sim.world import World, approach
+
+    if segment not in tree.segment_names:
+        raise ValueError(f"segment {segment!r} not in this tree; it has {tree.segment_names}")
+    idx = np.flatnonzero(tree.segment == tree.segment_names.index(segment))
+    tip = int(idx[np.argmax(tree.reach[idx])])
+    start, d = approach(tree, cfg, tip)
+    world = World(tree, cfg, batch=1)
+    world.reset(start[None])
+    push = (d * cfg.max_action)[None]
+    frames, ees, labels, disp = [], [], [], []
+
+    def grab(label: str) -> None:
+        s = world.get_state()
+        frames.append(s.pos[0])
+        ees.append(s.ee_pos[0])
+        labels.append(label)
+
+    def track() -> None:
+        disp.append(float(np.linalg.norm(world.get_state().pos[0, tip] - tree.rest[tip])))
+
+    grab("rest")
+    for k in range(push_steps):
+        world.step(push)
+        track()
+        if k == push_steps // 2 - 1:
+            grab(f"pushing, step {k + 1}")
+    grab(f"pushed, step {push_steps}")
+    for _ in range(push_steps):
+        world.step(-push)
+        track()
+    t = 2 * push_steps
+    grab(f"released, step {t}")
+    marks = {settle_steps // 6: "springing back", settle_steps - 1: "settled"}
+    for k in range(settle_steps):
+        world.step(np.zeros((1, 3)))
+        track()
+        if k in marks:
+            grab(f"{marks[k]}, step {t + k + 1}")
+    end = world.get_state().pos[0]
+    return PushRun(
+        frames,
+        ees,
+        labels,
+        tip,
+        max(disp),
+        float(np.linalg.norm(end - tree.rest, axis=1).max()),
+        bool(world.unstable()[0]),
+    )
+
+
+def plot_push(tree: Tree, cfg: SimConfig, run: PushRun, path: str | Path) -> Path:
+    """A strip of frames viewed along the capsule axis: rest pose in grey, the tree coloured by
+    segment, the capsule as a disc, the pushed particle circled."""
+    plt = _plt()
+    from matplotlib.patches import Circle, Rectangle
+
+    axis = "xyz".index(cfg.capsule_axis)
+    i, j = [a for a in range(3) if a != axis][:2] if axis != 2 else (0, 1)
+    colors = segment_colors(tree.n_segments)
+    p = tree.rest[run.particle]
+    span = max(0.35, 2.5 * run.max_disp)
+    lo = np.array([p[i] - span, p[j] - span])
+    n = len(run.pos)
+    fig, axes = plt.subplots(1, n, figsize=(3.1 * n, 3.6), constrained_layout=True)
+    for ax, pos, ee, label in zip(np.atleast_1d(axes), run.pos, run.ee, run.labels, strict=True):
+        ax.scatter(tree.rest[:, i], tree.rest[:, j], s=5, c="0.82", edgecolors="none")
+        ax.scatter(pos[:, i], pos[:, j], s=7, c=colors[tree.segment], edgecolors="none")
+        ax.scatter(
+            [pos[run.particle, i]],
+            [pos[run.particle, j]],
+            s=60,
+            facecolors="none",
+            edgecolors="k",
+            linewidths=1.2,
+        )
+        if axis != 2:
+            ax.add_patch(Circle((ee[i], ee[j]), cfg.capsule_radius, color="tab:red", alpha=0.6))
+        else:
+            hl, r = cfg.capsule_half_length, cfg.capsule_radius
+            ax.add_patch(
+                Rectangle((ee[i] - r, ee[j] - r), 2 * r, 2 * r + 2 * hl, alpha=0.6, color="tab:red")
+            )
+        d = np.linalg.norm(pos[run.particle] - p)
+        ax.set_title(f"{label}\ntip moved {100 * d:.1f} cm", fontsize=9)
+        ax.set_xlim(lo[0], lo[0] + 2 * span)
+        ax.set_ylim(lo[1], lo[1] + 2 * span)
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[i] + " (m)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    np.atleast_1d(axes)[0].set_ylabel("xyz"[j] + " (m)", fontsize=8)
+    fig.suptitle(
+        f"capsule pushes {tree.segment_names[tree.segment[run.particle]]} "
+        f"(max {100 * run.max_disp:.1f} cm), released, springs back "
+        f"(residual {1000 * run.residual:.2f} mm){', UNSTABLE' if run.unstable else ''}",
+        fontsize=10,
+    )
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def demo_world(cfg: Config, out_dir: str | Path) -> dict:
+    """Make the tree picture and the push picture in ``out_dir``; return their paths and the
+    push's figures (max tip displacement, residual after release, unstable)."""
+    from qgmg.sim.runtime import init_taichi
+    from qgmg.sim.tree import make_tree
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    init_taichi(cfg.sim.arch, cfg.sim.threads)
+    tree = make_tree(cfg.tree)
+    tree.save(out / "tree.npz")
+    tree_png = plot_tree(tree, out / "tree.png")
+    run = run_push(tree, cfg.sim)
+    push_png = plot_push(tree, cfg.sim, run, out / "push.png")
+    return {
+        "tree": tree_png,
+        "push": push_png,
+        "tree_npz": out / "tree.npz",
+        "push_max_m": run.max_disp,
+        "push_residual_m": run.residual,
+        "unstable": run.unstable,
+    }

@@ -1,0 +1,302 @@
+"""The Taichi world: rest, push and spring-back, contact, batch independence, determinism,
+get/set round trip, stability flags, bad input, and agreement with the numpy reference."""
+
+import numpy as np
+import pytest
+
+from qgmg import config as C
+from qgmg.sim.state import State
+from qgmg.sim.tree import make_tree
+
+
+@pytest.fixture(scope="module")
+def tiny(taichi):
+    from qgmg.sim.world import World
+
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    return World(tree, cfg.sim, batch=2)
+
+
+@pytest.fixture(scope="module")
+def local(taichi):
+    from qgmg.sim.world import World
+
+    cfg = C.preset("local")
+    return World(make_tree(cfg.tree), cfg.sim, batch=1)
+
+
+def _tip(tree, name="branch0.tip") -> int:
+    idx = np.flatnonzero(tree.segment == tree.segment_names.index(name))
+    return int(idx[np.argmax(tree.reach[idx])])
+
+
+def _push_setup(world, name="branch0.tip"):
+    """Capsules beside a branch tip in every env, and the per-step push action."""
+    from qgmg.sim.world import approach
+
+    tip = _tip(world.tree, name)
+    start, d = approach(world.tree, world.cfg, tip)
+    world.reset(np.tile(start, (world.batch, 1)))
+    return tip, d * world.cfg.max_action
+
+
+def _capsule_depth(world, state: State) -> np.ndarray:
+    """(B,) deepest penetration of a free particle into its env's capsule (metres, >= 0)."""
+    axis = {"x": [1.0, 0, 0], "y": [0, 1.0, 0], "z": [0, 0, 1.0]}[world.cfg.capsule_axis]
+    u = np.array(axis, np.float32)
+    d = state.pos - state.ee_pos[:, None, :]
+    t = np.clip(d @ u, -world.cfg.capsule_half_length, world.cfg.capsule_half_length)
+    dist = np.linalg.norm(d - t[..., None] * u, axis=-1)
+    free = ~world.tree.pinned
+    return np.maximum(world.cfg.capsule_radius - dist[:, free], 0.0).max(axis=1)
+
+
+def test_rest_does_not_drift(tiny):
+    tiny.reset()
+    for _ in range(200):
+        flags = tiny.step(np.zeros((2, 3)))
+    s = tiny.get_state()
+    drift = np.linalg.norm(s.pos - tiny.tree.rest, axis=-1).max()
+    assert drift < 1e-3 and not flags.any()
+    assert np.abs(s.vel_hist).max() < 1e-2  # no per-step motion either
+
+
+@pytest.mark.parametrize("which", ["tiny", "local"])
+def test_push_bends_branch_and_it_springs_back(which, request):
+    world = request.getfixturevalue(which)
+    tree = world.tree
+    tip, push = _push_setup(world)
+    b = world.batch
+    branch = np.isin(tree.segment, [i for i, n in enumerate(tree.segment_names) if "branch0" in n])
+    trunk = tree.branch == 0
+    worst = 0.0
+    for _ in range(10):
+        world.step(np.tile(push, (b, 1)))
+        worst = max(worst, _capsule_depth(world, world.get_state()).max())
+    s = world.get_state()
+    disp = np.linalg.norm(s.pos[0] - tree.rest, axis=-1)
+    assert disp[branch].max() > 0.05, "the pushed branch must move more than 5 cm"
+    assert disp[tip] > 0.05
+    assert np.array_equal(s.pos[0][tree.pinned], tree.rest[tree.pinned]), "pinned base moved"
+    assert disp[trunk].max() < 0.5 * disp[branch].max(), "the trunk is stiffer than the branch"
+    assert worst < 1e-4, f"a particle ended a step {worst:.2e} m inside the capsule"
+    for _ in range(10):  # pull the capsule back out, then let go
+        world.step(np.tile(-push, (b, 1)))
+    for _ in range(100):
+        flags = world.step(np.zeros((b, 3)))
+    s = world.get_state()
+    back = np.linalg.norm(s.pos[0] - tree.rest, axis=-1)
+    assert back.max() < 0.01, f"after release the tree is still {back.max():.3f} m from rest"
+    assert not flags.any()
+
+
+def test_capsule_only_pushes(tiny):
+    """A capsule resting against a branch and pulled away does not drag it along."""
+    tip, push = _push_setup(tiny)
+    for _ in range(5):
+        tiny.step(np.tile(push, (2, 1)))
+    before = tiny.get_state().pos[0, tip]
+    tiny.step(np.tile(-push, (2, 1)))
+    after = tiny.get_state().pos[0, tip]
+    # moving away, the tip is not pulled along -push (it may only spring back toward rest)
+    toward_rest = tiny.tree.rest[tip] - before
+    moved = after - before
+    assert np.dot(moved, toward_rest) >= -1e-6
+    assert np.linalg.norm(moved - np.dot(moved, push) / np.dot(push, push) * push) < 0.05
+
+
+def test_batch_independence(tiny):
+    _, push = _push_setup(tiny)
+    runs = []
+    for pushed in (True, False):
+        tiny.reset(np.tile(tiny.get_state().ee_pos[0], (2, 1)))
+        traj = []
+        for k in range(12):
+            act = np.zeros((2, 3), np.float32)
+            act[0] = push * (1 if k < 6 else -1)
+            if pushed:
+                act[1] = [0.02, -0.02, 0.01]
+            tiny.step(act)
+            traj.append(tiny.get_state().pos[0].copy())
+        runs.append(np.array(traj))
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_determinism_and_get_set_round_trip(tiny):
+    _, push = _push_setup(tiny)
+    acts = [np.stack([push, -0.5 * push]) * (1 if k < 5 else -1) for k in range(10)]
+    start = tiny.get_state()
+    for a in acts[:4]:
+        tiny.step(a)
+    mid = tiny.get_state()
+    for a in acts[4:]:
+        tiny.step(a)
+    end = tiny.get_state()
+    # same inputs again from the start: identical
+    tiny.set_state(start)
+    for a in acts:
+        tiny.step(a)
+    again = tiny.get_state()
+    # resume from the saved middle: identical to stepping on
+    tiny.set_state(mid)
+    for a in acts[4:]:
+        tiny.step(a)
+    resumed = tiny.get_state()
+    for name in ("pos", "vel", "ee_pos", "ee_hist", "vel_hist"):
+        assert np.array_equal(getattr(again, name), getattr(end, name)), name
+        assert np.array_equal(getattr(resumed, name), getattr(end, name)), name
+
+
+def test_state_select_repeat_concat(tiny):
+    tiny.reset()
+    tiny.step(np.array([[0.01, 0, 0], [0, 0.01, 0]]))
+    s = tiny.get_state()
+    one = s.select(1)
+    assert len(one) == 1 and np.array_equal(one.ee_pos[0], s.ee_pos[1])
+    both = State.concat([s.select(0), one])
+    assert np.array_equal(both.pos, s.pos) and np.array_equal(both.vel_hist, s.vel_hist)
+    rep = one.repeat(2)
+    assert len(rep) == 2 and np.array_equal(rep.pos[0], rep.pos[1])
+    tiny.set_state(rep)
+    tiny.step(np.zeros((2, 3)))
+    r = tiny.get_state()
+    assert np.array_equal(r.pos[0], r.pos[1])
+    with pytest.raises(ValueError, match="batch of 1"):
+        s.repeat(3)
+
+
+def test_actions_clipped_and_histories_newest_first(tiny):
+    cfg = tiny.cfg
+    tiny.reset()
+    e0 = tiny.get_state().ee_pos
+    tiny.step(np.array([[1.0, -1.0, 0.001], [0, 0, 0]]))
+    tiny.step(np.array([[0.0, 0.0, 0.002], [0, 0, 0]]))
+    s = tiny.get_state()
+    m = cfg.max_action
+    np.testing.assert_allclose(s.ee_pos[0] - e0[0], [m, -m, 0.003], atol=1e-6)
+    np.testing.assert_allclose(s.ee_hist[0, 0], [0, 0, 0.002 / cfg.dt], rtol=1e-5)
+    np.testing.assert_allclose(s.ee_hist[0, 1], [m / cfg.dt, -m / cfg.dt, 0.02], rtol=1e-5)
+    assert np.abs(s.ee_hist[0, 2:]).max() == 0 and np.abs(s.ee_hist[1]).max() == 0
+    assert s.vel_hist.shape == (2, tiny.n_particles, cfg.velocity_history, 3)
+
+
+def test_velocity_history_is_per_step_displacement(tiny):
+    tip, push = _push_setup(tiny)
+    before = tiny.get_state()
+    tiny.step(np.tile(push, (2, 1)))
+    tiny.step(np.tile(push, (2, 1)))
+    after = tiny.get_state()
+    mid_step = after.vel_hist[:, :, 1] * tiny.cfg.dt + before.pos
+    np.testing.assert_allclose(
+        after.vel_hist[:, :, 0] * tiny.cfg.dt + mid_step, after.pos, atol=2e-6
+    )
+
+
+def test_unstable_flags_are_sticky_until_reset(tiny):
+    tiny.reset()
+    s = tiny.get_state()
+    free = np.flatnonzero(~tiny.tree.pinned)
+    s.pos[1, free[-1]] += 2.0  # a torn-off particle: strain far past the bound
+    tiny.set_state(s)
+    assert not tiny.unstable().any()
+    flags = tiny.step(np.zeros((2, 3)))
+    assert flags.tolist() == [False, True]
+    for _ in range(50):
+        flags = tiny.step(np.zeros((2, 3)))
+    assert flags[1], "the flag must stay set"
+    tiny.reset()
+    assert not tiny.unstable().any()
+    s = tiny.get_state()
+    s.vel[0, free[0]] = np.nan
+    tiny.set_state(s)
+    assert tiny.unstable().tolist() == [True, False]
+    tiny.step(np.zeros((2, 3)))
+    assert tiny.unstable()[0]
+
+
+def test_bad_input_raises_value_error(tiny):
+    from qgmg.sim.world import World
+
+    tiny.reset()
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 3\)"):
+        tiny.step(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 3\)"):
+        tiny.step(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        tiny.step(np.array([[np.nan, 0, 0], [0, 0, 0]]))
+    with pytest.raises(ValueError, match="ee_pos must have shape"):
+        tiny.reset(np.zeros((3, 3)))
+    s = tiny.get_state()
+    with pytest.raises(ValueError, match="state.pos must have shape"):
+        tiny.set_state(s.select(0))  # B=1 into a B=2 world
+    short = State(s.pos[:, :-1], s.vel[:, :-1], s.ee_pos, s.ee_hist, s.vel_hist[:, :-1])
+    with pytest.raises(ValueError, match=r"state.pos must have shape \(2, "):
+        tiny.set_state(short)
+    with pytest.raises(ValueError, match="expects a State"):
+        tiny.set_state(s.pos)
+    with pytest.raises(ValueError, match="State.vel has shape"):
+        State(s.pos, s.vel[:, :3], s.ee_pos, s.ee_hist, s.vel_hist)
+    with pytest.raises(ValueError, match="batch must be an integer >= 1"):
+        World(tiny.tree, tiny.cfg, batch=0)
+
+
+def test_numpy_reference_matches_taichi(tiny):
+    from qgmg.sim.numpy_ref import NumpyWorld
+
+    ref = NumpyWorld(tiny.tree, tiny.cfg, 2)
+    _, push = _push_setup(tiny)
+    ref.set_state(tiny.get_state())
+    for k in range(6):
+        a = np.stack([push, [0.01, -0.01, 0.0]]) * (1 if k < 4 else -1)
+        tiny.step(a)
+        ref.step(a)
+    got, want = tiny.get_state(), ref.get_state()
+    assert np.abs(got.pos - tiny.tree.rest).max() > 0.02  # the comparison saw real motion
+    np.testing.assert_allclose(got.pos, want.pos, atol=1e-4)
+    np.testing.assert_allclose(got.vel_hist, want.vel_hist, atol=1e-3)
+    np.testing.assert_array_equal(got.ee_pos, want.ee_pos)
+
+
+def test_demo_world_makes_both_pictures(tmp_path, taichi):
+    from qgmg.sim.tree import Tree
+    from qgmg.sim.viz import demo_world
+
+    out = demo_world(C.preset("tiny"), tmp_path / "demo")
+    for key in ("tree", "push"):
+        assert out[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert Tree.load(out["tree_npz"]).n_particles == make_tree(C.preset("tiny").tree).n_particles
+    assert out["push_max_m"] > 0.05 and out["push_residual_m"] < 0.01 and not out["unstable"]
+
+
+_THREADS_SCRIPT = """
+import sys, numpy as np
+from qgmg import config as C
+from qgmg.sim.runtime import init_taichi
+init_taichi("cpu", 2)
+from qgmg.sim.tree import make_tree
+from qgmg.sim.world import World
+cfg = C.preset("tiny")
+w = World(make_tree(cfg.tree), cfg.sim, 4)
+rng = np.random.default_rng(0)
+for _ in range(5):
+    w.step(rng.uniform(-0.02, 0.02, (4, 3)))
+np.save(sys.argv[1], w.get_state().pos)
+"""
+
+
+def test_same_result_on_two_threads(tmp_path, taichi):
+    """Envs run serially inside one parallel loop: the thread count cannot change a bit."""
+    import subprocess
+    import sys
+
+    from qgmg.sim.world import World
+
+    out = tmp_path / "pos.npy"
+    subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(out)], check=True, timeout=300)
+    cfg = C.preset("tiny")
+    w = World(make_tree(cfg.tree), cfg.sim, 4)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        w.step(rng.uniform(-0.02, 0.02, (4, 3)))
+    assert np.array_equal(np.load(out), w.get_state().pos)
