@@ -183,6 +183,7 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     table = method_table(cost, time_)
     head = headline(cost, time_, cfg)
     plots = Path(run.path("eval/plots"))
+    plots.mkdir(parents=True, exist_ok=True)
     _box_plots(cost, time_, plots / "cost_time.png")
     plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
 
@@ -247,6 +248,6 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     text = "\n".join(lines) + "\n"
     run.write_bytes("eval/report.md", text.encode())
     summary = {"methods": table, **{k: v for k, v in head.items()}}
-    if echo:
-        print("\n".join(lines[6 : 6 + len(table) + 6]))
+    if echo:  # the table, the sanity line and the headline
+        print("\n".join(x for x in lines[4:] if x.startswith(("|", "**"))))
     return summary
