@@ -160,13 +160,21 @@ class Worker:
         # their costs differ by the resolution and not by the draw.
         mpc_seed = seeds.derive(self.run.seed, "stage2-mpc", qid)
 
+        work = [0.0]  # seconds inside episodes: simulation and model work
+
         def evaluate(omega: np.ndarray) -> float:
             ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
+            work[0] += ep.wall_s
             return ep.final_cost
 
         res = stage2(evaluate, prior, self.cfg.stage2, seeds.derive(self.run.seed, "stage2", qid))
         self.run.write_rows("stage2", qid, [records.stage2_row(qid, res)])
-        return {"query_id": qid, "omega_star": res.omega_star.tolist(), "n_mpc": res.n_mpc}
+        return {
+            "query_id": qid,
+            "omega_star": res.omega_star.tolist(),
+            "n_mpc": res.n_mpc,
+            "work_s": work[0],
+        }
 
     def evaluate(self, payload: dict) -> dict:
         """One evaluation episode: a held-out query planned with one method's omega."""
