@@ -1,0 +1,169 @@
+"""Stage 1 and stage 2 cost per planning query, with an untrained GNN of the preset's size.
+
+    python -m benchmarks.optimize [--preset local] [--queries 2] [--stage2-queries 1] [--json]
+
+stage1: CMA-ES per query (s_per_query, candidates scored, distinct rollouts), and one batched
+population rollout (popsize distinct omegas as one flat batch) against popsize sequential
+single-omega ``GNNDynamics.rollout`` calls on the same query, in the same run.
+stage2: Algorithm 1 around closed-loop MPC episodes (s_per_query, mpc_episodes_per_query). The
+untrained model's stage-1 prior is meaningless (it is usually all zeros, one episode), so stage 2
+starts from full resolution by default, the pipeline's worst case (``--prior stage1`` chains).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from qgmg import config as C
+
+
+def _untrained_gnn(cfg: C.Config, tree, resolution, device: str):
+    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+
+    torch.manual_seed(cfg.seed)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    # Keep untrained accelerations at the 0.1 mm scale: the rollouts stay near the tree, so
+    # contact edges (and so the work per step) look like a trained model's.
+    model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
+    return GNNDynamics(model, resolution, cfg.sim, tree, device=device)
+
+
+def _queries(world, cfg: C.Config, n: int) -> list:
+    from qgmg.queries import sample_queries
+
+    out: list = []
+    tid = 0
+    while len(out) < n:
+        ids = list(range(tid, tid + world.batch))
+        out += sample_queries(world, cfg, cfg.seed, ids).queries
+        tid += world.batch
+    # The longest cut-offs first: the slowest, most pessimistic queries of the sample.
+    return sorted(out, key=lambda q: -q.t_window)[:n]
+
+
+def _interleaved_min(fns, repeats: int) -> list[float]:
+    """Best-of-``repeats`` wall time of each function, run alternately.
+
+    Alternating and taking the minimum keeps a burst of load from other processes on a shared
+    machine from landing on one side of the comparison only.
+    """
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for j, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[j] = min(best[j], time.perf_counter() - t0)
+    return best
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Run both benchmarks and print their figures."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    C.add_arguments(ap)
+    ap.add_argument("--queries", type=int, default=2, help="stage-1 queries timed")
+    ap.add_argument("--stage2-queries", type=int, default=1, help="stage-2 queries timed")
+    ap.add_argument("--prior", choices=("ones", "stage1"), default="ones", help="stage-2 prior")
+    ap.add_argument("--repeats", type=int, default=3, help="repeats of the batching comparison")
+    ap.add_argument("--device", default="cpu", help="torch device of the GNN")
+    ap.add_argument("--threads", type=int, default=2, help="torch and Taichi CPU threads")
+    ap.add_argument("--json", action="store_true", help="one JSON object per line")
+    args = ap.parse_args(argv)
+    cfg = C.from_arguments(args)
+
+    from qgmg.graph import make_resolution
+    from qgmg.optimize.stage1 import gnn_rollout_omegas, sequential_rollout_omegas, stage1
+    from qgmg.optimize.stage2 import stage2
+    from qgmg.planning.episode import run_episode
+    from qgmg.sim.runtime import init_taichi
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.world import World
+
+    torch.set_num_threads(args.threads)
+    init_taichi(cfg.sim.arch, args.threads)
+    tree = make_tree(cfg.tree)
+    resolution = make_resolution(tree, cfg.graph)
+    dyn = _untrained_gnn(cfg, tree, resolution, args.device)
+    # One world for sampling and for stage 2, its kernels compiled up front (by the first
+    # reset and step), so the run does not depend on the source files staying put for minutes.
+    world = World(tree, cfg.sim, batch=1)
+    world.step(np.zeros((1, 3), np.float32))
+    queries = _queries(world, cfg, max(args.queries, args.stage2_queries))
+
+    # --- stage 1 -------------------------------------------------------------------------
+    q0 = queries[0]
+    rng = np.random.default_rng(cfg.seed)
+    k = tree.n_segments
+    pop = cfg.stage1.popsize
+    omegas = rng.integers(0, 2, size=(pop, k)).astype(np.int8)
+    acts = torch.from_numpy(q0.actions)
+    gnn_rollout_omegas(dyn, q0.s1, omegas[:2], acts[:2])  # warm-up (allocator, topologies)
+    sequential_rollout_omegas(dyn, q0.s1, omegas[:2], acts[:2])
+    chunk = cfg.stage1.batch_graphs
+    t_batched, t_seq = _interleaved_min(
+        [
+            lambda: gnn_rollout_omegas(dyn, q0.s1, omegas, acts, chunk),
+            lambda: sequential_rollout_omegas(dyn, q0.s1, omegas, acts),
+        ],
+        args.repeats,
+    )
+    results1 = []
+    for i, q in enumerate(queries[: args.queries]):
+        results1.append(stage1(q, dyn, cfg, seed=cfg.seed + i))
+    fig1 = {
+        "bench": "stage1",
+        "preset": cfg.preset,
+        "device": args.device,
+        "s_per_query": statistics.mean(r.wall_s for r in results1),
+        "evals": statistics.mean(r.n_evaluations for r in results1),
+        "rollouts": statistics.mean(r.n_rollouts for r in results1),
+        "generations": statistics.mean(r.generations for r in results1),
+        "t_window": statistics.mean(q.t_window for q in queries[: args.queries]),
+        "batched_s": t_batched,
+        "sequential_s": t_seq,
+        "batched_over_sequential": t_seq / t_batched,
+    }
+    _print(fig1, args.json)
+
+    # --- stage 2 -------------------------------------------------------------------------
+    walls, episodes = [], []
+    for i, q in enumerate(queries[: args.stage2_queries]):
+        prior = results1[i].omega_prior if args.prior == "stage1" and i < len(results1) else None
+        if prior is None:
+            prior = np.ones(k, dtype=np.int8)
+
+        def evaluate(omega: np.ndarray, q=q, i=i) -> float:
+            ep = run_episode(world, dyn, q.s1, q.sg, omega, cfg.plan, seed=cfg.seed + i)
+            return ep.final_cost
+
+        res = stage2(evaluate, prior, cfg.stage2, seed=cfg.seed + i)
+        walls.append(res.wall_s)
+        episodes.append(res.n_mpc)
+    fig2 = {
+        "bench": "stage2",
+        "preset": cfg.preset,
+        "device": args.device,
+        "prior": args.prior,
+        "s_per_query": statistics.mean(walls),
+        "mpc_episodes_per_query": statistics.mean(episodes),
+        "s_per_episode": sum(walls) / sum(episodes),
+    }
+    _print(fig2, args.json)
+    return [fig1, fig2]
+
+
+def _print(fig: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(fig), flush=True)
+    else:
+        text = (f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fig.items())
+        print(", ".join(text), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,274 @@
+"""Stage 1: dynamics-accuracy simplification by CMA-ES (paper eq. 3).
+
+CMA-ES searches a continuous omega in [0,1]^K (mean 0.7, population 20, bounds [0,1]). A candidate
+is scored by rolling the query's actions from s_1 with the dynamics model at its *binarised*
+resolution (omega_k >= threshold -> full resolution) and measuring c_plan between the predicted
+final vertices and the goal graph, plus w_dyn * |omega|_1 of the *continuous* omega. The L1 term
+uses the continuous value on purpose: the rollout only sees the binary omega, so without it the
+objective is flat inside each binary cell and CMA-ES gets no signal pushing a segment that does
+not matter toward 0; with it, such a segment slides down until it crosses the threshold.
+
+Each generation is one batched call: the distinct binary resolutions of the population that have
+not been scored before are rolled out together as one flat batch of graphs of different sizes
+(scores of a binary omega are cached, the rollout being deterministic).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from qgmg.config import Stage1Config
+
+if TYPE_CHECKING:
+    from qgmg.config import Config
+    from qgmg.graph import Resolution
+    from qgmg.models.dynamics import GNNDynamics
+    from qgmg.planning.dynamics import Dynamics
+    from qgmg.queries import Query
+    from qgmg.sim.state import State
+
+BatchedCost = Callable[[np.ndarray], np.ndarray]
+"""Maps distinct binary resolutions (N, K) int8 to their dynamics costs (N,) (one batched call)."""
+
+
+@dataclass
+class Stage1Result:
+    """CMA-ES outcome for one planning query."""
+
+    omega_prior: np.ndarray  # (K,) int8 binarised best candidate: stage 2's prior
+    omega_continuous: np.ndarray  # (K,) float64 the best candidate itself
+    best_objective: float  # cost(binary) + w_dyn * |continuous|_1 of the best candidate
+    best_cost: float  # its dynamics term alone (c_plan of the binarised rollout)
+    n_evaluations: int  # candidates scored (popsize per generation)
+    n_rollouts: int  # distinct binary resolutions actually rolled out
+    n_batched_calls: int  # calls of the batched cost (at most one per generation)
+    generations: int
+    trace: list[float] = field(default_factory=list)  # best objective of each generation
+    wall_s: float = 0.0
+
+
+def binarize(omega: np.ndarray, threshold: float) -> np.ndarray:
+    """Continuous omega (..., K) -> int8 resolution: 1 where omega >= threshold."""
+    return (np.asarray(omega) >= threshold).astype(np.int8)
+
+
+def _check_cfg(cfg: Stage1Config, k: int) -> None:
+    if k < 1:
+        raise ValueError(f"stage 1 needs K >= 1 segments, got {k}")
+    if cfg.popsize < 2:
+        raise ValueError(f"stage1.popsize must be >= 2, got {cfg.popsize}")
+    if not 0.0 <= cfg.mean0 <= 1.0:
+        raise ValueError(f"stage1.mean0 must lie in the bounds [0, 1], got {cfg.mean0}")
+
+
+def cmaes_omega(cost: BatchedCost, k: int, cfg: Stage1Config, seed: int) -> Stage1Result:
+    """Minimise cost(binarize(omega)) + w_dyn |omega|_1 over [0,1]^K with CMA-ES.
+
+    ``cost`` is called at most once per generation with the population's distinct, not yet
+    scored binary resolutions. Seeded: CMA-ES draws from its own numpy Generator, never from the
+    global numpy state. If no candidate ever scores finite, the prior is binarize(mean0).
+    """
+    import cma
+
+    _check_cfg(cfg, k)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    opts = {
+        "popsize": int(cfg.popsize),
+        "bounds": [0.0, 1.0],
+        "maxiter": int(cfg.max_generations),
+        # NaN seed: cma leaves the global numpy state alone; its draws come from ``randn``.
+        "seed": np.nan,
+        "randn": lambda lam, n: rng.standard_normal((lam, n)),
+        "verbose": -9,
+        "verb_disp": 0,
+        "verb_log": 0,
+        # cma stops on "flat fitness" (best equal to a quantile of the population): a population
+        # inside one binary cell can look flat for a generation, which must not end the run.
+        "tolflatfitness": int(cfg.max_generations),
+    }
+    es = cma.CMAEvolutionStrategy(np.full(k, cfg.mean0), cfg.sigma0, opts)
+    scores: dict[bytes, float] = {}
+    best_x = np.full(k, cfg.mean0)
+    best_f = best_c = math.inf
+    trace: list[float] = []
+    n_eval = n_calls = 0
+    for _gen in range(cfg.max_generations):
+        asked = es.ask()
+        # BoundTransform already keeps candidates in [0,1]; the clip only guards rounding.
+        xs = np.clip(np.asarray(asked, dtype=np.float64), 0.0, 1.0)
+        bins = binarize(xs, cfg.threshold)
+        keys = [b.tobytes() for b in bins]
+        new: dict[bytes, np.ndarray] = {}
+        for key, b in zip(keys, bins, strict=True):
+            if key not in scores and key not in new:
+                new[key] = b
+        if new:
+            rows = np.stack(list(new.values()))
+            out = np.asarray(cost(rows), dtype=np.float64)
+            if out.shape != (len(rows),):
+                raise ValueError(
+                    f"stage 1 cost returned shape {out.shape}, expected ({len(rows)},)"
+                )
+            n_calls += 1
+            scores.update(zip(new.keys(), out.tolist(), strict=True))
+        c = np.array([scores[key] for key in keys])
+        f = c + cfg.w_dyn * xs.sum(axis=1)
+        n_eval += len(xs)
+        i = int(np.argmin(np.where(np.isfinite(f), f, np.inf)))
+        trace.append(float(f[i]) if math.isfinite(f[i]) else math.inf)
+        if f[i] < best_f:
+            best_f, best_c, best_x = float(f[i]), float(c[i]), xs[i].copy()
+        es.tell(asked, _rank_nonfinite_last(f).tolist())
+        if es.stop():
+            break
+    return Stage1Result(
+        omega_prior=binarize(best_x, cfg.threshold),
+        omega_continuous=best_x,
+        best_objective=best_f,
+        best_cost=best_c,
+        n_evaluations=n_eval,
+        n_rollouts=len(scores),
+        n_batched_calls=n_calls,
+        generations=len(trace),
+        trace=trace,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _rank_nonfinite_last(f: np.ndarray) -> np.ndarray:
+    # A rollout that blew up (NaN/inf) must rank below every finite candidate; CMA-ES itself
+    # needs finite values for its bookkeeping, so it gets a value just above the worst finite.
+    bad = ~np.isfinite(f)
+    if not bad.any():
+        return f
+    finite = f[~bad]
+    worst = float(finite.max()) if finite.size else 0.0
+    out = f.copy()
+    out[bad] = worst + abs(worst) + 1.0
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# the real objective: c_plan of the dynamics' final prediction against the goal
+# --------------------------------------------------------------------------------------------
+
+
+def gnn_rollout_omegas(
+    dynamics: GNNDynamics,
+    state: State,
+    omegas: np.ndarray,
+    actions: torch.Tensor,
+    batch_graphs: int = 0,
+) -> list[torch.Tensor]:
+    """Final predicted vertices (V_n, 3) of one action sequence (H, 3) at N resolutions.
+
+    ``GNNDynamics.rollout`` replicates one omega over S action sequences; stage 1 needs the
+    opposite (one sequence, many omegas), so the graphs of all omegas, of different sizes, are
+    stacked into flat batches of ``batch_graphs`` graphs (0: all in one) with the graph package's
+    ``GraphBuilder.batch`` and stepped with the model's ``step``: one forward per horizon step.
+    """
+    from qgmg.models.dynamics import step
+
+    omegas = np.asarray(omegas)
+    if omegas.ndim != 2 or actions.ndim != 2 or actions.shape[1] != 3:
+        raise ValueError(
+            f"gnn_rollout_omegas: expected omegas (N, K) and actions (H, 3), got "
+            f"{omegas.shape} and {tuple(actions.shape)}"
+        )
+    if len(state) != 1:
+        raise ValueError(f"gnn_rollout_omegas: expected a B=1 state, got B={len(state)}")
+    builder = dynamics.builder
+    acts = actions.to(dynamics.device, torch.float32).clamp(
+        -dynamics.max_action, dynamics.max_action
+    )
+    if batch_graphs < 0:
+        raise ValueError(f"gnn_rollout_omegas: batch_graphs must be >= 0, got {batch_graphs}")
+    size = batch_graphs or max(len(omegas), 1)
+    finals: list[torch.Tensor] = []
+    with torch.inference_mode():
+        for c0 in range(0, len(omegas), size):
+            chunk = omegas[c0 : c0 + size]
+            batch = builder.batch(list(chunk)).to(dynamics.device)
+            pos, vel = builder.state_rows(batch, state)
+            pos, vel = pos.to(dynamics.device), vel.to(dynamics.device)
+            for t in range(acts.shape[0]):
+                a = acts[t].expand(len(chunk), 3)
+                pos, vel = step(dynamics.model, batch, pos, vel, a, dynamics.geometry)
+            finals.extend(p.float().cpu() for p in batch.split(pos))
+    return finals
+
+
+def sequential_rollout_omegas(
+    dynamics: Dynamics, state: State, omegas: np.ndarray, actions: torch.Tensor
+) -> list[torch.Tensor]:
+    """The same as ``gnn_rollout_omegas`` for any Dynamics: one ``rollout`` call per omega."""
+    out = []
+    for om in np.asarray(omegas):
+        ro = dynamics.rollout(state, om, actions.unsqueeze(0))
+        out.append(ro.positions[0, -1])
+    return out
+
+
+def rollout_omegas(
+    dynamics: Dynamics,
+    state: State,
+    omegas: np.ndarray,
+    actions: torch.Tensor,
+    batch_graphs: int = 0,
+) -> list[torch.Tensor]:
+    """Final vertices per omega: batched for a GNNDynamics, one rollout each otherwise."""
+    from qgmg.models.dynamics import GNNDynamics
+
+    if isinstance(dynamics, GNNDynamics):
+        return gnn_rollout_omegas(dynamics, state, omegas, actions, batch_graphs)
+    return sequential_rollout_omegas(dynamics, state, omegas, actions)
+
+
+def make_dynamics_cost(
+    query: Query, dynamics: Dynamics, resolution: Resolution, delta: float, batch_graphs: int = 0
+) -> BatchedCost:
+    """The batched stage-1 cost of one query: c_plan(final prediction at omega, goal at omega).
+
+    The goal graph uses the same vertex particles as the prediction and the eq. 1 mask restricted
+    to them, exactly as the MPC planner scores its rollouts, so stage 1 ranks resolutions by the
+    cost the planner will see. Only the final step is compared: the query stores s_G, not the
+    true intermediate states, and s_G is what the planner is asked to reach.
+    """
+    from qgmg.planning.cost import c_plan, moved_mask, vertex_goal_mask
+
+    moved = moved_mask(query.s1.pos[0], query.sg.pos[0], delta)
+    goal = np.asarray(query.sg.pos[0], dtype=np.float32)
+    actions = torch.as_tensor(np.asarray(query.actions, dtype=np.float32))
+
+    def cost(omegas: np.ndarray) -> np.ndarray:
+        finals = rollout_omegas(dynamics, query.s1, omegas, actions, batch_graphs)
+        out = np.empty(len(omegas))
+        for i, (om, final) in enumerate(zip(omegas, finals, strict=True)):
+            parts = resolution.vertices(om)
+            mask = torch.from_numpy(vertex_goal_mask(moved, parts))
+            gpos = torch.from_numpy(goal[parts])
+            out[i] = float(c_plan(final, mask, gpos, mask))
+        return out
+
+    return cost
+
+
+def stage1(query: Query, dynamics: Dynamics, cfg: Config, seed: int) -> Stage1Result:
+    """Stage 1 for one query: CMA-ES over omega with the dynamics' batched rollout cost.
+
+    ``dynamics`` is a GNNDynamics (batched over the population) or any Dynamics with a
+    ``resolution`` attribute (e.g. the oracle, rolled one omega at a time).
+    """
+    resolution = getattr(dynamics, "resolution", None)
+    if resolution is None:
+        raise ValueError("stage1: the dynamics must expose its graph Resolution as .resolution")
+    cost = make_dynamics_cost(query, dynamics, resolution, cfg.plan.delta, cfg.stage1.batch_graphs)
+    return cmaes_omega(cost, resolution.n_segments, cfg.stage1, seed)

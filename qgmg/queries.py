@@ -1,0 +1,282 @@
+"""Planning queries (s_1, s_G, actions) cut from random end-effector pushes (paper: "Planning query
+generation").
+
+A trajectory picks a free target particle and a direction, starts the capsule clear of the whole
+tree a small gap behind the target, approaches along the direction and then pushes on (turned by
+a random angle) at a pace that spreads the push depth over the rest of the trajectory. Several
+queries come from one trajectory: s_1 is the state at step 0 (tree at rest, capsule at its start),
+s_G the state after T_window actions, with those actions. Trajectories whose world goes unstable
+and queries whose goal barely moves are dropped and counted.
+
+Every trajectory draws from its own Generator seeded by (seed, trajectory_id), and the world's
+envs are independent and bit-reproducible, so a trajectory's queries do not depend on which other
+trajectories share its batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from qgmg.config import Config
+
+if TYPE_CHECKING:
+    from qgmg.sim.state import State
+    from qgmg.sim.tree import Tree
+    from qgmg.sim.world import World
+
+_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+@dataclass
+class Query:
+    """One planning query: reach ``sg`` from ``s1``; ``actions`` produced ``sg`` in the world."""
+
+    query_id: str  # "<trajectory_id>-<t_window>", unique within a run
+    trajectory_id: int
+    t_window: int  # cut-off: sg is the state after this many actions
+    s1: State  # B=1, trajectory step 0
+    sg: State  # B=1, after ``t_window`` actions
+    actions: np.ndarray  # (t_window, 3) float32 end-effector displacements, within max_action
+    query_class: tuple[int, ...]  # sorted segments that move most between s1 and sg
+    label: str  # the class as text, e.g. "4-5-6"
+    target: int  # particle the trajectory was aimed at
+    seed: int  # the run seed the trajectory was drawn with
+
+
+@dataclass
+class QuerySample:
+    """Queries of some trajectories and what was dropped on the way."""
+
+    queries: list[Query] = field(default_factory=list)
+    n_trajectories: int = 0  # trajectories attempted
+    n_unstable: int = 0  # trajectories dropped: the world went unstable before the last cut-off
+    n_still: int = 0  # queries dropped: no particle moved more than plan.delta by the cut-off
+    n_no_start: int = 0  # trajectories dropped: no collision-free start in max_start_tries
+
+    def extend(self, other: QuerySample) -> None:
+        """Add another sample's queries and counts to this one."""
+        self.queries.extend(other.queries)
+        self.n_trajectories += other.n_trajectories
+        self.n_unstable += other.n_unstable
+        self.n_still += other.n_still
+        self.n_no_start += other.n_no_start
+
+
+@dataclass(frozen=True)
+class TrajectoryPlan:
+    """The drawn, not yet simulated, part of one trajectory."""
+
+    trajectory_id: int
+    target: int
+    start: np.ndarray  # (3,) capsule centre at step 0
+    actions: np.ndarray  # (trajectory_steps, 3) float32
+    windows: tuple[int, ...]  # sorted distinct cut-offs
+
+
+def trajectory_rng(seed: int, trajectory_id: int) -> np.random.Generator:
+    """The Generator of one trajectory, independent of every other (seed, id) pair."""
+    if seed < 0 or trajectory_id < 0:
+        raise ValueError(f"seed and trajectory_id must be >= 0, got {seed}, {trajectory_id}")
+    return np.random.default_rng([int(seed), int(trajectory_id)])
+
+
+def capsule_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, half: float):
+    """Distance of each point (N, 3) to the capsule's axis segment centre ± half * axis."""
+    d = points - centre
+    t = np.clip(d @ axis, -half, half)
+    return np.linalg.norm(d - t[:, None] * axis, axis=1)
+
+
+def standoff(direction: np.ndarray, axis: np.ndarray, half: float, reach: float) -> float:
+    """L >= 0 such that a capsule centred at p - L * direction has its axis ``reach`` from p.
+
+    The distance from p to the axis segment grows monotonically with L; with a = |d . u| and
+    w^2 = 1 - a^2 it is L w while L a <= half, else sqrt(L^2 w^2 + (L a - half)^2).
+    """
+    a = abs(float(direction @ axis))
+    w2 = max(1.0 - a * a, 0.0)
+    if w2 > 0 and reach * a <= half * np.sqrt(w2):
+        return reach / np.sqrt(w2)
+    return a * half + float(np.sqrt(max(reach * reach - half * half * w2, 0.0)))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _turn(direction: np.ndarray, max_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """``direction`` turned by an angle ~ U[0, max_deg] toward a uniformly random perpendicular."""
+    ref = rng.standard_normal(3)
+    perp = ref - (ref @ direction) * direction
+    norm = np.linalg.norm(perp)
+    if norm < 1e-9:
+        return direction
+    ang = np.deg2rad(rng.uniform(0.0, max_deg))
+    return _unit(np.cos(ang) * direction + np.sin(ang) * perp / norm)
+
+
+def _lowest_z(centre: np.ndarray, axis: np.ndarray, half: float, radius: float) -> float:
+    return float(centre[2] - half * abs(axis[2]) - radius)
+
+
+def plan_trajectory(
+    tree: Tree, cfg: Config, seed: int, trajectory_id: int
+) -> TrajectoryPlan | None:
+    """Draw one trajectory's target, start, actions and cut-offs; None if no clear start exists.
+
+    A start is clear when every particle is more than half the minimum clearance outside the
+    capsule and the capsule stays above the ground (z = 0) at the start and at the path's end.
+    """
+    q, sim = cfg.queries, cfg.sim
+    rng = trajectory_rng(seed, trajectory_id)
+    axis = np.asarray(_AXES[sim.capsule_axis], dtype=np.float64)
+    half, radius = float(sim.capsule_half_length), float(sim.capsule_radius)
+    rest = np.asarray(tree.rest, dtype=np.float64)
+    free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
+    if free.size == 0:
+        raise ValueError("plan_trajectory: the tree has no free (unpinned) particle to push")
+    steps = int(q.trajectory_steps)
+    step_max = float(sim.max_action)
+    for _ in range(q.max_start_tries):
+        target = int(rng.choice(free))
+        d = _unit(rng.standard_normal(3))
+        gap = rng.uniform(q.start_clearance_min, q.start_clearance_max)
+        start = rest[target] - standoff(d, axis, half, radius + gap) * d
+        clear = capsule_distance(rest, start, axis, half).min() - radius
+        if clear <= 0.5 * q.start_clearance_min or _lowest_z(start, axis, half, radius) < 0:
+            continue
+        # Approach: cover the gap at approach_speed (at least one step, at most half the steps).
+        a_speed = max(q.approach_speed * step_max, 1e-9)
+        n_app = int(np.clip(np.ceil(gap / a_speed), 1, max(steps // 2, 1)))
+        push_dir = _turn(d, q.push_turn_deg, rng)
+        depth = rng.uniform(q.push_distance_min, q.push_distance_max)
+        n_push = steps - n_app
+        p_speed = min(depth / max(n_push, 1), step_max)
+        acts = np.concatenate(
+            [np.tile(d * (gap / n_app), (n_app, 1)), np.tile(push_dir * p_speed, (n_push, 1))]
+        )
+        # Per-axis bound: |component| <= speed <= max_action by construction; clip guards rounding.
+        acts = np.clip(acts, -step_max, step_max).astype(np.float32)
+        end = start + acts.astype(np.float64).sum(0)
+        if _lowest_z(end, axis, half, radius) < 0:
+            continue
+        span = np.arange(q.t_window_min, q.t_window_max + 1)
+        windows = np.sort(rng.choice(span, size=q.queries_per_trajectory, replace=False))
+        return TrajectoryPlan(
+            trajectory_id=int(trajectory_id),
+            target=target,
+            start=start.astype(np.float32),
+            actions=acts,
+            windows=tuple(int(w) for w in windows),
+        )
+    return None
+
+
+def query_class(
+    s1_pos: np.ndarray, sg_pos: np.ndarray, segment: np.ndarray, n_segments: int, frac: float
+) -> tuple[tuple[int, ...], str]:
+    """Segments whose mean particle displacement exceeds ``frac`` of the largest one's.
+
+    Returns the sorted tuple and its label ("4-5-6"); segments are the tree's labels in [0, K).
+    """
+    disp = np.linalg.norm(np.asarray(sg_pos, np.float64) - np.asarray(s1_pos, np.float64), axis=1)
+    seg = np.asarray(segment, dtype=np.int64)
+    if disp.shape != seg.shape:
+        raise ValueError(f"query_class: {disp.shape[0]} displacements for {seg.shape[0]} labels")
+    total = np.bincount(seg, weights=disp, minlength=n_segments)
+    count = np.bincount(seg, minlength=n_segments)
+    mean = np.divide(total, count, out=np.zeros(n_segments), where=count > 0)
+    top = mean.max()
+    if top <= 0:
+        return (), ""
+    cls = tuple(int(k) for k in np.flatnonzero(mean >= frac * top))
+    return cls, "-".join(str(k) for k in cls)
+
+
+def sample_queries(
+    world: World, cfg: Config, seed: int, trajectory_ids: Sequence[int]
+) -> QuerySample:
+    """Queries of the given trajectories, rolled ``world.batch`` trajectories at a time."""
+    ids = [int(i) for i in trajectory_ids]
+    if len(set(ids)) != len(ids):
+        raise ValueError("sample_queries: trajectory_ids must be distinct")
+    out = QuerySample()
+    for c0 in range(0, len(ids), world.batch):
+        out.extend(_sample_chunk(world, cfg, seed, ids[c0 : c0 + world.batch]))
+    return out
+
+
+def sample_trajectory_queries(
+    world: World, cfg: Config, seed: int, trajectory_id: int
+) -> QuerySample:
+    """The queries of one trajectory (any world batch; the other envs idle)."""
+    return sample_queries(world, cfg, seed, [trajectory_id])
+
+
+def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int]) -> QuerySample:
+    from qgmg.sim.world import default_ee
+
+    tree = world.tree
+    out = QuerySample(n_trajectories=len(ids))
+    plans: list[TrajectoryPlan] = []
+    for tid in ids:
+        plan = plan_trajectory(tree, cfg, seed, tid)
+        if plan is None:
+            out.n_no_start += 1
+        else:
+            plans.append(plan)
+    if not plans:
+        return out
+    b = world.batch
+    n_steps = max(p.windows[-1] for p in plans)  # nothing after the last cut-off is needed
+    ee = np.tile(default_ee(tree, world.cfg), (b, 1))
+    acts = np.zeros((n_steps, b, 3), dtype=np.float32)  # idle envs stand still
+    for j, p in enumerate(plans):
+        ee[j] = p.start
+        acts[:, j] = p.actions[:n_steps]
+    wanted = sorted({w for p in plans for w in p.windows})
+    world.reset(ee_pos=ee)
+    s1 = world.get_state()
+    snaps: dict[int, State] = {}
+    unstable = np.zeros(b, dtype=bool)
+    for t in range(1, n_steps + 1):
+        unstable |= world.step(acts[t - 1])
+        if t in wanted:
+            snaps[t] = world.get_state()
+    for j, p in enumerate(plans):
+        if unstable[j]:
+            out.n_unstable += 1
+            continue
+        s1_j = s1.select(j)
+        for w in p.windows:
+            sg_j = snaps[w].select(j)
+            if not _moved(s1_j.pos[0], sg_j.pos[0], cfg.plan.delta):
+                out.n_still += 1
+                continue
+            cls, label = query_class(
+                s1_j.pos[0], sg_j.pos[0], tree.segment, tree.n_segments, cfg.queries.class_frac
+            )
+            out.queries.append(
+                Query(
+                    query_id=f"{p.trajectory_id}-{w}",
+                    trajectory_id=p.trajectory_id,
+                    t_window=w,
+                    s1=s1_j,
+                    sg=sg_j,
+                    actions=p.actions[:w].copy(),
+                    query_class=cls,
+                    label=label,
+                    target=p.target,
+                    seed=int(seed),
+                )
+            )
+    return out
+
+
+def _moved(s1_pos: np.ndarray, sg_pos: np.ndarray, delta: float) -> bool:
+    # Eq. 1's mask must select at least one particle, or the task cost (eq. 2) is 0/0.
+    return bool((np.linalg.norm(sg_pos - s1_pos, axis=1) > delta).any())

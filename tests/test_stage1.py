@@ -1,0 +1,198 @@
+"""Stage 1 (CMA-ES on dynamics accuracy): the search on synthetic batched costs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from qgmg import config as C
+from qgmg.optimize.stage1 import binarize, cmaes_omega
+
+K = 8
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One torch thread: on a shared 2-core machine a second spinning thread only waits."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+class CountingCost:
+    """A batched cost of binary resolutions that records every call it gets."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, omegas: np.ndarray) -> np.ndarray:
+        assert omegas.dtype == np.int8 and omegas.ndim == 2 and omegas.shape[1] == K
+        self.calls.append(omegas.copy())
+        return np.array([self.fn(o) for o in omegas])
+
+
+def paper_cfg(**kw) -> C.Stage1Config:
+    return dataclasses.replace(C.Stage1Config(), **kw)
+
+
+def test_binarize_threshold():
+    om = binarize(np.array([0.0, 0.49, 0.5, 0.51, 1.0]), 0.5)
+    assert om.dtype == np.int8 and om.tolist() == [0, 0, 1, 1, 1]
+
+
+def test_finds_a_known_optimum():
+    # Cost: 0.1 per segment that differs from the target; the L1 term (0.005 each) is too small
+    # to outweigh a mismatch, so the optimum is the target itself.
+    target = np.array([1, 0, 1, 1, 0, 0, 1, 0], dtype=np.int8)
+    cost = CountingCost(lambda o: 0.1 * float(np.sum(o != target)))
+    res = cmaes_omega(cost, K, paper_cfg(), seed=0)
+    assert res.omega_prior.tolist() == target.tolist()
+    assert res.best_cost == 0.0
+    assert res.best_objective == pytest.approx(0.005 * res.omega_continuous.sum())
+    assert res.trace[-1] <= res.trace[0]
+
+
+def test_population_is_one_batched_call_per_generation():
+    cost = CountingCost(lambda o: float(np.sum(o * np.arange(K))))
+    cfg = paper_cfg(max_generations=12)
+    res = cmaes_omega(cost, K, cfg, seed=1)
+    assert res.n_batched_calls == len(cost.calls) <= res.generations
+    assert res.n_evaluations == cfg.popsize * res.generations
+    seen = set()
+    for rows in cost.calls:
+        assert 1 <= len(rows) <= cfg.popsize
+        keys = [r.tobytes() for r in rows]
+        assert len(set(keys)) == len(keys), "a call repeated a resolution"
+        assert not seen & set(keys), "a resolution was rolled out twice"
+        seen |= set(keys)
+    assert res.n_rollouts == len(seen)
+
+
+def test_l1_drives_unneeded_segments_to_zero():
+    # Only segments 2 and 5 affect the cost; the rest are free and only |omega|_1 sees them.
+    needed = [2, 5]
+    cost = CountingCost(lambda o: 0.2 * float(sum(1 - o[k] for k in needed)))
+    res = cmaes_omega(cost, K, paper_cfg(), seed=2)
+    assert np.flatnonzero(res.omega_prior).tolist() == needed
+    free = [k for k in range(K) if k not in needed]
+    assert np.all(res.omega_continuous[free] < 0.5)
+
+
+def test_seeded_and_leaves_global_numpy_alone():
+    def fn(o):
+        return float(np.sum(o * (np.arange(K) % 3)))
+
+    np.random.seed(123)
+    state = np.random.get_state()[1].copy()
+    a = cmaes_omega(CountingCost(fn), K, paper_cfg(max_generations=8), seed=5)
+    assert np.array_equal(np.random.get_state()[1], state)
+    np.random.standard_normal(1000)  # global draws in between must not change the search
+    b = cmaes_omega(CountingCost(fn), K, paper_cfg(max_generations=8), seed=5)
+    assert a.trace == b.trace and np.array_equal(a.omega_continuous, b.omega_continuous)
+    c = cmaes_omega(CountingCost(fn), K, paper_cfg(max_generations=8), seed=6)
+    assert c.trace != a.trace
+
+
+def test_nonfinite_costs_rank_last():
+    # Resolutions without segment 0 "blow up"; the search must avoid them.
+    cost = CountingCost(lambda o: np.nan if o[0] == 0 else 0.01 * float(o.sum()))
+    res = cmaes_omega(cost, K, paper_cfg(max_generations=15), seed=3)
+    assert res.omega_prior[0] == 1
+    assert np.isfinite(res.best_objective)
+
+
+def test_bad_cost_shape_raises():
+    with pytest.raises(ValueError, match="expected"):
+        cmaes_omega(lambda om: np.zeros(len(om) + 1), K, paper_cfg(), seed=0)
+
+
+# --------------------------------------------------------------------------------------------
+# the real objective on the tiny preset: oracle and an untrained tiny GNN
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def setup(taichi):
+    from qgmg.graph import make_resolution
+    from qgmg.queries import sample_queries
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.world import World
+
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    world = World(tree, cfg.sim, batch=1)
+    queries = sample_queries(world, cfg, 0, [0, 1]).queries
+    assert queries, "the tiny preset produced no query"
+    return cfg, tree, make_resolution(tree, cfg.graph), queries[0]
+
+
+def tiny_gnn(cfg, tree, resolution, **kw):
+    import torch
+
+    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+
+    torch.manual_seed(0)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    # Untrained: keep predicted accelerations at the 0.1 mm scale so rollouts stay near the tree.
+    model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
+    return GNNDynamics(model, resolution, cfg.sim, tree, device="cpu", **kw)
+
+
+def test_batched_multi_omega_rollout_equals_single_rollouts(setup):
+    import torch
+
+    from qgmg.optimize.stage1 import gnn_rollout_omegas
+
+    cfg, tree, resolution, query = setup
+    dyn = tiny_gnn(cfg, tree, resolution, bf16=False)
+    omegas = np.random.default_rng(0).integers(0, 2, size=(7, tree.n_segments)).astype(np.int8)
+    actions = torch.from_numpy(query.actions)
+    whole = gnn_rollout_omegas(dyn, query.s1, omegas, actions)
+    chunked = gnn_rollout_omegas(dyn, query.s1, omegas, actions, batch_graphs=3)
+    assert len(whole) == len(chunked) == len(omegas)
+    for om, a, b in zip(omegas, whole, chunked, strict=True):
+        ro = dyn.rollout(query.s1, om, actions.unsqueeze(0))
+        assert a.shape == (resolution.n_vertices(om), 3)
+        torch.testing.assert_close(a, ro.positions[0, -1], rtol=0, atol=1e-5)
+        torch.testing.assert_close(b, ro.positions[0, -1], rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="B=1"):
+        gnn_rollout_omegas(dyn, query.s1.repeat(2), omegas, actions)
+
+
+def test_oracle_cost_is_zero_so_l1_empties_omega(setup):
+    # The true physics replays s_G exactly at every resolution: c_plan = 0 for all omega, and
+    # only w_dyn |omega|_1 is left, which CMA-ES drives to omega = 0.
+    from qgmg.optimize.stage1 import make_dynamics_cost, stage1
+    from qgmg.planning.dynamics import OracleDynamics
+
+    cfg, tree, resolution, query = setup
+    oracle = OracleDynamics(tree, cfg.sim, resolution, samples=1)
+    cost = make_dynamics_cost(query, oracle, resolution, cfg.plan.delta)
+    omegas = np.array([[1] * tree.n_segments, [0] * tree.n_segments], dtype=np.int8)
+    np.testing.assert_array_equal(cost(omegas), [0.0, 0.0])
+    run = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10))
+    res = stage1(query, oracle, run, seed=0)
+    assert not res.omega_prior.any()
+    assert res.best_cost == 0.0
+
+
+def test_stage1_with_a_tiny_gnn_completes(setup):
+    from qgmg.optimize.stage1 import stage1
+
+    cfg, tree, resolution, query = setup
+    dyn = tiny_gnn(cfg, tree, resolution)
+    res = stage1(query, dyn, cfg, seed=4)
+    assert res.omega_prior.shape == (tree.n_segments,) and res.omega_prior.dtype == np.int8
+    assert set(res.omega_prior.tolist()) <= {0, 1}
+    assert res.generations == len(res.trace) <= cfg.stage1.max_generations
+    assert res.n_batched_calls <= res.generations
+    assert res.n_evaluations == cfg.stage1.popsize * res.generations
+    assert np.isfinite(res.best_objective) and res.best_cost >= 0.0
+    again = stage1(query, dyn, cfg, seed=4)
+    assert again.trace == res.trace

@@ -1,0 +1,217 @@
+"""Stage 2 (Algorithm 1) against synthetic closed-loop costs, then with the real MPC episode."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from qgmg import config as C
+from qgmg.optimize.stage2 import STOP_REASONS, Stage2Result, propose, stage2
+
+K = 8
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One torch thread: on a shared 2-core machine a second spinning thread only waits."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+NEEDED = (1, 4, 6)  # the synthetic task fails without these segments at full resolution
+
+
+def needed_cost(omega: np.ndarray) -> float:
+    """0.05 m plus 0.1 m per needed segment missing, plus 1 mm per full segment (compute)."""
+    missing = sum(1 for k in NEEDED if omega[k] == 0)
+    return 0.05 + 0.1 * missing + 0.001 * int(omega.sum())
+
+
+class NoisyCost:
+    """A seeded noisy cost, to exercise c* updates and rejections in every order."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, omega: np.ndarray) -> float:
+        return needed_cost(omega) + float(self.rng.normal(0.0, 0.01))
+
+
+def cfg2(**kw) -> C.Stage2Config:
+    return dataclasses.replace(C.Stage2Config(), **kw)
+
+
+def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: C.Stage2Config) -> None:
+    """Everything Algorithm 1 promises, checked step by step from the history alone."""
+    assert res.stop_reason in STOP_REASONS
+    assert res.n_mpc == len(res.history) >= 1
+    assert res.history[0].accepted and np.array_equal(res.history[0].omega, prior)
+    assert res.omega_star.sum() <= prior.sum()
+    assert np.all(res.omega_star <= prior)  # only ever zeroes segments of the prior
+    best = math.inf
+    star = prior.copy()
+    k_max = cfg.k_max0
+    run = 0  # rejections in a row
+    for i, step in enumerate(res.history):
+        if i > 0:
+            removed = star - step.omega
+            assert np.all(removed >= 0), "a candidate re-enabled a segment"
+            assert 1 <= removed.sum() <= k_max, "a candidate zeroed more than K_max segments"
+        best = min(best, step.cost)
+        assert step.c_star == best
+        if i > 0:
+            assert step.accepted == (step.cost <= best + cfg.eps_tol)
+        if step.accepted:
+            star = step.omega.copy()
+            k_max, run = min(k_max + 1, cfg.k_max_max), 0
+        else:
+            k_max, run = max(k_max - 1, cfg.k_max_min), run + 1
+        assert step.k_max == k_max
+        last = i == len(res.history) - 1
+        stop = (not star.any()) or run >= cfg.i_grace or i + 1 >= cfg.max_iterations
+        assert stop == last, f"step {i}: the stopping rule {'fired' if stop else 'did not fire'}"
+    assert np.array_equal(res.omega_star, star)
+    assert res.c_star == best
+    reason = {"all_zero": not star.any(), "grace": run >= cfg.i_grace}
+    assert reason.get(res.stop_reason, True)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_invariants_with_noisy_cost(seed):
+    cfg = cfg2()
+    prior = np.ones(K, dtype=np.int8)
+    res = stage2(NoisyCost(seed), prior, cfg, seed=seed)
+    check_invariants(res, prior, cfg)
+
+
+def test_finds_the_needed_segments():
+    # A deterministic cost with a long grace period: every unneeded segment goes, none needed.
+    cfg = cfg2(i_grace=12, max_iterations=80)
+    prior = np.ones(K, dtype=np.int8)
+    res = stage2(needed_cost, prior, cfg, seed=3)
+    check_invariants(res, prior, cfg)
+    assert res.stop_reason == "grace"
+    assert tuple(np.flatnonzero(res.omega_star)) == NEEDED
+    assert res.cost_star == pytest.approx(needed_cost(res.omega_star))
+
+
+def test_same_seed_same_history():
+    prior = np.array([1, 1, 0, 1, 1, 1, 0, 1], dtype=np.int8)
+    runs = [stage2(NoisyCost(7), prior, cfg2(), seed=11) for _ in range(2)]
+    a, b = ([(s.omega.tolist(), s.cost, s.accepted, s.k_max) for s in r.history] for r in runs)
+    assert a == b
+    other = stage2(NoisyCost(7), prior, cfg2(), seed=12)
+    assert [s.omega.tolist() for s in other.history] != [s[0] for s in a]
+
+
+def test_all_free_reaches_all_zero():
+    # When nothing matters every candidate is accepted and the loop ends at omega = 0.
+    cfg = cfg2()
+    prior = np.ones(K, dtype=np.int8)
+    res = stage2(lambda om: 0.1, prior, cfg, seed=0)
+    check_invariants(res, prior, cfg)
+    assert res.stop_reason == "all_zero" and not res.omega_star.any()
+    assert all(s.accepted for s in res.history)
+
+
+def test_all_zero_prior_is_evaluated_once():
+    prior = np.zeros(K, dtype=np.int8)
+    res = stage2(needed_cost, prior, cfg2(), seed=0)
+    assert res.n_mpc == 1 and res.stop_reason == "all_zero"
+    assert res.c_star == pytest.approx(needed_cost(prior))
+
+
+def test_grace_stops_after_consecutive_rejections():
+    # Every reduction fails: exactly 1 + i_grace episodes.
+    cfg = cfg2(i_grace=4)
+    prior = np.ones(K, dtype=np.int8)
+    res = stage2(lambda om: 1.0 - 0.1 * om.sum(), prior, cfg, seed=5)
+    check_invariants(res, prior, cfg)
+    assert res.n_mpc == 1 + cfg.i_grace and res.stop_reason == "grace"
+    assert np.array_equal(res.omega_star, prior)
+    assert [s.k_max for s in res.history] == [3, 2, 1, 1, 1]
+
+
+def test_max_iterations_caps_the_episodes():
+    cfg = cfg2(max_iterations=2, i_grace=50)
+    res = stage2(NoisyCost(0), np.ones(K, dtype=np.int8), cfg, seed=0)
+    assert res.n_mpc == 2 and res.stop_reason == "max_iterations"
+
+
+def test_failed_episodes_are_rejected():
+    # NaN (an unstable episode) ranks like inf: never accepted after the first, never c*.
+    def cost(om):
+        return math.nan if om[0] == 0 else needed_cost(om)
+
+    cfg = cfg2(i_grace=6, max_iterations=40)
+    prior = np.ones(K, dtype=np.int8)
+    res = stage2(cost, prior, cfg, seed=2)
+    check_invariants(res, prior, cfg)
+    assert res.omega_star[0] == 1
+    assert all(not s.accepted for s in res.history if math.isinf(s.cost))
+    assert math.isfinite(res.c_star)
+
+
+def test_propose_avoids_tried_candidates():
+    rng = np.random.default_rng(0)
+    star = np.array([1, 1, 0, 0], dtype=np.int8)
+    tried = {np.array([0, 1, 0, 0], np.int8).tobytes(), np.array([0, 0, 0, 0], np.int8).tobytes()}
+    for _ in range(20):
+        cand = propose(star, 2, rng, tried, redraws=32)
+        assert cand.tolist() == [1, 0, 0, 0]
+    with pytest.raises(ValueError, match="all zeros"):
+        propose(np.zeros(4, np.int8), 2, rng)
+
+
+@pytest.mark.parametrize(
+    "prior, match",
+    [
+        (np.array([1, 2, 0]), r"values in \{0,1\}"),
+        (np.ones((2, 4), np.int8), r"\(K,\) 0/1 vector"),
+        (np.array([0.5, 1.0]), "dtype"),
+    ],
+)
+def test_bad_prior_raises(prior, match):
+    with pytest.raises(ValueError, match=match):
+        stage2(needed_cost, prior, cfg2(), seed=0)
+
+
+def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
+    # Algorithm 1 around the closed-loop MPC episode: an untrained tiny GNN plans, the Taichi
+    # world executes, the task cost decides.
+    import torch
+
+    from qgmg.graph import make_resolution
+    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.planning.episode import run_episode
+    from qgmg.queries import sample_queries
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.world import World
+
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    world = World(tree, cfg.sim, batch=1)
+    query = sample_queries(world, cfg, 0, [0, 1]).queries[0]
+    torch.manual_seed(0)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
+    dyn = GNNDynamics(model, make_resolution(tree, cfg.graph), cfg.sim, tree, device="cpu")
+
+    def evaluate(omega: np.ndarray) -> float:
+        ep = run_episode(world, dyn, query.s1, query.sg, omega, cfg.plan, seed=0)
+        return ep.final_cost
+
+    prior = np.ones(tree.n_segments, dtype=np.int8)
+    s2 = dataclasses.replace(cfg.stage2, max_iterations=4)
+    res = stage2(evaluate, prior, s2, seed=0)
+    check_invariants(res, prior, s2)
+    assert res.n_mpc <= s2.max_iterations and np.isfinite(res.c_star)
+    # Each episode is seeded, so a candidate's cost is reproducible.
+    assert evaluate(res.history[0].omega) == res.history[0].cost
