@@ -1,0 +1,178 @@
+"""GNN dynamics throughput: 64 graphs per forward, presets local and paper (issue 3).
+
+``python -m benchmarks.gnn --json`` prints one JSON line per (preset, ω, dtype, threads):
+ms_per_forward (the network over 64 graphs, in the chunks GNNDynamics uses), gflops_per_s of its
+matmuls, matmul_gflops_per_s (a dense square matmul of the same dtype, same threads, same run) and
+ms_per_step (a whole GNNDynamics rollout step: contacts, features, forward, integration), then one
+``gnn_ratio`` line per preset (full over minimal forward time at the preset's inference dtype).
+Models are untrained (timing does not depend on the weights); graphs are built from the tree's
+rest pose with the capsule touching a branch, so contact edges are present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from qgmg import config as C
+from qgmg.graph import make_graph, make_resolution
+from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+from qgmg.sim.state import State
+from qgmg.sim.tree import make_tree
+
+GRAPHS = 64
+MATMUL_N = 1024
+
+
+def _best(fn, repeats: int, min_time: float) -> float:
+    """Smallest wall time of ``fn`` over ``repeats`` calls (and at least ``min_time`` seconds)."""
+    fn()
+    best, spent, n = float("inf"), 0.0, 0
+    while n < repeats or spent < min_time:
+        t = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t
+        best, spent, n = min(best, dt), spent + dt, n + 1
+    return best
+
+
+def _omegas(k: int) -> dict[str, np.ndarray]:
+    half = np.zeros(k, np.int8)
+    half[::2] = 1
+    return {"full": np.ones(k, np.int8), "half": half, "minimal": np.zeros(k, np.int8)}
+
+
+def _rest_state(tree, sim) -> State:
+    """The tree at rest, the capsule's surface touching a particle at 70% of the tree's height."""
+    p, h = tree.n_particles, sim.velocity_history
+    free = np.flatnonzero(~tree.pinned)
+    target = free[np.argsort(tree.rest[free, 2])[int(0.7 * len(free))]]
+    ee = tree.rest[target] + np.array([0.0, -sim.capsule_radius, 0.0], np.float32)
+    rng = np.random.default_rng(0)
+    return State(
+        pos=tree.rest[None],
+        vel=np.zeros((1, p, 3)),
+        ee_pos=ee[None],
+        ee_hist=rng.normal(0, 0.01, (1, h, 3)),
+        vel_hist=rng.normal(0, 0.01, (1, p, h, 3)),
+    )
+
+
+def bench_preset(
+    name: str, threads: list[int], repeats: int, min_time: float, overrides: list[str] | None = None
+) -> list[dict]:
+    """Rows for one preset (with optional ``section.key=value`` overrides)."""
+    cfg = C.preset(name, overrides or None)
+    tree = make_tree(cfg.tree)
+    res = make_resolution(tree, cfg.graph)
+    torch.manual_seed(0)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).eval()
+    state = _rest_state(tree, cfg.sim)
+    rows = []
+    for dtype_name in ("fp32", "bf16"):
+        dtype = torch.float32 if dtype_name == "fp32" else torch.bfloat16
+        dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=dtype_name == "bf16")
+        net = dyn.model  # the model as GNNDynamics runs it (bf16 network for bf16)
+        a = torch.randn(MATMUL_N, MATMUL_N, dtype=dtype)
+        b = torch.randn(MATMUL_N, MATMUL_N, dtype=dtype)
+        for om_name, om in _omegas(tree.n_segments).items():
+            v = res.n_vertices(om)
+            chunk = min(dyn.chunk_for(v), GRAPHS)
+            graphs = []
+            for c0 in range(0, GRAPHS, chunk):
+                n = min(chunk, GRAPHS - c0)
+                batch = dyn.builder.repeated(om, n)
+                pos, vel = dyn.builder.state_rows(batch, state)
+                act = torch.full((n, 3), 0.5 * cfg.sim.max_action)
+                graphs.append(make_graph(batch, pos, vel, act, *dyn.geometry))
+            n_nodes = sum(g.nodes.shape[0] for g in graphs)
+            n_edges = sum(g.edges.shape[0] for g in graphs)
+            flops = sum(
+                model.net.flops(g.nodes.shape[0], g.edges.shape[0], g.batch.n_graphs)
+                for g in graphs
+            )
+            actions = torch.zeros(GRAPHS, 4, 3)
+
+            def forward(graphs=graphs, net=net):
+                for g in graphs:
+                    net.net_output(g)
+
+            for th in threads:
+                torch.set_num_threads(th)
+                with torch.inference_mode():
+                    t_mm = _best(lambda: a @ b, repeats, min_time / 4)
+                    t_fw = _best(forward, repeats, min_time)
+                    t_mm = min(t_mm, _best(lambda: a @ b, repeats, min_time / 4))
+                t_step = _best(lambda d=dyn, o=om: d.rollout(state, o, actions), 1, 0.0) / 4
+                rows.append(
+                    {
+                        "bench": "gnn",
+                        "preset": name,
+                        "omega": om_name,
+                        "dtype": dtype_name,
+                        "threads": th,
+                        "vertices": v,
+                        "graph_nodes": n_nodes,
+                        "graph_edges": n_edges,
+                        "chunk_graphs": chunk,
+                        "ms_per_forward": round(t_fw * 1e3, 3),
+                        "gflops_per_s": round(flops / t_fw / 1e9, 1),
+                        "matmul_gflops_per_s": round(2 * MATMUL_N**3 / t_mm / 1e9, 1),
+                        "ms_per_step": round(t_step * 1e3, 3),
+                    }
+                )
+    return rows
+
+
+def ratio_rows(rows: list[dict]) -> list[dict]:
+    """Full over minimal forward time per preset, at its inference dtype and the most threads."""
+    out = []
+    for name in dict.fromkeys(r["preset"] for r in rows):
+        dtype = "bf16" if C.preset(name).model.bf16 else "fp32"
+        th = max(r["threads"] for r in rows if r["preset"] == name)
+        t = {
+            r["omega"]: r["ms_per_forward"]
+            for r in rows
+            if r["preset"] == name and r["dtype"] == dtype and r["threads"] == th
+        }
+        out.append(
+            {
+                "bench": "gnn_ratio",
+                "preset": name,
+                "dtype": dtype,
+                "threads": th,
+                "full_over_minimal": round(t["full"] / t["minimal"], 2),
+            }
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print its lines."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print JSON lines (default: a table)")
+    ap.add_argument("--presets", default="local,paper", help="comma-separated presets")
+    ap.add_argument("--threads", default="1,2", help="comma-separated thread counts")
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per figure (min taken)")
+    ap.add_argument("--min-time", type=float, default=0.5, help="seconds per figure at least")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args(argv)
+    threads = [int(t) for t in args.threads.split(",")]
+    rows = []
+    for name in args.presets.split(","):
+        rows += bench_preset(name, threads, args.repeats, args.min_time, args.overrides)
+    rows += ratio_rows(rows)
+    for r in rows:
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print("  ".join(f"{k}={v}" for k, v in r.items() if k != "bench"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

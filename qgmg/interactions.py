@@ -1,0 +1,197 @@
+"""Random interactions (s_t, a_t, s_t+1, ω) from a batched World, for dynamics training.
+
+A trajectory, like the paper's query sampler, picks a free target particle and a random direction,
+starts the capsule a small gap behind the target clear of the whole tree, approaches, and pushes
+on in a turned direction at a random speed; with some probability it backs off from a random step
+on so the branch swings back; every step gets Gaussian jitter like MPPI's samples. A shard stores
+whole trajectories (consecutive states, so velocity histories are real) of only the particles that
+can ever be a vertex (``Resolution.candidates``), plus a random ω per sample. Envs that go unstable
+are dropped and counted.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from qgmg.config import Config, InteractionsConfig, SimConfig
+from qgmg.graph import Resolution, capsule_axis
+
+# Layout version of the arrays below (saved with every model trained on them).
+SCHEMA_VERSION = 1
+KEYS = ("particles", "pos", "vel_hist0", "ee_pos", "ee_hist0", "actions", "omega")
+
+
+def axis_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, half: float):
+    """Distance of each point (N, 3) to the capsule axis segment ``centre ± half * axis``."""
+    d = points - centre
+    t = np.clip(d @ axis, -half, half)
+    return np.linalg.norm(d - t[:, None] * axis, axis=1)
+
+
+def _standoff(target: np.ndarray, d: np.ndarray, axis: np.ndarray, half: float, reach: float):
+    """L such that the capsule centred at target - L d has its axis ``reach`` from the target.
+
+    The distance grows monotonically with L, so bisection finds it.
+    """
+    lo, hi = 0.0, reach + half + 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if axis_distance(target[None], target - mid * d, axis, half)[0] < reach:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _turn(d: np.ndarray, max_deg: float, rng: np.random.Generator) -> np.ndarray:
+    perp = rng.standard_normal(3)
+    perp -= (perp @ d) * d
+    n = np.linalg.norm(perp)
+    if n < 1e-9:
+        return d
+    ang = np.deg2rad(rng.uniform(0.0, max_deg))
+    return _unit(np.cos(ang) * d + np.sin(ang) * perp / n)
+
+
+def plan_push(
+    tree: Any, sim: SimConfig, icfg: InteractionsConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A clear capsule start (3,) and the trajectory's actions (T, 3); None if no clear start."""
+    if icfg.start_gap_min > icfg.start_gap_max:
+        raise ValueError("interactions.start_gap_min must be <= interactions.start_gap_max")
+    if icfg.push_speed_min > icfg.push_speed_max:
+        raise ValueError("interactions.push_speed_min must be <= interactions.push_speed_max")
+    rest = np.asarray(tree.rest, dtype=np.float64)
+    free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
+    if free.size == 0:
+        raise ValueError("the tree has no free (unpinned) particle to push")
+    axis = capsule_axis(sim).astype(np.float64)
+    half, radius, amax = sim.capsule_half_length, sim.capsule_radius, sim.max_action
+    steps = icfg.steps_per_trajectory
+    for _ in range(icfg.max_start_tries):
+        target = rest[int(rng.choice(free))]
+        d = _unit(rng.standard_normal(3))
+        gap = rng.uniform(icfg.start_gap_min, icfg.start_gap_max)
+        start = target - _standoff(target, d, axis, half, radius + gap) * d
+        low = start[2] - half * abs(axis[2]) - radius
+        if low < 0 or axis_distance(rest, start, axis, half).min() < radius + icfg.start_clearance:
+            continue
+        speed = icfg.approach_speed * amax
+        n_app = int(np.clip(np.ceil(gap / speed), 1, max(steps // 2, 1)))
+        push = _turn(d, icfg.push_turn_deg, rng)
+        n_push = steps - n_app
+        p_speed = rng.uniform(icfg.push_speed_min, icfg.push_speed_max) * amax
+        acts = np.concatenate(
+            [np.tile(d * gap / n_app, (n_app, 1)), np.tile(push * p_speed, (n_push, 1))]
+        )
+        if n_push > 1 and rng.uniform() < icfg.release_prob:
+            t0 = int(rng.integers(max(n_app, int(icfg.release_after_min * steps)), steps))
+            acts[t0:] = -push * p_speed * rng.uniform(0.0, 1.0)
+        acts += rng.normal(0.0, icfg.action_noise, size=acts.shape)
+        return start.astype(np.float32), np.clip(acts, -amax, amax).astype(np.float32)
+    return None
+
+
+def random_omegas(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """(n, K) int8 resolutions: per sample p ~ U(0, 1), then ω_k ~ Bernoulli(p).
+
+    A per-sample p spreads the data over every vertex count, from minimal to full, instead of
+    concentrating it around K/2 full segments as a fair coin per segment would.
+    """
+    p = rng.uniform(size=(n, 1))
+    return (rng.uniform(size=(n, k)) < p).astype(np.int8)
+
+
+def collect_interactions(
+    world: Any, resolution: Resolution, cfg: Config, rng: np.random.Generator, n_trajectories: int
+) -> dict[str, np.ndarray]:
+    """Run ``n_trajectories`` random pushes in ``world`` (batches of world.batch); a shard's arrays.
+
+    Returns ``particles`` (M,), ``pos`` (N, T+1, M, 3), ``vel_hist0`` (N, M, H, 3) and
+    ``ee_hist0`` (N, H, 3) (the initial histories, m/s as in State), ``ee_pos`` (N, T+1, 3),
+    ``actions`` (N, T, 3) as applied (clipped), ``omega`` (N, T, K) int8, and the counts
+    ``n_unstable`` and ``n_no_start`` of dropped trajectories (0-d int64).
+    """
+    if n_trajectories < 1:
+        raise ValueError(f"n_trajectories must be >= 1, got {n_trajectories}")
+    icfg, sim = cfg.interactions, world.cfg
+    tree = world.tree
+    if resolution.n_segments != tree.n_segments:
+        raise ValueError(
+            f"resolution has K={resolution.n_segments}, the world's tree K={tree.n_segments}"
+        )
+    parts = resolution.candidates()
+    steps = icfg.steps_per_trajectory
+    b = world.batch
+    kept: dict[str, list[np.ndarray]] = {k: [] for k in KEYS if k not in ("particles", "omega")}
+    n_unstable = n_no_start = 0
+    done = 0
+    while done < n_trajectories:
+        want = min(b, n_trajectories - done)
+        done += want
+        plans = [plan_push(tree, sim, icfg, rng) for _ in range(want)]
+        n_no_start += sum(p is None for p in plans)
+        plans = [p for p in plans if p is not None]
+        want = len(plans)
+        if want == 0:
+            continue
+        # Envs beyond this round's trajectories idle at the first start; their data is dropped.
+        starts = np.stack([p[0] for p in plans] + [plans[0][0]] * (b - want))
+        acts = np.stack([p[1] for p in plans] + [np.zeros((steps, 3), np.float32)] * (b - want))
+        world.reset(starts)
+        s0 = world.get_state()
+        pos = np.empty((b, steps + 1, parts.size, 3), np.float32)
+        ee = np.empty((b, steps + 1, 3), np.float32)
+        pos[:, 0], ee[:, 0] = s0.pos[:, parts], s0.ee_pos
+        for t in range(steps):
+            world.step(acts[:, t])
+            st = world.get_state()
+            pos[:, t + 1], ee[:, t + 1] = st.pos[:, parts], st.ee_pos
+        ok = ~world.unstable()[:want] & np.isfinite(pos[:want]).all(axis=(1, 2, 3))
+        n_unstable += int((~ok).sum())
+        kept["pos"].append(pos[:want][ok])
+        kept["ee_pos"].append(ee[:want][ok])
+        kept["vel_hist0"].append(s0.vel_hist[:want][ok][:, parts])
+        kept["ee_hist0"].append(s0.ee_hist[:want][ok])
+        kept["actions"].append(np.clip(acts[:want][ok], -sim.max_action, sim.max_action))
+    if not kept["pos"]:
+        raise ValueError("no trajectory had a collision-free capsule start; check the geometry")
+    out = {k: np.concatenate(v) for k, v in kept.items()}
+    n = len(out["pos"])
+    out["omega"] = random_omegas(rng, n * steps, tree.n_segments).reshape(n, steps, -1)
+    out["particles"] = parts
+    out["n_unstable"] = np.array(n_unstable, dtype=np.int64)
+    out["n_no_start"] = np.array(n_no_start, dtype=np.int64)
+    return out
+
+
+def check_shard(arrays: dict[str, np.ndarray]) -> tuple[int, int]:
+    """Validate a shard's keys and shapes; returns (trajectories N, steps T)."""
+    missing = [k for k in KEYS if k not in arrays]
+    if missing:
+        raise ValueError(f"interaction shard is missing arrays {missing}; expected {list(KEYS)}")
+    pos = arrays["pos"]
+    if pos.ndim != 4 or pos.shape[3] != 3:
+        raise ValueError(f"shard pos must be (N, T+1, M, 3), got {pos.shape}")
+    n, t1, m, _ = pos.shape
+    t, h = t1 - 1, arrays["ee_hist0"].shape[1] if arrays["ee_hist0"].ndim == 3 else -1
+    expected = {
+        "particles": (m,),
+        "vel_hist0": (n, m, h, 3),
+        "ee_pos": (n, t1, 3),
+        "ee_hist0": (n, h, 3),
+        "actions": (n, t, 3),
+    }
+    for k, shape in expected.items():
+        if arrays[k].shape != shape:
+            raise ValueError(f"shard {k} has shape {arrays[k].shape}; expected {shape}")
+    om = arrays["omega"]
+    if om.ndim != 3 or om.shape[:2] != (n, t):
+        raise ValueError(f"shard omega must be (N, T, K) = ({n}, {t}, K), got {om.shape}")
+    return n, t

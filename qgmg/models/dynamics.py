@@ -1,0 +1,269 @@
+"""The GNN dynamics model f̂(z_t, a_t): normalised per-vertex accelerations, integrated.
+
+Units are per control step: velocity = displacement per step, acceleration = change of that per
+step. One step is semi-implicit Euler, ``v' = v + a, x' = x + v'``; the effector vertex moves by the
+(clipped) action exactly and pinned vertices stay. ``GNNDynamics`` is the planner's Dynamics: one
+graph per (state, ω), replicated to S graphs in flat batches, one forward per horizon step.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from qgmg.config import GraphConfig, ModelConfig, SimConfig
+from qgmg.graph import (
+    EDGE_FEATURES,
+    Graph,
+    GraphBatch,
+    GraphBuilder,
+    Resolution,
+    check_omega,
+    global_feature_size,
+    make_graph,
+    node_feature_size,
+    rest_graph,
+)
+from qgmg.models.gnn import EncodeProcessDecode
+
+
+class Normalizer(nn.Module):
+    """Feature-wise ``(x - mean) / std`` with stats kept as buffers (saved in the state dict)."""
+
+    def __init__(self, size: int, eps: float) -> None:
+        super().__init__()
+        self.eps = float(eps)
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("std", torch.ones(size))
+
+    def set(self, mean: np.ndarray | torch.Tensor, std: np.ndarray | torch.Tensor) -> None:
+        """Install stats; std is floored at ``eps`` so constant features stay finite."""
+        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(self.mean.shape)
+        std = torch.as_tensor(std, dtype=torch.float32).reshape(self.std.shape)
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()):
+            raise ValueError("normalisation stats must be finite")
+        self.mean.copy_(mean)
+        self.std.copy_(std.clamp_min(self.eps))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, y: torch.Tensor) -> torch.Tensor:
+        """Back from normalised units."""
+        return y * self.std + self.mean
+
+
+class RunningStats:
+    """Float64 running mean/std over rows, for normalisation stats from training data."""
+
+    def __init__(self, size: int) -> None:
+        self.n = 0
+        self.s = np.zeros(size)
+        self.ss = np.zeros(size)
+
+    def add(self, x: torch.Tensor | np.ndarray) -> None:
+        """Accumulate rows (n, size)."""
+        x = np.asarray(torch.as_tensor(x).detach().cpu(), dtype=np.float64)
+        self.n += len(x)
+        self.s += x.sum(0)
+        self.ss += (x * x).sum(0)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, std); ValueError if nothing was added."""
+        if self.n == 0:
+            raise ValueError("no rows were added to compute normalisation stats from")
+        mean = self.s / self.n
+        return mean, np.sqrt(np.maximum(self.ss / self.n - mean * mean, 0.0))
+
+
+class DynamicsModel(nn.Module):
+    """The Encode-Process-Decode core with input/target normalisation for graph dynamics."""
+
+    def __init__(self, model_cfg: ModelConfig, graph_cfg: GraphConfig, n_segments: int) -> None:
+        super().__init__()
+        self.model_cfg = model_cfg
+        self.graph_cfg = graph_cfg
+        self.n_segments = int(n_segments)
+        node_in = node_feature_size(self.n_segments, graph_cfg.velocity_history)
+        eps = model_cfg.norm_eps
+        self.node_norm = Normalizer(node_in, eps)
+        self.edge_norm = Normalizer(EDGE_FEATURES, eps)
+        self.target_norm = Normalizer(3, eps)
+        glob_in = global_feature_size(graph_cfg.velocity_history)
+        self.global_norm = Normalizer(glob_in, eps)
+        self.net = EncodeProcessDecode.from_config(model_cfg, node_in, EDGE_FEATURES, 3, glob_in)
+
+    def _net(self, nodes, edges, senders, receivers, globals_, node_graph) -> torch.Tensor:
+        dtype = self.net.node_enc.first[0].weight.dtype
+        out = self.net(
+            self.node_norm(nodes).to(dtype),
+            self.edge_norm(edges).to(dtype),
+            senders,
+            receivers,
+            self.global_norm(globals_).to(dtype),
+            node_graph,
+        )
+        return out.float()
+
+    def net_output(self, graph: Graph) -> torch.Tensor:
+        """The network's raw output (N, 3) in float32; it runs in the dtype of its weights."""
+        g = graph
+        return self._net(g.nodes, g.edges, g.senders, g.receivers, g.globals, g.batch.node_graph)
+
+    def rest_output(self, batch: GraphBatch) -> torch.Tensor:
+        """The network's output (N, 3) on ``batch`` at rest (cache it per batch at inference)."""
+        return self.net_output(rest_graph(batch, self.graph_cfg.velocity_history))
+
+    def forward(self, graph: Graph, rest: torch.Tensor | None = None) -> torch.Tensor:
+        """Accelerations (N, 3) in units of the target scale, anchored at equilibrium.
+
+        The prediction is f(z) - f(z_rest): exactly zero at the rest pose (which is an equilibrium
+        of the tree), so near-static vertices -- most of them at any time -- are not given a
+        spurious acceleration of the size of the network's fitting error. ``rest`` is
+        ``rest_output(graph.batch)`` if precomputed (inference); otherwise (training) the graph
+        and its rest twin go through the network as one flat batch of twice the graphs.
+        """
+        if rest is not None:
+            return self.net_output(graph) - rest
+        r = rest_graph(graph.batch, self.graph_cfg.velocity_history)
+        n, ng = graph.nodes.shape[0], graph.batch.n_graphs
+        both = self._net(
+            torch.cat([graph.nodes, r.nodes]),
+            torch.cat([graph.edges, r.edges]),
+            torch.cat([graph.senders, r.senders + n]),
+            torch.cat([graph.receivers, r.receivers + n]),
+            torch.cat([graph.globals, r.globals]),
+            torch.cat([graph.batch.node_graph, graph.batch.node_graph + ng]),
+        )
+        return both[:n] - both[n:]
+
+    def to_bf16(self) -> DynamicsModel:
+        """A copy for inference whose network runs in bfloat16 (normalisers stay float32).
+
+        Casting the weights once beats autocast, which re-casts every weight on every call and
+        cannot use the fused linear+ReLU kernels (they need matching input and weight dtypes).
+        """
+        twin = copy.deepcopy(self)
+        twin.net.to(torch.bfloat16)
+        return twin.eval()
+
+    def set_stats(
+        self, node: RunningStats, edge: RunningStats, glob: RunningStats, target: RunningStats
+    ) -> None:
+        """Install normalisation stats accumulated from training data."""
+        self.node_norm.set(*node.result())
+        self.edge_norm.set(*edge.result())
+        self.global_norm.set(*glob.result())
+        # Targets are scaled, not centred: zero acceleration must stay zero (see forward).
+        mean, std = target.result()
+        self.target_norm.set(np.zeros(3), np.sqrt(mean * mean + std * std))
+
+
+def integrate(
+    batch: GraphBatch, pos: torch.Tensor, vel: torch.Tensor, accel: torch.Tensor, action
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Semi-implicit Euler per step; effector rows follow ``action`` (G, 3), pinned rows stay."""
+    v = (vel[:, 0] + accel) * batch.free.unsqueeze(1).to(pos.dtype)
+    v = v.index_copy(0, batch.effector, action.to(v.dtype))
+    return pos + v, torch.cat([v.unsqueeze(1), vel[:, :-1]], 1)
+
+
+def step(
+    model: DynamicsModel,
+    batch: GraphBatch,
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    action: torch.Tensor,
+    geometry: tuple[np.ndarray, float, float],
+    rest: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One model step of a flat batch: features (contacts rebuilt), forward, integrate.
+
+    ``rest`` is ``model.rest_output(batch)``, computed once per batch and reused every step.
+    """
+    axis, half_length, radius = geometry
+    graph = make_graph(batch, pos, vel, action, axis, half_length, radius)
+    accel = model.target_norm.inverse(model(graph, rest))
+    return integrate(batch, pos, vel, accel, action)
+
+
+class GNNDynamics:
+    """The learned dynamics behind the planner's Dynamics interface (``rollout``)."""
+
+    def __init__(
+        self,
+        model: DynamicsModel,
+        resolution: Resolution,
+        sim_cfg: SimConfig,
+        tree: Any,
+        device: str | torch.device | None = None,
+        bf16: bool | None = None,
+        chunk_graphs: int | None = None,
+    ) -> None:
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        self.bf16 = model.model_cfg.bf16 if bf16 is None else bool(bf16)
+        self.model = (model.to_bf16() if self.bf16 else model).to(self.device).eval()
+        self.builder = GraphBuilder(tree, resolution, model.graph_cfg, sim_cfg)
+        self.resolution = resolution
+        self.chunk = int(model.model_cfg.chunk_graphs if chunk_graphs is None else chunk_graphs)
+        if self.chunk < 1:
+            raise ValueError(f"chunk_graphs must be >= 1, got {self.chunk}")
+        self.max_action = float(sim_cfg.max_action)
+        b = self.builder
+        self.geometry = (b.axis, b.half_length, b.contact_radius)
+        self._batches: dict[tuple[bytes, int], tuple[GraphBatch, torch.Tensor]] = {}
+
+    def chunk_for(self, n_vertices: int) -> int:
+        """Graphs per forward: ``chunk_graphs`` full-resolution graphs' worth of vertices.
+
+        Chunks keep the large edge tensors in cache; smaller graphs get proportionally more per
+        chunk, so a minimal graph is not paying per-call overhead 8 graphs at a time.
+        """
+        n_full = self.resolution.n_vertices(np.ones(self.builder.n_segments, np.int8))
+        return max(1, int(round(self.chunk * n_full / max(n_vertices, 1))))
+
+    def _batch(self, omega: np.ndarray, n: int) -> tuple[GraphBatch, torch.Tensor]:
+        """``n`` copies of ω's graph on the device, and the model's output at rest (cached)."""
+        key = (omega.tobytes(), n)
+        hit = self._batches.get(key)
+        if hit is None:
+            batch = self.builder.repeated(omega, n).to(self.device)
+            with torch.inference_mode():
+                hit = (batch, self.model.rest_output(batch))
+            self._batches[key] = hit
+        return hit
+
+    def rollout(self, state: Any, omega: Any, actions: torch.Tensor):
+        """Predicted vertex positions (S, H, V, 3) of S action sequences from a B=1 state."""
+        from qgmg.planning.dynamics import Rollout, check_actions
+
+        om = check_omega(omega, self.builder.n_segments)
+        check_actions(actions)
+        if len(state) != 1:
+            raise ValueError(f"GNNDynamics.rollout: expected a B=1 state, got B={len(state)}")
+        s, h = actions.shape[:2]
+        topo = self.builder.topology(om)
+        v = topo.n_vertices
+        acts = actions.to(self.device, torch.float32).clamp(-self.max_action, self.max_action)
+        out = torch.empty(s, h, v, 3, dtype=torch.float32, device=self.device)
+        one = self.builder.repeated(om, 1)
+        pos1, vel1 = self.builder.state_rows(one, state)
+        pos1, vel1 = pos1.to(self.device), vel1.to(self.device)
+        with torch.inference_mode():
+            chunk = self.chunk_for(v)
+            for c0 in range(0, s, chunk):
+                n = min(chunk, s - c0)
+                batch, rest = self._batch(om, n)
+                pos = pos1.repeat(n, 1)
+                vel = vel1.repeat(n, 1, 1)
+                for t in range(h):
+                    act = acts[c0 : c0 + n, t]
+                    pos, vel = step(self.model, batch, pos, vel, act, self.geometry, rest)
+                    out[c0 : c0 + n, t] = pos.index_select(0, batch.objects).view(n, v, 3)
+        return Rollout(positions=out.cpu(), particles=topo.particles.copy())

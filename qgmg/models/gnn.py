@@ -1,0 +1,267 @@
+"""The one Encode-Process-Decode graph network core (plain torch, no graph library).
+
+A flat batch of graphs is given as node features (V, Fn), edge features (E, Fe), and int64
+``senders``/``receivers`` (E,) into the node rows; an optional global feature per graph (G, Fg)
+reaches nodes and edges through ``node_graph`` (V,). The same core serves the dynamics model
+(out_dim = 3 accelerations) and the diffusion generator (out_dim = 1, the timestep embedding as
+the global).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from qgmg.config import ModelConfig
+
+
+def _fused_linear_relu_available() -> bool:
+    """Whether oneDNN's fused linear+bias+ReLU is in this torch build (CPU inference only)."""
+    try:
+        x = torch.ones(2, 2)
+        torch.ops.mkldnn._linear_pointwise(x, torch.eye(2), torch.zeros(2), "relu", [], "")
+        return True
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_FUSED = _fused_linear_relu_available()
+
+
+def linear_relu(x: torch.Tensor, lin: nn.Linear) -> torch.Tensor:
+    """ReLU(lin(x)); in CPU inference one fused oneDNN call (bf16: ~2x faster than two passes)."""
+    if (
+        _FUSED
+        and not torch.is_grad_enabled()
+        and x.device.type == "cpu"
+        and x.dtype == lin.weight.dtype
+        and lin.bias is not None
+    ):
+        return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, "relu", [], "")
+    return torch.relu_(lin(x))
+
+
+class MLP(nn.Module):
+    """``layers`` fully connected layers, ReLU between, optional LayerNorm on the output.
+
+    The input may be a concatenation of parts, some gathered by an index (``[a, b[idx], ...]``).
+    The first layer is applied part by part, ``W [a, b[idx]] = W_a a + (W_b b)[idx]``: projecting
+    node latents *before* gathering them onto edges costs V instead of E rows of matmul and never
+    materialises the concatenation. Gathered parts are summed first and the direct parts
+    accumulate into them in place (``addmm_``); the bias sits on the first of them, so in an
+    edge MLP it is added on V node rows rather than E edge rows.
+    """
+
+    def __init__(
+        self,
+        part_dims: list[int],
+        width: int,
+        out_dim: int,
+        layers: int,
+        layer_norm: bool,
+        gathered: list[bool] | None = None,
+    ) -> None:
+        super().__init__()
+        if layers < 1:
+            raise ValueError(f"an MLP needs layers >= 1, got {layers}")
+        gathered = gathered or [False] * len(part_dims)
+        first_out = width if layers > 1 else out_dim
+        self.order = sorted(range(len(part_dims)), key=lambda i: not gathered[i])
+        self.first = nn.ModuleList(
+            [nn.Linear(d, first_out, bias=(i == self.order[0])) for i, d in enumerate(part_dims)]
+        )
+        dims = [width] * (layers - 1) + [out_dim]
+        self.hidden = nn.ModuleList([nn.Linear(dims[i], dims[i + 1]) for i in range(layers - 1)])
+        self.norm = nn.LayerNorm(out_dim) if layer_norm else None
+
+    def forward(self, *parts: torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]):
+        """Apply to one tensor, or to (tensor, gather index or None) parts of a concatenation."""
+        y = None
+        for i in self.order:
+            x, idx = parts[i] if isinstance(parts[i], tuple) else (parts[i], None)
+            lin = self.first[i]
+            if idx is not None:
+                p = lin(x).index_select(0, idx)
+                y = p if y is None else y.add_(p)
+            elif y is None:
+                y = lin(x)
+            else:
+                # In-place ops are not autocast-aware: match y's dtype by hand.
+                y = y.addmm_(x.to(y.dtype), lin.weight.t().to(y.dtype))
+        if self.hidden:
+            y = torch.relu_(y)
+            for lin in self.hidden[:-1]:
+                y = linear_relu(y, lin)
+            y = self.hidden[-1](y)
+        return self.norm(y) if self.norm is not None else y
+
+
+class _ProcessorStep(nn.Module):
+    """One message-passing step with its own weights; residual edge, node (and global) updates.
+
+    Edges see [e, h_sender, h_receiver, u]; nodes see [h, sum of incoming e, u]; with
+    ``global_update`` the global latent u then takes in the mean node latent of its graph, so
+    from the next step on information crosses a whole graph at once instead of one hop a step.
+    """
+
+    def __init__(self, latent: int, layers: int, with_global: bool, global_update: bool) -> None:
+        super().__init__()
+        g = [True] if with_global else []
+        n = len(g)
+        self.edge = MLP([latent] * (3 + n), latent, latent, layers, True, [False, True, True] + g)
+        self.node = MLP([latent] * (2 + n), latent, latent, layers, True, [False, False] + g)
+        self.glob = MLP([latent, latent], latent, latent, layers, True) if global_update else None
+
+    def forward(
+        self,
+        h: torch.Tensor,
+        e: torch.Tensor,
+        senders: torch.Tensor,
+        receivers: torch.Tensor,
+        g: torch.Tensor | None,
+        node_graph: torch.Tensor | None,
+        edge_graph: torch.Tensor | None,
+        inv_count: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        eparts = [(e, None), (h, senders), (h, receivers)]
+        if g is not None:
+            eparts.append((g, edge_graph))
+        e = e + self.edge(*eparts)
+        agg = torch.zeros_like(h).index_add_(0, receivers, e)
+        nparts = [(h, None), (agg, None)]
+        if g is not None:
+            nparts.append((g, node_graph))
+        h = h + self.node(*nparts)
+        if self.glob is not None:
+            mean = torch.zeros_like(g).index_add_(0, node_graph, h) * inv_count
+            g = g + self.glob(g, mean)
+        return h, e, g
+
+
+class EncodeProcessDecode(nn.Module):
+    """Encode -> ``mp_steps`` processor steps (separate weights) -> per-node decoder."""
+
+    def __init__(
+        self,
+        node_in: int,
+        edge_in: int,
+        out_dim: int,
+        latent: int,
+        mp_steps: int,
+        mlp_layers: int,
+        global_in: int = 0,
+        global_update: bool = False,
+    ) -> None:
+        super().__init__()
+        for name, v, lo in (
+            ("node_in", node_in, 1),
+            ("edge_in", edge_in, 1),
+            ("out_dim", out_dim, 1),
+            ("latent", latent, 1),
+            ("mp_steps", mp_steps, 1),
+            ("mlp_layers", mlp_layers, 1),
+            ("global_in", global_in, 0),
+        ):
+            if int(v) != v or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        if global_update and not global_in:
+            raise ValueError("global_update needs global inputs: global_in must be >= 1")
+        self.dims = dict(
+            node_in=node_in,
+            edge_in=edge_in,
+            out_dim=out_dim,
+            latent=latent,
+            mp_steps=mp_steps,
+            mlp_layers=mlp_layers,
+            global_in=global_in,
+            global_update=int(bool(global_update)),
+        )
+        self.node_enc = MLP([node_in], latent, latent, mlp_layers, layer_norm=True)
+        self.edge_enc = MLP([edge_in], latent, latent, mlp_layers, layer_norm=True)
+        self.global_enc = (
+            MLP([global_in], latent, latent, mlp_layers, layer_norm=True) if global_in else None
+        )
+        # The last step's global update would have no reader: it is left out.
+        self.steps = nn.ModuleList(
+            [
+                _ProcessorStep(
+                    latent, mlp_layers, global_in > 0, global_update and i < mp_steps - 1
+                )
+                for i in range(mp_steps)
+            ]
+        )
+        self.decoder = MLP([latent], latent, out_dim, mlp_layers, layer_norm=False)
+
+    @classmethod
+    def from_config(
+        cls, cfg: ModelConfig, node_in: int, edge_in: int, out_dim: int, global_in: int = 0
+    ) -> EncodeProcessDecode:
+        """The core sized by a ``ModelConfig`` (latent width, steps, MLP depth, global update)."""
+        return cls(
+            node_in,
+            edge_in,
+            out_dim,
+            cfg.latent,
+            cfg.mp_steps,
+            cfg.mlp_layers,
+            global_in,
+            global_update=bool(global_in) and cfg.global_update,
+        )
+
+    def forward(
+        self,
+        nodes: torch.Tensor,
+        edges: torch.Tensor,
+        senders: torch.Tensor,
+        receivers: torch.Tensor,
+        globals_: torch.Tensor | None = None,
+        node_graph: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Per-node outputs (V, out_dim) of a flat batch of graphs."""
+        d = self.dims
+        if nodes.ndim != 2 or nodes.shape[1] != d["node_in"]:
+            raise ValueError(f"nodes must be (V, {d['node_in']}), got {tuple(nodes.shape)}")
+        if edges.ndim != 2 or edges.shape[1] != d["edge_in"]:
+            raise ValueError(f"edges must be (E, {d['edge_in']}), got {tuple(edges.shape)}")
+        if senders.shape != (edges.shape[0],) or receivers.shape != (edges.shape[0],):
+            raise ValueError("senders and receivers must be (E,) like the edge rows")
+        g = edge_graph = inv_count = None
+        if self.global_enc is not None:
+            if globals_ is None or node_graph is None:
+                raise ValueError("this core has global inputs: pass globals_ and node_graph")
+            if globals_.ndim != 2 or globals_.shape[1] != d["global_in"]:
+                raise ValueError(f"globals_ must be (G, {d['global_in']})")
+            g = self.global_enc(globals_)
+            edge_graph = node_graph.index_select(0, receivers)
+            if d["global_update"]:
+                count = torch.bincount(node_graph, minlength=len(globals_)).clamp_min(1)
+                inv_count = (1.0 / count.to(g.dtype)).unsqueeze(1)
+        h = self.node_enc(nodes)
+        e = self.edge_enc(edges)
+        for step in self.steps:
+            h, e, g = step(h, e, senders, receivers, g, node_graph, edge_graph, inv_count)
+        return self.decoder(h)
+
+    def flops(self, n_nodes: int, n_edges: int, n_graphs: int = 1) -> int:
+        """Multiply-add FLOPs (2 per MAC) of the matmuls of one forward, for throughput figures."""
+        d = self.dims
+        lat, layers = d["latent"], d["mlp_layers"]
+
+        def mlp_macs(rows: int, in_dim: int, out_dim: int) -> int:
+            dims = [in_dim] + [lat] * (layers - 1) + [out_dim]
+            return rows * sum(dims[i] * dims[i + 1] for i in range(layers))
+
+        macs = mlp_macs(n_nodes, d["node_in"], lat) + mlp_macs(n_edges, d["edge_in"], lat)
+        macs += mlp_macs(n_nodes, lat, d["out_dim"])
+        with_g = 1 if d["global_in"] else 0
+        if with_g:
+            macs += mlp_macs(n_graphs, d["global_in"], lat)
+        hidden = (layers - 1) * lat * lat
+        per_step = n_edges * lat * lat + n_nodes * 2 * lat * lat  # edge first layer: e, h_s, h_r
+        per_step += n_edges * hidden
+        per_step += 2 * n_nodes * lat * lat + n_nodes * hidden  # node first layer: h, agg
+        per_step += with_g * 2 * n_graphs * lat * lat  # global parts of the first layers
+        macs += d["mp_steps"] * per_step
+        if d["global_update"]:
+            macs += (d["mp_steps"] - 1) * mlp_macs(n_graphs, 2 * lat, lat)
+        return 2 * macs

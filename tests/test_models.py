@@ -1,0 +1,334 @@
+"""The Encode-Process-Decode core: batching, permutation equivariance, locality of messages."""
+
+import numpy as np
+import pytest
+import torch
+
+from qgmg.models.gnn import EncodeProcessDecode
+
+
+def _random_graph(rng: np.random.Generator, n: int, e: int, fn: int, fe: int):
+    s = rng.integers(0, n, e)
+    r = rng.integers(0, n, e)
+    nodes = torch.tensor(rng.normal(size=(n, fn)), dtype=torch.float32)
+    edges = torch.tensor(rng.normal(size=(e, fe)), dtype=torch.float32)
+    return nodes, edges, torch.tensor(s), torch.tensor(r)
+
+
+def _net(mp_steps=3, global_in=0, seed=0):
+    torch.manual_seed(seed)
+    return EncodeProcessDecode(
+        5, 4, 3, latent=16, mp_steps=mp_steps, mlp_layers=3, global_in=global_in
+    ).eval()
+
+
+def test_batched_forward_equals_per_graph_forwards():
+    rng = np.random.default_rng(0)
+    net = _net(global_in=2)
+    graphs = [_random_graph(rng, n, e, 5, 4) for n, e in ((7, 20), (1, 0), (12, 40), (3, 6))]
+    glob = torch.tensor(rng.normal(size=(len(graphs), 2)), dtype=torch.float32)
+    with torch.no_grad():
+        singles = [
+            net(nd, ed, s, r, glob[i : i + 1], torch.zeros(len(nd), dtype=torch.long))
+            for i, (nd, ed, s, r) in enumerate(graphs)
+        ]
+        offs = np.cumsum([0] + [len(g[0]) for g in graphs])
+        nodes = torch.cat([g[0] for g in graphs])
+        edges = torch.cat([g[1] for g in graphs])
+        s = torch.cat([g[2] + int(o) for g, o in zip(graphs, offs)])
+        r = torch.cat([g[3] + int(o) for g, o in zip(graphs, offs)])
+        ng = torch.cat([torch.full((len(g[0]),), i) for i, g in enumerate(graphs)])
+        out = net(nodes, edges, s, r, glob, ng)
+    for i, single in enumerate(singles):
+        torch.testing.assert_close(out[offs[i] : offs[i + 1]], single, atol=1e-5, rtol=1e-5)
+
+
+def test_permuting_vertices_permutes_outputs():
+    rng = np.random.default_rng(1)
+    net = _net()
+    nodes, edges, s, r = _random_graph(rng, 30, 90, 5, 4)
+    perm = torch.tensor(rng.permutation(30))
+    inv = torch.argsort(perm)  # new index of each old vertex
+    eperm = torch.tensor(rng.permutation(90))
+    with torch.no_grad():
+        out = net(nodes, edges, s, r)
+        out_p = net(nodes[perm], edges[eperm], inv[s[eperm]], inv[r[eperm]])
+    torch.testing.assert_close(out_p, out[perm], atol=1e-5, rtol=1e-5)
+
+
+def _path_graph(n: int):
+    a = torch.arange(n - 1)
+    s = torch.cat([a, a + 1])
+    r = torch.cat([a + 1, a])
+    torch.manual_seed(3)
+    return torch.randn(n, 5), torch.randn(len(s), 4), s, r
+
+
+@pytest.mark.parametrize("mp_steps", [1, 2])
+def test_edge_messages_reach_exactly_mp_steps_hops(mp_steps):
+    # Path 0-1-2-3-4-5; perturb the input of edge 1->2. After one step only its receiver 2 moves;
+    # after two the edge's latent has been passed on to 2's other neighbour 3, not to 4 or 5.
+    net = _net(mp_steps=mp_steps)
+    nodes, edges, s, r = _path_graph(6)
+    k = int(torch.nonzero((s == 1) & (r == 2))[0])
+    edges2 = edges.clone()
+    edges2[k] += 1.0
+    with torch.no_grad():
+        diff = (net(nodes, edges2, s, r) - net(nodes, edges, s, r)).abs().sum(1)
+    changed = set(torch.nonzero(diff > 1e-6).flatten().tolist())
+    assert changed == ({2} if mp_steps == 1 else {1, 2, 3})
+
+
+def test_global_input_changes_outputs_and_is_required():
+    rng = np.random.default_rng(2)
+    net = _net(global_in=2)
+    nodes, edges, s, r = _random_graph(rng, 10, 30, 5, 4)
+    ng = torch.zeros(10, dtype=torch.long)
+    with torch.no_grad():
+        a = net(nodes, edges, s, r, torch.zeros(1, 2), ng)
+        b = net(nodes, edges, s, r, torch.ones(1, 2), ng)
+    assert (a - b).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="globals_"):
+        net(nodes, edges, s, r)
+
+
+def test_bad_shapes_raise_value_errors():
+    net = _net()
+    rng = np.random.default_rng(3)
+    nodes, edges, s, r = _random_graph(rng, 10, 30, 5, 4)
+    with pytest.raises(ValueError, match="nodes must be"):
+        net(nodes[:, :4], edges, s, r)
+    with pytest.raises(ValueError, match="edges must be"):
+        net(nodes, edges[:, :3], s, r)
+    with pytest.raises(ValueError, match="senders"):
+        net(nodes, edges, s[:5], r)
+    with pytest.raises(ValueError, match="latent"):
+        EncodeProcessDecode(5, 4, 3, latent=0, mp_steps=1, mlp_layers=1)
+
+
+def test_flops_grow_linearly_with_graph_size():
+    net = _net()
+    f1, f2 = net.flops(100, 400), net.flops(200, 800)
+    assert f2 == 2 * f1 and f1 > 0
+
+
+def test_fused_inference_path_matches_training_path():
+    rng = np.random.default_rng(4)
+    net = _net(global_in=2)
+    nodes, edges, s, r = _random_graph(rng, 40, 120, 5, 4)
+    glob, ng = torch.randn(1, 2), torch.zeros(40, dtype=torch.long)
+    train_out = net(nodes, edges, s, r, glob, ng)  # grad enabled: plain ops
+    with torch.inference_mode():
+        fast = net(nodes, edges, s, r, glob, ng)  # fused oneDNN linear+ReLU where available
+    torch.testing.assert_close(fast, train_out.detach(), atol=1e-5, rtol=1e-5)
+
+
+def test_global_update_reaches_across_the_graph_in_one_step():
+    # Path 0-1-...-9; perturb node 0. Two steps without a global update reach node 2; with it the
+    # global latent, updated after the first step, carries the change to every node.
+    n = 10
+    a = torch.arange(n - 1)
+    s, r = torch.cat([a, a + 1]), torch.cat([a + 1, a])
+    torch.manual_seed(0)
+    nodes, edges = torch.randn(n, 5), torch.randn(len(s), 4)
+    nodes2 = nodes.clone()
+    nodes2[0] += 1.0
+    glob, ng = torch.zeros(1, 2), torch.zeros(n, dtype=torch.long)
+    for update, expected in ((False, {0, 1, 2}), (True, set(range(n)))):
+        torch.manual_seed(1)
+        net = EncodeProcessDecode(5, 4, 3, 16, 2, 2, global_in=2, global_update=update).eval()
+        with torch.no_grad():
+            diff = (net(nodes2, edges, s, r, glob, ng) - net(nodes, edges, s, r, glob, ng)).abs()
+        assert set(torch.nonzero(diff.sum(1) > 1e-6).flatten().tolist()) == expected
+    with pytest.raises(ValueError, match="global_update"):
+        EncodeProcessDecode(5, 4, 3, 16, 1, 2, global_in=0, global_update=True)
+
+
+# --------------------------------------------------------------------------------------------
+# The dynamics model on the tiny tree
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from qgmg import config as C
+    from qgmg.graph import make_resolution
+    from qgmg.sim.tree import make_tree
+
+    torch.set_num_threads(1)
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    res = make_resolution(tree, cfg.graph)
+    return cfg, tree, res
+
+
+def _dyn_model(cfg, tree, seed=0):
+    from qgmg.models.dynamics import DynamicsModel
+
+    torch.manual_seed(seed)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).eval()
+    model.target_norm.set(torch.zeros(3), torch.full((3,), 1e-3))  # small, sane accelerations
+    return model
+
+
+def _state(tree, cfg, ee, seed=0, scale=0.002):
+    from qgmg.sim.state import State
+
+    rng = np.random.default_rng(seed)
+    p, h = tree.n_particles, cfg.sim.velocity_history
+    free = ~tree.pinned[:, None]
+    return State(
+        pos=(tree.rest + rng.normal(0, scale, (p, 3)) * free)[None],
+        vel=np.zeros((1, p, 3)),
+        ee_pos=np.asarray(ee, np.float32)[None],
+        ee_hist=rng.normal(0, 0.1, (1, h, 3)),
+        vel_hist=(rng.normal(0, 0.02, (p, h, 3)) * free[:, :, None])[None],
+    )
+
+
+def _near_branch(tree, cfg):
+    free = np.flatnonzero(~tree.pinned)
+    p = free[np.argsort(tree.rest[free, 2])[int(0.8 * len(free))]]
+    return tree.rest[p] + np.array([0.0, -cfg.sim.capsule_radius, 0.0], np.float32)
+
+
+def test_rollout_shapes_pins_effector_and_chunking(tiny):
+    from qgmg.models.dynamics import GNNDynamics
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree)
+    state = _state(tree, cfg, _near_branch(tree, cfg))
+    om = np.array([1, 0, 1, 1, 0, 1, 0, 1], np.int8)
+    acts = torch.tensor(np.random.default_rng(0).normal(0, 0.03, (6, 4, 3)), dtype=torch.float32)
+    outs = []
+    for chunk in (1, 4, 64):
+        dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False, chunk_graphs=chunk)
+        outs.append(dyn.rollout(state, om, acts))
+    ro = outs[0]
+    v = res.n_vertices(om)
+    assert ro.positions.shape == (6, 4, v, 3)
+    np.testing.assert_array_equal(ro.particles, res.vertices(om))
+    for other in outs[1:]:  # graphs in one flat batch do not interact
+        torch.testing.assert_close(other.positions, ro.positions, atol=1e-5, rtol=1e-5)
+    pinned = torch.from_numpy(tree.pinned[ro.particles])
+    start = torch.from_numpy(state.pos[0, ro.particles])
+    assert pinned.any()
+    assert (ro.positions[:, :, pinned] == start[pinned]).all()
+    assert (ro.positions[:, :, ~pinned] != start[~pinned]).any()
+    # the same sequence twice gives the same prediction; different sequences differ
+    dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
+    same = dyn.rollout(state, om, acts[[0, 0]])
+    torch.testing.assert_close(same.positions[0], same.positions[1])
+    assert (ro.positions[0] - ro.positions[1]).abs().max() > 0
+
+
+def test_rest_pose_is_an_exact_equilibrium(tiny):
+    # The prediction is anchored at the rest pose: at rest with the capsule far away and still,
+    # nothing moves, for any weights.
+    from qgmg.models.dynamics import GNNDynamics
+    from qgmg.sim.state import State
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree, seed=3)
+    p, h = tree.n_particles, cfg.sim.velocity_history
+    far = np.array([5.0, 5.0, 5.0], np.float32)
+    rest = State(
+        tree.rest[None], np.zeros((1, p, 3)), far[None], np.zeros((1, h, 3)), np.zeros((1, p, h, 3))
+    )
+    dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
+    for om in (np.ones(8, np.int8), np.zeros(8, np.int8)):
+        ro = dyn.rollout(rest, om, torch.zeros(3, 5, 3))
+        expected = torch.from_numpy(tree.rest[ro.particles])
+        assert (ro.positions == expected).all()
+
+
+def test_bf16_rollout_stays_close_to_fp32(tiny):
+    from qgmg.models.dynamics import GNNDynamics
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree)
+    state = _state(tree, cfg, _near_branch(tree, cfg))
+    acts = torch.full((4, 6, 3), 0.01)
+    om = np.ones(8, np.int8)
+    f32 = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False).rollout(state, om, acts)
+    b16 = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=True).rollout(state, om, acts)
+    start = torch.from_numpy(state.pos[0, f32.particles])
+    motion = (f32.positions - start).norm(dim=-1).mean()
+    diff = (b16.positions - f32.positions).norm(dim=-1).mean()
+    assert diff < 0.05 * motion
+
+
+def test_rollout_rejects_bad_input(tiny):
+    from qgmg.models.dynamics import GNNDynamics
+    from qgmg.sim.state import State
+
+    cfg, tree, res = tiny
+    dyn = GNNDynamics(_dyn_model(cfg, tree), res, cfg.sim, tree, device="cpu")
+    state = _state(tree, cfg, _near_branch(tree, cfg))
+    with pytest.raises(ValueError, match="K=8"):
+        dyn.rollout(state, np.ones(7, np.int8), torch.zeros(2, 3, 3))
+    with pytest.raises(ValueError, match="B=1"):
+        dyn.rollout(State.concat([state, state]), np.ones(8, np.int8), torch.zeros(2, 3, 3))
+    with pytest.raises(ValueError, match="actions"):
+        dyn.rollout(state, np.ones(8, np.int8), torch.zeros(2, 3))
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
+    from qgmg.models import checkpoint as ck
+    from qgmg.models.dynamics import GNNDynamics, RunningStats
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree, seed=5)
+    rng = np.random.default_rng(1)
+    stats = []
+    for norm in (model.node_norm, model.edge_norm, model.global_norm, model.target_norm):
+        rs = RunningStats(norm.mean.numel())
+        rs.add(rng.normal(0.1, 0.5, (50, norm.mean.numel())))
+        stats.append(rs)
+    model.set_stats(*stats)
+    path = ck.save_checkpoint(tmp_path / "m.pt", model, cfg, meta={"epoch": 3})
+    loaded, cfg2, meta = ck.load_checkpoint(path)
+    assert cfg2 == cfg and meta == {"epoch": 3}
+    torch.testing.assert_close(loaded.target_norm.std, model.target_norm.std, atol=0, rtol=0)
+    state = _state(tree, cfg, _near_branch(tree, cfg))
+    acts = torch.full((3, 4, 3), 0.005)
+    om = np.array([1, 1, 0, 0, 1, 1, 0, 0], np.int8)
+    a = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False).rollout(state, om, acts)
+    b = GNNDynamics(loaded, res, cfg.sim, tree, device="cpu", bf16=False).rollout(state, om, acts)
+    assert torch.equal(a.positions, b.positions)
+    # the file holds only tensors and plain data: it loads with weights_only
+    blob = torch.load(path, weights_only=True)
+    assert blob["data_schema_version"] == ck.DATA_SCHEMA_VERSION
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        ck.load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="config sections"):
+        ck.save_checkpoint(tmp_path / "x.pt", model, C_with(cfg, "model.latent=8"))
+
+
+def C_with(cfg, item):
+    from qgmg import config as C
+
+    return C.override(cfg, [item])
+
+
+def test_running_stats_and_normalizer():
+    from qgmg.models.dynamics import Normalizer, RunningStats
+
+    rng = np.random.default_rng(0)
+    x = rng.normal([1.0, -2.0], [0.5, 3.0], (4000, 2))
+    rs = RunningStats(2)
+    rs.add(x[:1000])
+    rs.add(torch.from_numpy(x[1000:]))
+    mean, std = rs.result()
+    np.testing.assert_allclose(mean, x.mean(0), rtol=1e-9)
+    np.testing.assert_allclose(std, x.std(0), rtol=1e-9)
+    norm = Normalizer(2, eps=1e-6)
+    norm.set(mean, np.array([0.0, std[1]]))  # a constant feature: std floored, finite
+    y = norm(torch.tensor(x[:5], dtype=torch.float32))
+    assert torch.isfinite(y).all()
+    torch.testing.assert_close(norm.inverse(y), torch.tensor(x[:5], dtype=torch.float32))
+    with pytest.raises(ValueError, match="no rows"):
+        RunningStats(2).result()
+    with pytest.raises(ValueError, match="finite"):
+        norm.set(np.array([np.nan, 0.0]), np.ones(2))
