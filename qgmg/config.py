@@ -1,7 +1,7 @@
 """Every number of qgmg in one typed, frozen config tree.
 
-The defaults are the paper's numbers (preset ``paper``). ``local`` scales the paper down so the whole
-pipeline finishes on 2 CPU cores in minutes; ``tiny`` is for tests. Same code, all three.
+The defaults are the paper's numbers (preset ``paper``). ``local`` scales the paper down so the
+whole pipeline finishes on 2 CPU cores in minutes; ``tiny`` is for tests. Same code, all three.
 
 A field's allowed range lives in its metadata (``num(default, lo, hi)``); ``validate`` checks every
 field, and ``override`` parses ``section.key=value`` strings against the field's declared type.
@@ -118,9 +118,14 @@ class ModelConfig:
     latent: int = num(128, 4, 4096)
     mp_steps: int = num(10, 1, 64)
     mlp_layers: int = num(3, 1, 8)
-    noise_std: float = num(3e-4, 0.0, 1.0)  # random-walk input noise in training (metres)
-    bf16: bool = True  # bfloat16 autocast at inference where accuracy holds
-    chunk_graphs: int = num(8, 1, 4096)  # inference chunk: smaller tensors stay in cache
+    # Random-walk noise on the input velocity history in training (std of the newest frame, metres
+    # per control step; learning-to-simulate). Small next to typical per-step velocities (~2 mm).
+    noise_std: float = num(3e-5, 0.0, 1.0)
+    bf16: bool = True  # inference network in bfloat16 (weights cast once; ~2x faster at paper size)
+    # Inference chunk, in full-resolution graphs per forward (smaller graphs get proportionally
+    # more): big enough to amortise per-op overhead, small enough for the edge tensors to stay in
+    # cache (paper size, bf16, 1 thread: 16 -> 418 ms per 64 graphs, 8 -> 510, 32 -> 464).
+    chunk_graphs: int = num(16, 1, 4096)
     norm_eps: float = num(1e-8, 0.0, 1.0)  # floor of normalisation stds (constant features)
     # A global latent per graph updated from the mean node latent at every processor step: the
     # physics spreads a push over the whole tree within one control step, beyond mp_steps hops.
@@ -169,7 +174,7 @@ class TrainConfig:
     lr_final_frac: float = num(0.1, 0.0, 1.0)  # cosine decay of lr to this fraction at max_epochs
     # Per-vertex loss on normalised accelerations: "l2" squared error (learning-to-simulate), or
     # "norm" the Euclidean error itself, which matches the mean vertex error the model is judged
-    # by and is not dominated by the few vertices under the capsule (accelerations are heavy-tailed).
+    # by and is not dominated by the few vertices under the capsule (heavy-tailed accelerations).
     loss: str = choice("norm", "norm", "l2")
     min_improvement: float = num(0.0, 0.0, 1.0)  # relative val-loss drop that counts as a new best
     grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
@@ -362,21 +367,34 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     # 2 CPU cores, whole pipeline in minutes: a smaller tree and net, fewer and shorter episodes.
     "local": {
         "tree.n_particles": 600,
-        "graph.n_full_vertices": 120,
+        # 200 of ~600 particles: full/minimal forward time is bounded by the graph-size ratio
+        # (~14x at 120 vertices), 200 gives the >= 15x the paper's 1317 -> 227 shows (~28x).
+        "graph.n_full_vertices": 200,
         "model.latent": 48,
         "model.mp_steps": 3,
-        "interactions.n_interactions": 6_000,
+        # Many short pushes beat few long ones: 400 trajectories of 20 steps (~15 s per core).
+        "interactions.n_interactions": 8_000,
+        "interactions.steps_per_trajectory": 20,
         "interactions.shard_size": 1_000,
-        "train.max_epochs": 30,
-        "train.lr": 1e-3,
-        "plan.horizon": 12,
+        "train.max_epochs": 6,
+        "train.lr": 3e-3,
+        "train.batch_graphs": 32,
+        "train.patience": 3,
+        # Planning dominates the demo's time: a shorter horizon and 20-step episodes toward goals
+        # 10-20 pushes away keep each stage-2 query to a few seconds of MPC per episode.
+        "plan.horizon": 8,
         "plan.samples": 32,
-        "plan.episode_steps": 24,
+        "plan.episode_steps": 20,
         "plan.demo_push_steps": 16,
-        "queries.n_trajectories": 40,
-        "queries.queries_per_trajectory": 3,
-        "stage1.max_generations": 10,
-        "stage2.max_iterations": 8,
+        "queries.n_trajectories": 24,
+        "queries.queries_per_trajectory": 2,
+        "queries.trajectory_steps": 24,
+        "queries.t_window_min": 10,
+        "queries.t_window_max": 20,
+        "queries.test_frac": 0.25,
+        "stage1.max_generations": 6,
+        "stage2.max_iterations": 5,
+        "stage2.i_grace": 2,
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
@@ -441,7 +459,7 @@ def preset(name: str, overrides: list[str] | dict[str, Any] | None = None) -> Co
 
 
 def override(cfg: Config, overrides: list[str] | dict[str, Any]) -> Config:
-    """Apply ``["sim.substeps=30", ...]`` (strings parsed by field type) or a {dotted: value} dict."""
+    """Apply ``["sim.substeps=30", ...]`` (parsed by field type) or a {dotted: value} dict."""
     if isinstance(overrides, dict):
         return _apply(cfg, overrides)
     pairs: dict[str, Any] = {}
@@ -612,7 +630,7 @@ def _apply(cfg: Config, pairs: dict[str, Any]) -> Config:
 
 
 def add_arguments(parser: Any) -> None:
-    """Add ``--preset``, ``--config`` and repeatable ``--set section.key=value`` to an argparse parser."""
+    """Add ``--preset``, ``--config`` and repeatable ``--set section.key=value`` to a parser."""
     parser.add_argument("--preset", default="local", choices=PRESETS, help="config preset")
     parser.add_argument("--config", default=None, help="a config JSON file (overrides --preset)")
     parser.add_argument(

@@ -135,7 +135,7 @@ def test_run_episode_rejects_bad_arguments(setup):
 
     cfg, tree, _, world, oracle = setup
     q = sample_push_query(world, cfg.plan, seed=0)
-    with pytest.raises(ValueError, match=rf"\({tree.n_segments},\)"):
+    with pytest.raises(ValueError, match=rf"K={tree.n_segments}"):
         run_episode(world, oracle, q.s1, q.goal, np.ones(3, np.int8), cfg.plan, seed=0)
     with pytest.raises(ValueError, match="not both"):
         run_episode(world, oracle, q.s1, q.goal, None, cfg.plan, seed=0)
