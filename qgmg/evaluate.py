@@ -119,11 +119,15 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str], ids: list
     rng = np.random.default_rng(cfg.seed)
     pick = rng.permutation(len(ids))[: cfg.eval.class_queries]
     omegas, labs = [], []
-    for i in pick:
-        q = run.load_query(ids[i])
-        samples, _s = gen.sample(q["s1_pos"], q["sg_pos"], cfg.eval.class_samples, seed=int(i))
-        omegas.extend(samples.tolist())
-        labs.extend([labels[i]] * len(samples))
+    for c0 in range(0, len(pick), 16):  # 16 queries' samples denoised as one flat batch
+        chunk = pick[c0 : c0 + 16]
+        qs = [run.load_query(ids[i]) for i in chunk]
+        s1 = np.stack([q["s1_pos"] for q in qs])
+        sg = np.stack([q["sg_pos"] for q in qs])
+        samples, _s = gen.sample_queries(s1, sg, cfg.eval.class_samples, seed=cfg.seed + c0)
+        for i, smp in zip(chunk, samples, strict=True):
+            omegas.extend(smp.tolist())
+            labs.extend([labels[i]] * len(smp))
     return class_frequencies(omegas, labs)
 
 
@@ -145,9 +149,11 @@ def _box_plots(cost: dict, time_: dict, path: Path) -> Path:
     return path
 
 
-def _class_plot(target: dict, learned: dict, k: int, path: Path, top: int = 4) -> Path:
+def _class_plot(
+    target: dict, learned: dict, counts: dict, k: int, path: Path, top: int = 4
+) -> Path:
     plt = _plt()
-    classes = sorted(target, key=lambda c: -len(c))[:top] if target else []
+    classes = sorted(target, key=lambda c: (-counts[c], c))[:top]
     cols = max(1, len(classes))
     fig, axes = plt.subplots(1, cols, figsize=(3.6 * cols, 3.2), squeeze=False)
     x = np.arange(k)
@@ -155,7 +161,7 @@ def _class_plot(target: dict, learned: dict, k: int, path: Path, top: int = 4) -
         ax.bar(x - 0.2, target[lab], 0.4, label="ω* (stage 2)")
         if lab in learned:
             ax.bar(x + 0.2, learned[lab], 0.4, label="generator")
-        ax.set_title(f"moved most: segments {lab}")
+        ax.set_title(f"moved most: {lab} ({counts[lab]} queries)", fontsize=10)
         ax.set_xticks(x)
         ax.set_ylim(0, 1)
         ax.set_xlabel("segment")
@@ -191,7 +197,8 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     labels = [r["query_class_label"] for r in view]
     target = class_frequencies([r["omega_star"] for r in view], labels)
     learned = _generator_frequencies(run, cfg, labels, [r["query_id"] for r in view])
-    _class_plot(target, learned, cfg.tree.n_segments, plots / "resolution_by_class.png")
+    counts = {lab: labels.count(lab) for lab in target}
+    _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
 
     lines = [
         f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",
@@ -241,10 +248,10 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         "![resolution by class](plots/resolution_by_class.png) ![segments](plots/tree.png)",
         "",
     ]
-    for lab in sorted(target, key=lambda c: -len(c))[:8]:
+    for lab in sorted(target, key=lambda c: (-counts[c], c))[:8]:
         t = " ".join(f"{v:.2f}" for v in target[lab])
         g = " ".join(f"{v:.2f}" for v in learned[lab]) if lab in learned else "—"
-        lines.append(f"- class `{lab}`: ω* {t} · generator {g}")
+        lines.append(f"- class `{lab}` ({counts[lab]} queries): ω* {t} · generator {g}")
     text = "\n".join(lines) + "\n"
     run.write_bytes("eval/report.md", text.encode())
     summary = {"methods": table, **{k: v for k, v in head.items()}}
