@@ -1,0 +1,82 @@
+"""The main job on the local preset, timed, with peak memory over all its processes.
+
+    python -m benchmarks.demo --json [--out DIR] [--preset local]
+
+Runs ``jobs/pipeline.py`` in a subprocess (so its local Ray is its own), samples the resident
+memory of that process tree once a second, and prints the report's headline figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tree_rss(pid: int) -> int:
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0
+    total = 0
+    for p in procs:
+        try:
+            total += p.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--preset", default="local")
+    ap.add_argument("--out", default=None, help="run folder (default: a temporary one)")
+    args = ap.parse_args()
+    tmp = None if args.out else tempfile.TemporaryDirectory()
+    out = args.out or str(Path(tmp.name) / "demo")
+    cmd = [sys.executable, str(ROOT / "jobs" / "pipeline.py"), "--preset", args.preset, "--out", out]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peak = [0]
+
+    def watch() -> None:
+        while proc.poll() is None:
+            peak[0] = max(peak[0], _tree_rss(proc.pid))
+            time.sleep(1.0)
+
+    threading.Thread(target=watch, daemon=True).start()
+    rc = proc.wait()
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        raise SystemExit(f"pipeline failed with exit code {rc}")
+    report = json.loads((Path(out) / "stages" / "report.json").read_text())["summary"]
+    last = json.loads((Path(out) / "stages" / "last-all.json").read_text())
+    line = {
+        "bench": "demo",
+        "preset": args.preset,
+        "wall_s": round(wall, 1),
+        "peak_rss_gib": round(peak[0] / 2**30, 2),
+        "speedup": report.get("speedup"),
+        "cost_gap": report.get("cost_gap"),
+        "minimal_over_full_cost": report.get("minimal_over_full_cost"),
+        "resolution_matters": report.get("resolution_matters"),
+        "stages_s": last["stages_s"],
+    }
+    print(json.dumps(line) if args.json else line)
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
