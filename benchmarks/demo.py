@@ -45,7 +45,8 @@ def main() -> None:
     args = ap.parse_args()
     tmp = None if args.out else tempfile.TemporaryDirectory()
     out = args.out or str(Path(tmp.name) / "demo")
-    cmd = [sys.executable, str(ROOT / "jobs" / "pipeline.py"), "--preset", args.preset, "--out", out]
+    script = str(ROOT / "jobs" / "pipeline.py")
+    cmd = [sys.executable, script, "--preset", args.preset, "--out", out]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     peak = [0]
