@@ -101,13 +101,20 @@ def bench_preset(
                 for g in graphs:
                     net.net_output(g)
 
+            def matmul(a=a, b=b):
+                return a @ b
+
+            def rollout(d=dyn, o=om, acts=actions):
+                d.rollout(state, o, acts)
+
             for th in threads:
                 torch.set_num_threads(th)
                 with torch.inference_mode():
-                    t_mm = _best(lambda: a @ b, repeats, min_time / 4)
+                    # the dense matmul before and after: the best of both, in the same conditions
+                    t_mm = _best(matmul, repeats, min_time / 4)
                     t_fw = _best(forward, repeats, min_time)
-                    t_mm = min(t_mm, _best(lambda: a @ b, repeats, min_time / 4))
-                t_step = _best(lambda d=dyn, o=om: d.rollout(state, o, actions), 1, 0.0) / 4
+                    t_mm = min(t_mm, _best(matmul, repeats, min_time / 4))
+                t_step = _best(rollout, 1, 0.0) / actions.shape[1]
                 rows.append(
                     {
                         "bench": "gnn",
@@ -129,23 +136,21 @@ def bench_preset(
 
 
 def ratio_rows(rows: list[dict]) -> list[dict]:
-    """Full over minimal forward time per preset, at its inference dtype and the most threads."""
+    """Full over minimal forward time per preset at its inference dtype, each at its best thread
+    count (on a shared machine one of the counts can be starved; the best is what a run gets)."""
     out = []
     for name in dict.fromkeys(r["preset"] for r in rows):
         dtype = "bf16" if C.preset(name).model.bf16 else "fp32"
-        th = max(r["threads"] for r in rows if r["preset"] == name)
-        t = {
-            r["omega"]: r["ms_per_forward"]
-            for r in rows
-            if r["preset"] == name and r["dtype"] == dtype and r["threads"] == th
-        }
+        best: dict[str, float] = {}
+        for r in rows:
+            if r["preset"] == name and r["dtype"] == dtype:
+                best[r["omega"]] = min(best.get(r["omega"], float("inf")), r["ms_per_forward"])
         out.append(
             {
                 "bench": "gnn_ratio",
                 "preset": name,
                 "dtype": dtype,
-                "threads": th,
-                "full_over_minimal": round(t["full"] / t["minimal"], 2),
+                "full_over_minimal": round(best["full"] / best["minimal"], 2),
             }
         )
     return out

@@ -121,7 +121,7 @@ class ModelConfig:
     # Random-walk noise on the input velocity history in training (std of the newest frame, metres
     # per control step; learning-to-simulate). Small next to typical per-step velocities (~2 mm).
     noise_std: float = num(3e-5, 0.0, 1.0)
-    bf16: bool = True  # inference network in bfloat16 (weights cast once; ~2x faster at paper size)
+    bf16: bool = True  # inference network in bfloat16 (weights cast once; ~2.7x at paper size)
     # Inference chunk, in full-resolution graphs per forward (smaller graphs get proportionally
     # more): big enough to amortise per-op overhead, small enough for the edge tensors to stay in
     # cache (paper size, bf16, 1 thread: 16 -> 418 ms per 64 graphs, 8 -> 510, 32 -> 464).
@@ -367,16 +367,17 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     # 2 CPU cores, whole pipeline in minutes: a smaller tree and net, fewer and shorter episodes.
     "local": {
         "tree.n_particles": 600,
-        # 200 of ~600 particles: full/minimal forward time is bounded by the graph-size ratio
-        # (~14x at 120 vertices), 200 gives the >= 15x the paper's 1317 -> 227 shows (~28x).
-        "graph.n_full_vertices": 200,
+        # 20% of the particles, as the paper's 227 of 1317. Full/minimal forward time is bounded
+        # by the graph-size ratio (121 vs 9 nodes) and the per-op overhead of tiny graphs: ~9x
+        # here; even 200 vertices gave only ~12x, at +50% cost for every full-resolution step.
+        "graph.n_full_vertices": 120,
         "model.latent": 48,
         "model.mp_steps": 3,
         # Many short pushes beat few long ones: 400 trajectories of 20 steps (~15 s per core).
         "interactions.n_interactions": 8_000,
         "interactions.steps_per_trajectory": 20,
         "interactions.shard_size": 1_000,
-        "train.max_epochs": 6,
+        "train.max_epochs": 8,
         "train.lr": 3e-3,
         "train.batch_graphs": 32,
         "train.patience": 3,
@@ -398,9 +399,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
-        "generator.max_epochs": 150,
+        "generator.max_epochs": 40,  # ~4 s per epoch on ~30 queries: the demo has minutes
         "generator.batch": 16,  # ~100 training queries: batches of 64 would give 2 steps/epoch
-        "generator.patience": 20,
+        "generator.patience": 8,
         "eval.n_test": 12,
         "eval.bootstrap": 1000,
     },

@@ -41,7 +41,8 @@ def init_ray(
 
     if ray.is_initialized():
         return ray.cluster_resources()
-    env = {"env_vars": {"OMP_NUM_THREADS": "1", "TI_LOG_LEVEL": "warn"}}
+    # Progress bars in workers (no terminal) print a line per update: space them out.
+    env = {"env_vars": {"OMP_NUM_THREADS": "1", "TI_LOG_LEVEL": "warn", "TQDM_MININTERVAL": "10"}}
     if runtime_env:
         env = {**runtime_env, "env_vars": {**env["env_vars"], **runtime_env.get("env_vars", {})}}
     if address == LOCAL:

@@ -11,6 +11,7 @@ from qgmg.graph import (
     check_omega,
     farthest_point_sampling,
     knn_connected,
+    knn_edges,
     make_resolution,
     n_components,
 )
@@ -79,19 +80,26 @@ def test_graph_is_connected_and_bidirectional_for_every_omega(setup):
         t = builder.topology(om)
         assert n_components(t.n_vertices, t.senders, t.receivers) == 1
         assert (t.senders != t.receivers).all()
-        fwd = set(zip(t.senders.tolist(), t.receivers.tolist()))
-        assert fwd == set(zip(t.receivers.tolist(), t.senders.tolist()))
+        fwd = set(zip(t.senders.tolist(), t.receivers.tolist(), strict=True))
+        assert fwd == set(zip(t.receivers.tolist(), t.senders.tolist(), strict=True))
         assert len(fwd) == t.n_edges  # no repeats
+        # k grows only where the graph is split, so the graph stays sparse for every ω
+        assert t.n_edges <= 2 * (builder.graph_cfg.knn_k + 1) * t.n_vertices
         np.testing.assert_array_equal(t.particles, res.vertices(om))
     assert builder.topology(np.ones(8, int)) is builder.topology(np.ones(8, bool))  # cached
 
 
 def test_knn_grows_k_until_connected():
-    # Two far clusters: 2-NN stays split inside each cluster until k reaches the cluster size.
-    rng = np.random.default_rng(0)
-    pts = np.concatenate([rng.normal(size=(5, 3)), rng.normal(size=(5, 3)) + 100.0])
+    # Two far clusters: 2-NN connects each but not both; the smaller cluster's vertex nearest to
+    # the other grows its k until it reaches across, every other vertex keeps k = 2.
+    x = np.concatenate([np.arange(6.0), 100.0 + np.arange(4.0)])  # two lines far apart
+    pts = np.stack([x, np.zeros(10), np.zeros(10)], 1)
     s, r, k = knn_connected(pts, 2)
-    assert n_components(10, s, r) == 1 and k == 5
+    assert n_components(10, s, r) == 1 and k == 4
+    base_s, _ = knn_edges(pts, 2)
+    # only x=100 grew (k 2 -> 4): its 3rd and 4th neighbours (x=103 and x=5), both directions
+    assert len(s) == len(base_s) + 4
+    assert {(6, 5), (5, 6), (6, 9)} <= set(zip(s.tolist(), r.tolist(), strict=True))
 
 
 def test_bad_omega_names_expected_k(setup):
@@ -173,7 +181,7 @@ def test_batch_of_mixed_omegas_unbatches(setup):
     batch = builder.batch(oms)
     assert batch.n_graphs == 3
     pieces = batch.split(batch.particles)
-    for om, piece in zip(oms, pieces):
+    for om, piece in zip(oms, pieces, strict=True):
         np.testing.assert_array_equal(piece.numpy(), res.vertices(om))
     # every edge stays within its graph
     ng = batch.node_graph

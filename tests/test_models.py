@@ -35,8 +35,8 @@ def test_batched_forward_equals_per_graph_forwards():
         offs = np.cumsum([0] + [len(g[0]) for g in graphs])
         nodes = torch.cat([g[0] for g in graphs])
         edges = torch.cat([g[1] for g in graphs])
-        s = torch.cat([g[2] + int(o) for g, o in zip(graphs, offs)])
-        r = torch.cat([g[3] + int(o) for g, o in zip(graphs, offs)])
+        s = torch.cat([g[2] + int(o) for g, o in zip(graphs, offs[:-1], strict=True)])
+        r = torch.cat([g[3] + int(o) for g, o in zip(graphs, offs[:-1], strict=True)])
         ng = torch.cat([torch.full((len(g[0]),), i) for i, g in enumerate(graphs)])
         out = net(nodes, edges, s, r, glob, ng)
     for i, single in enumerate(singles):
@@ -303,10 +303,10 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         ck.load_checkpoint(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="config sections"):
-        ck.save_checkpoint(tmp_path / "x.pt", model, C_with(cfg, "model.latent=8"))
+        ck.save_checkpoint(tmp_path / "x.pt", model, _override(cfg, "model.latent=8"))
 
 
-def C_with(cfg, item):
+def _override(cfg, item):
     from qgmg import config as C
 
     return C.override(cfg, [item])
@@ -332,3 +332,32 @@ def test_running_stats_and_normalizer():
         RunningStats(2).result()
     with pytest.raises(ValueError, match="finite"):
         norm.set(np.array([np.nan, 0.0]), np.ones(2))
+
+
+def test_dynamics_on_a_mixed_batch_equals_per_graph(tiny):
+    # Graphs of different ω and sizes in one flat batch give each graph's own outputs (1e-5).
+    from qgmg.graph import GraphBuilder, make_graph
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree, seed=2)
+    builder = GraphBuilder(tree, res, cfg.graph, cfg.sim)
+    geo = (builder.axis, builder.half_length, builder.contact_radius)
+    oms = [np.ones(8, np.int8), np.zeros(8, np.int8), np.array([0, 1, 1, 0, 1, 0, 0, 1], np.int8)]
+    states = [_state(tree, cfg, _near_branch(tree, cfg) + 0.01 * i, seed=i) for i in range(3)]
+
+    def graph(omegas, sts):
+        batch = builder.batch(omegas)
+        rows = [builder.state_rows(builder.batch([o]), s) for o, s in zip(omegas, sts, strict=True)]
+        pos = torch.cat([r[0] for r in rows])
+        vel = torch.cat([r[1] for r in rows])
+        act = torch.tensor([[0.01, 0.0, 0.0]] * len(omegas))
+        return make_graph(batch, pos, vel, act, *geo)
+
+    with torch.no_grad():
+        together = model(graph(oms, states))
+        g = graph(oms, states)
+        assert (g.edges[:, 8] == 1).any()  # the capsule touches: contact edges and globals
+        for i, (om, st) in enumerate(zip(oms, states, strict=True)):
+            alone = model(graph([om], [st]))
+            piece = g.batch.split(together, objects_only=False)[i]
+            torch.testing.assert_close(piece, alone, atol=1e-5, rtol=1e-5)

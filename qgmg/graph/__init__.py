@@ -13,7 +13,7 @@ from qgmg.graph.build import (
     node_feature_size,
     rest_graph,
 )
-from qgmg.graph.edges import contact_pairs, knn_connected, n_components
+from qgmg.graph.edges import contact_pairs, knn_connected, knn_edges, n_components
 from qgmg.graph.resolution import Resolution, check_omega, farthest_point_sampling, make_resolution
 
 __all__ = [
@@ -30,6 +30,7 @@ __all__ = [
     "contact_pairs",
     "farthest_point_sampling",
     "knn_connected",
+    "knn_edges",
     "make_graph",
     "make_resolution",
     "n_components",

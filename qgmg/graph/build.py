@@ -1,27 +1,28 @@
 """BuildGraph(s, ω): vertices, features, mesh and contact edges, and flat batches of many graphs.
 
-Layout of one graph: its V object vertices (ordered by segment, as ``Resolution.vertices``), then one
-end-effector vertex. A flat batch stacks graphs one after another; ``node_offsets`` says where each
-starts. Positions and velocities are carried in per-control-step units (velocity = displacement per
-step), so the dynamics integrate as ``v' = v + a, x' = x + v'``.
+Layout of one graph: its V object vertices (ordered by segment, as ``Resolution.vertices``), then
+one end-effector vertex. A flat batch stacks graphs one after another; ``node_offsets`` says where
+each starts. Positions and velocities are carried in per-control-step units (velocity =
+displacement per step), so the dynamics integrate as ``v' = v + a, x' = x + v'``.
 
 Node features: position, displacement from rest, H velocities (newest first), one-hot segment,
-collapsed flag, one-hot type (free object / pinned object / effector), action. The action sits on the
-effector vertex only (zeros on object vertices): it acts on the tree only through contact, so the
-contact edges carry it one hop, and object vertices far from the capsule cannot pick up spurious
-correlations with it.
+collapsed flag, one-hot type (free object / pinned object / effector), action. The action sits on
+the effector vertex only (zeros on object vertices): it acts on the tree only through contact, so
+the contact edges (and the globals) carry it, and object vertices cannot pick up spurious
+correlations with it while the capsule is elsewhere.
 
-Global features (per graph): effector position, action and velocity history when the capsule is
+Global features (per graph): effector position, action and velocity history while the capsule is
 within the contact radius of some vertex, zeros otherwise (and so are the effector row's position,
 velocities and action then).
 
-Edge features: d = x_sender - x_receiver and |d|, their change from rest (d - d_rest, |d| - |d_rest|),
-and a contact flag. The change from rest carries the same information as the rest values but at its
-own scale: strains are ~1e-3 of edge lengths and would vanish in bfloat16 next to |d|. Contact edges
-join the effector to each object vertex within ``contact_radius`` of the capsule's axis segment (both
-directions); their displacement is to the closest axis point, their from-rest part is zero, and
-d_next is the displacement from the vertex's constant-velocity next position to the capsule's axis
-after this step's action (the push the step will bring; zero on mesh edges).
+Edge features: d = x_sender - x_receiver and |d|, their change from rest (d - d_rest and
+|d| - |d_rest|), a contact flag, and d_next, |d_next|. The change from rest carries the same
+information as the rest values but at its own scale: strains are ~1e-3 of edge lengths and would
+vanish in bfloat16 next to |d|. Contact edges join the effector to each object vertex within
+``contact_radius`` of the capsule's axis segment (both directions); their displacement is to the
+closest axis point, their from-rest part is zero, and d_next is the displacement from the vertex's
+constant-velocity next position to the capsule's axis after this step's action (the push the step
+will bring); d_next is zero on mesh edges.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def capsule_axis(sim_cfg: SimConfig) -> np.ndarray:
     return (axis / norm).astype(np.float32)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Topology:
     """The fixed part of one graph for one ω (numpy, cached per ω)."""
 
@@ -93,7 +94,7 @@ class Topology:
         return len(self.senders)
 
 
-@dataclass
+@dataclass(eq=False)
 class GraphBatch:
     """The static tensors of a flat batch of G graphs (index tensors prepared once)."""
 
@@ -186,7 +187,7 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
     )
 
 
-@dataclass
+@dataclass(eq=False)
 class Graph:
     """One step's inputs of a flat batch of graphs: BuildGraph's output."""
 
@@ -245,6 +246,9 @@ class GraphBuilder:
         if topo is None:
             parts = self.resolution.vertices(om)
             s, r, k = knn_connected(self.rest[parts], self.graph_cfg.knn_k)
+            # Sorted by receiver: the aggregation's scatter then writes rows in order.
+            order = np.lexsort((s, r))
+            s, r = s[order], r[order]
             seg = self.segment[parts]
             topo = Topology(
                 omega=om,

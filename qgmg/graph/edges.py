@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 
-def n_components(n: int, senders: np.ndarray, receivers: np.ndarray) -> int:
-    """Number of connected components of an undirected graph on ``n`` nodes (union-find)."""
+def component_labels(n: int, senders: np.ndarray, receivers: np.ndarray) -> np.ndarray:
+    """Connected-component label (its root node) of each of ``n`` nodes (union-find)."""
     parent = np.arange(n)
 
     def find(i: int) -> int:
@@ -16,17 +16,29 @@ def n_components(n: int, senders: np.ndarray, receivers: np.ndarray) -> int:
             i = parent[i]
         return i
 
-    count = n
-    for a, b in zip(senders.tolist(), receivers.tolist()):
+    for a, b in zip(senders.tolist(), receivers.tolist(), strict=True):
         ra, rb = find(a), find(b)
         if ra != rb:
             parent[ra] = rb
-            count -= 1
-    return count
+    return np.array([find(i) for i in range(n)], dtype=np.int64)
+
+
+def n_components(n: int, senders: np.ndarray, receivers: np.ndarray) -> int:
+    """Number of connected components of an undirected graph on ``n`` nodes."""
+    return len(np.unique(component_labels(n, senders, receivers))) if n else 0
+
+
+def _symmetric(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both directions of the undirected pairs (a, b), without repeats, self loops dropped."""
+    pairs = np.sort(np.stack([a, b], 1), axis=1)
+    pairs = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
+    s = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    r = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    return s.astype(np.int64), r.astype(np.int64)
 
 
 def knn_edges(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetrised k-NN edges as (senders, receivers), both directions, no self loops, no repeats."""
+    """Symmetrised k-NN edges (senders, receivers): both directions, no self loops or repeats."""
     n = len(points)
     k = min(k, n - 1)
     if k < 1:
@@ -34,27 +46,45 @@ def knn_edges(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(-1)
     np.fill_diagonal(d2, np.inf)
     nbr = np.argpartition(d2, k - 1, axis=1)[:, :k]
-    a = np.repeat(np.arange(n), k)
-    b = nbr.reshape(-1)
-    pairs = np.unique(np.sort(np.stack([a, b], 1), axis=1), axis=0)
-    s = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    r = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    return s.astype(np.int64), r.astype(np.int64)
+    return _symmetric(np.repeat(np.arange(n), k), nbr.reshape(-1))
 
 
 def knn_connected(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """k-NN edges with k grown from ``k`` until the graph is connected; returns (s, r, k used)."""
+    """k-NN edges grown until the graph is connected; returns (s, r, largest k used).
+
+    Every vertex starts with its ``k`` nearest neighbours. While the graph is split, each
+    component but the largest grows the k of its vertex nearest to any other component until
+    that vertex's neighbours reach out of the component. Growing k only there keeps the graph
+    sparse: a far collapsed vertex (a segment's representative) does not make every vertex take
+    more neighbours, as one k for all would.
+    """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got {points.shape}")
     if k < 1:
         raise ValueError(f"knn k must be >= 1, got {k}")
     n = len(points)
+    if n <= 1:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    order = np.argsort(d2, axis=1, kind="stable")[:, : n - 1]  # neighbours, nearest first
+    kk = np.full(n, min(k, n - 1))
     while True:
-        s, r = knn_edges(points, k)
-        if n <= 1 or n_components(n, s, r) == 1:
-            return s, r, min(k, max(n - 1, 0))
-        k += 1
+        a = np.repeat(np.arange(n), kk)
+        b = np.concatenate([order[i, : kk[i]] for i in range(n)])
+        s, r = _symmetric(a, b)
+        labels = component_labels(n, s, r)
+        roots, counts = np.unique(labels, return_counts=True)
+        if len(roots) == 1:
+            return s, r, int(kk.max())
+        for root in roots[roots != roots[np.argmax(counts)]]:
+            members = np.flatnonzero(labels == root)
+            outside = labels[order[members]] != root  # (m, n-1): neighbour is elsewhere
+            first = outside.argmax(1)  # rank of each member's nearest outside neighbour
+            dist = d2[members, order[members, first]]
+            i = int(np.argmin(dist))
+            kk[members[i]] = max(kk[members[i]], first[i] + 1)
 
 
 def segment_closest(

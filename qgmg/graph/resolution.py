@@ -17,11 +17,12 @@ from qgmg.config import GraphConfig
 
 
 def check_omega(omega: Any, k: int) -> np.ndarray:
-    """ω as a (K,) int8 array of 0/1; ValueError naming the expected K on bad length/values/dtype."""
+    """ω as a (K,) int8 array of 0/1; ValueError naming K on a bad length, value or dtype."""
     arr = np.asarray(omega)
     if arr.dtype != bool and not np.issubdtype(arr.dtype, np.integer):
         raise ValueError(
-            f"omega must be an integer or bool array of K={k} values in {{0,1}}, got dtype {arr.dtype}"
+            f"omega must be an integer or bool array of K={k} values in {{0,1}}, "
+            f"got dtype {arr.dtype}"
         )
     if arr.shape != (k,):
         raise ValueError(f"omega must have shape (K,) with K={k}, got shape {arr.shape}")
@@ -31,7 +32,7 @@ def check_omega(omega: Any, k: int) -> np.ndarray:
 
 
 def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Indices of ``n`` points chosen greedily farthest from those already chosen, from ``start``."""
+    """Indices of ``n`` points, each farthest from those chosen before, starting at ``start``."""
     m = len(points)
     if not 1 <= n <= m:
         raise ValueError(f"farthest_point_sampling needs 1 <= n <= {m} points, got n={n}")
@@ -62,7 +63,7 @@ def allocate(sizes: np.ndarray, total: int) -> np.ndarray:
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Resolution:
     """Per-segment vertex choices of one tree (computed once; cheap to keep around)."""
 

@@ -223,7 +223,7 @@ class GNNDynamics:
         """Graphs per forward: ``chunk_graphs`` full-resolution graphs' worth of vertices.
 
         Chunks keep the large edge tensors in cache; smaller graphs get proportionally more per
-        chunk, so a minimal graph is not paying per-call overhead 8 graphs at a time.
+        chunk, so small graphs do not pay the per-call overhead a few graphs at a time.
         """
         n_full = self.resolution.n_vertices(np.ones(self.builder.n_segments, np.int8))
         return max(1, int(round(self.chunk * n_full / max(n_vertices, 1))))
@@ -240,7 +240,11 @@ class GNNDynamics:
         return hit
 
     def rollout(self, state: Any, omega: Any, actions: torch.Tensor):
-        """Predicted vertex positions (S, H, V, 3) of S action sequences from a B=1 state."""
+        """Predicted vertex positions (S, H, V, 3) of S action sequences from a B=1 state.
+
+        Actions are clipped per axis to ``sim.max_action`` as the world clips them. The graph of
+        (state, ω) is built once and replicated; per horizon step there is one forward per chunk.
+        """
         from qgmg.planning.dynamics import Rollout, check_actions
 
         om = check_omega(omega, self.builder.n_segments)

@@ -10,6 +10,7 @@ the global).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from qgmg.config import ModelConfig
@@ -28,8 +29,12 @@ def _fused_linear_relu_available() -> bool:
 _FUSED = _fused_linear_relu_available()
 
 
-def linear_relu(x: torch.Tensor, lin: nn.Linear) -> torch.Tensor:
-    """ReLU(lin(x)); in CPU inference one fused oneDNN call (bf16: ~2x faster than two passes)."""
+def linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
+    """lin(x), ReLU'd if asked; in CPU inference one fused oneDNN call.
+
+    The fused call adds the bias (and applies ReLU) inside the matmul instead of a separate bias
+    copy and activation pass over the output: in bf16 linear+ReLU runs about 2x faster.
+    """
     if (
         _FUSED
         and not torch.is_grad_enabled()
@@ -37,8 +42,10 @@ def linear_relu(x: torch.Tensor, lin: nn.Linear) -> torch.Tensor:
         and x.dtype == lin.weight.dtype
         and lin.bias is not None
     ):
-        return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, "relu", [], "")
-    return torch.relu_(lin(x))
+        act = "relu" if relu else "none"
+        return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, act, [], "")
+    y = lin(x)
+    return torch.relu_(y) if relu else y
 
 
 class MLP(nn.Module):
@@ -74,16 +81,31 @@ class MLP(nn.Module):
         self.hidden = nn.ModuleList([nn.Linear(dims[i], dims[i + 1]) for i in range(layers - 1)])
         self.norm = nn.LayerNorm(out_dim) if layer_norm else None
 
-    def forward(self, *parts: torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]):
-        """Apply to one tensor, or to (tensor, gather index or None) parts of a concatenation."""
+    def forward(
+        self,
+        *parts: torch.Tensor | tuple[torch.Tensor, torch.Tensor | None],
+        bag: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """Apply to one tensor, or to (tensor, gather index or None) parts of a concatenation.
+
+        Two or more gathered parts are summed by one ``embedding_bag`` over their stacked
+        projections (one pass instead of a gather per part plus adds: ~4x faster on CPU);
+        ``bag`` is ``gather_bag`` of their indices, if the caller reuses it across calls.
+        """
+        parts = [p if isinstance(p, tuple) else (p, None) for p in parts]
+        gathered = [i for i in self.order if parts[i][1] is not None]
         y = None
-        for i in self.order:
-            x, idx = parts[i] if isinstance(parts[i], tuple) else (parts[i], None)
-            lin = self.first[i]
-            if idx is not None:
-                p = lin(x).index_select(0, idx)
-                y = p if y is None else y.add_(p)
-            elif y is None:
+        if len(gathered) >= 2:
+            tables = [self.first[i](parts[i][0]) for i in gathered]
+            if bag is None:
+                bag = gather_bag([parts[i][1] for i in gathered], [len(t) for t in tables])
+            y = F.embedding_bag(bag[0], torch.cat(tables), bag[1], mode="sum")
+        elif gathered:
+            i = gathered[0]
+            y = self.first[i](parts[i][0]).index_select(0, parts[i][1])
+        for i in self.order[len(gathered) :]:
+            x, lin = parts[i][0], self.first[i]
+            if y is None:
                 y = lin(x)
             else:
                 # In-place ops are not autocast-aware: match y's dtype by hand.
@@ -91,9 +113,25 @@ class MLP(nn.Module):
         if self.hidden:
             y = torch.relu_(y)
             for lin in self.hidden[:-1]:
-                y = linear_relu(y, lin)
-            y = self.hidden[-1](y)
+                y = linear(y, lin, relu=True)
+            y = linear(y, self.hidden[-1], relu=False)
         return self.norm(y) if self.norm is not None else y
+
+
+def gather_bag(indices: list[torch.Tensor], sizes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(flat indices, offsets) for ``embedding_bag`` summing row idx_k[j] of table k for each j.
+
+    The tables are stacked in order (``sizes`` rows each), so table k's rows are offset by the
+    sizes before it; bag j holds one index per table.
+    """
+    n = len(indices)
+    starts = [0]
+    for size in sizes[:-1]:
+        starts.append(starts[-1] + int(size))
+    flat = torch.stack([idx + s for idx, s in zip(indices, starts, strict=True)], 1).reshape(-1)
+    rows = indices[0].shape[0]
+    offsets = torch.arange(0, n * rows, n, device=flat.device, dtype=flat.dtype)
+    return flat, offsets
 
 
 class _ProcessorStep(nn.Module):
@@ -122,11 +160,12 @@ class _ProcessorStep(nn.Module):
         node_graph: torch.Tensor | None,
         edge_graph: torch.Tensor | None,
         inv_count: torch.Tensor | None,
+        bag: tuple[torch.Tensor, torch.Tensor],
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         eparts = [(e, None), (h, senders), (h, receivers)]
         if g is not None:
             eparts.append((g, edge_graph))
-        e = e + self.edge(*eparts)
+        e = e + self.edge(*eparts, bag=bag)
         agg = torch.zeros_like(h).index_add_(0, receivers, e)
         nparts = [(h, None), (agg, None)]
         if g is not None:
@@ -236,10 +275,14 @@ class EncodeProcessDecode(nn.Module):
             if d["global_update"]:
                 count = torch.bincount(node_graph, minlength=len(globals_)).clamp_min(1)
                 inv_count = (1.0 / count.to(g.dtype)).unsqueeze(1)
+        # The edge MLPs' gather plan is the same for every step: built once.
+        gather = [senders, receivers] + ([edge_graph] if g is not None else [])
+        sizes = [nodes.shape[0], nodes.shape[0]] + ([len(globals_)] if g is not None else [])
+        bag = gather_bag(gather, sizes)
         h = self.node_enc(nodes)
         e = self.edge_enc(edges)
         for step in self.steps:
-            h, e, g = step(h, e, senders, receivers, g, node_graph, edge_graph, inv_count)
+            h, e, g = step(h, e, senders, receivers, g, node_graph, edge_graph, inv_count, bag)
         return self.decoder(h)
 
     def flops(self, n_nodes: int, n_edges: int, n_graphs: int = 1) -> int:

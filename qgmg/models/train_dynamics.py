@@ -27,7 +27,7 @@ from qgmg.models.checkpoint import load_checkpoint, read_checkpoint, save_checkp
 from qgmg.models.dynamics import DynamicsModel, RunningStats, integrate, step
 
 
-@dataclass
+@dataclass(eq=False)
 class InteractionSet:
     """Shards concatenated, with per-step velocity sequences precomputed.
 
@@ -75,7 +75,9 @@ class InteractionSet:
         keys = ("pos", "vel_hist0", "ee_pos", "ee_hist0", "actions", "omega")
         cat = {k: np.concatenate([np.asarray(s[k]) for s in shards]) for k in keys}
         if cat["ee_hist0"].shape[1] < history:
-            raise ValueError(f"shards hold {cat['ee_hist0'].shape[1]} history frames; need {history}")
+            raise ValueError(
+                f"shards hold {cat['ee_hist0'].shape[1]} history frames; need {history}"
+            )
         pos = cat["pos"].astype(np.float32)
         v0 = cat["vel_hist0"][:, :, :history][:, :, ::-1].transpose(0, 2, 1, 3) * dt
         vseq = np.concatenate([v0.astype(np.float32), np.diff(pos, axis=1)], axis=1)
@@ -318,7 +320,9 @@ def train_dynamics(
         shards, tree.n_particles, cfg.graph.velocity_history, cfg.sim.dt
     )
     if data.omega.shape[2] != tree.n_segments:
-        raise ValueError(f"shards hold K={data.omega.shape[2]} omegas, the tree K={tree.n_segments}")
+        raise ValueError(
+            f"shards hold K={data.omega.shape[2]} omegas, the tree K={tree.n_segments}"
+        )
     tr = _Trainer(data, tree, cfg)
     torch.manual_seed(cfg.seed)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
@@ -360,7 +364,9 @@ def train_dynamics(
             opt.step()
             total += float(loss.detach())
             bar.update(1)
-            bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.4f}", best=f"{state['best_val']:.4f}")
+            bar.set_postfix(
+                epoch=epoch, loss=f"{float(loss.detach()):.4f}", best=f"{state['best_val']:.4f}"
+            )
         model.eval()
         val = tr.val_loss(model)
         state["history"].append({"epoch": epoch, "train_loss": total / n_batches, "val_loss": val})
@@ -387,7 +393,7 @@ def train_dynamics(
         history=state["history"],
         metrics=metrics,
     )
-    result.loss_png = plot_losses(state["history"], out / "loss.png")
+    result.loss_png = plot_losses(state["history"], out / "loss.png", cfg.train.loss)
     result.rollout_png = plot_rollout(rollout, metrics, out / "rollout.png")
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return result
@@ -431,20 +437,28 @@ def _final_metrics(model: DynamicsModel, tr: _Trainer) -> tuple[dict[str, Any], 
     return metrics, ro
 
 
-def plot_losses(history: list[dict[str, float]], path: Path) -> Path:
+_LOSS_LABEL = {
+    "norm": "mean vertex acceleration error (normalised)",
+    "l2": "mean squared acceleration error (normalised)",
+}
+
+
+def plot_losses(history: list[dict[str, float]], path: Path, loss: str = "norm") -> Path:
     """Training and validation loss per epoch (log scale)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = [h["epoch"] for h in history]
-    ax.plot(ep, [h["train_loss"] for h in history], label="train (noisy inputs)")
-    ax.plot(ep, [h["val_loss"] for h in history], label="validation (held out)")
+    ax.plot(ep, [h["train_loss"] for h in history], "o-", label="train (noisy inputs)")
+    ax.plot(ep, [h["val_loss"] for h in history], "s-", label="validation (held out)")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("normalised acceleration MSE")
+    ax.set_ylabel(_LOSS_LABEL[loss])
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -476,7 +490,9 @@ def plot_rollout(ro: dict[str, Any], metrics: dict[str, Any], path: Path) -> Pat
         ax.legend(loc="best", fontsize=8)
     steps = np.arange(1, metrics["rollout_steps"] + 1)
     axes[2].plot(steps, metrics["error_model"], "o-", c="tab:red", label="GNN")
-    axes[2].plot(steps, metrics["error_constant_velocity"], "s-", c="tab:green", label="const. vel.")
+    axes[2].plot(
+        steps, metrics["error_constant_velocity"], "s-", c="tab:green", label="const. vel."
+    )
     axes[2].set_xlabel("rollout step")
     axes[2].set_ylabel("mean vertex error (m)")
     axes[2].set_title(f"held-out error, {metrics['n_rollouts']} rollouts")

@@ -1,0 +1,172 @@
+"""Interaction data from the world, the trainer, and a trained model beating constant velocity."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from qgmg import config as C
+from qgmg.graph import make_resolution
+from qgmg.interactions import check_shard, collect_interactions, plan_push, random_omegas
+from qgmg.models.train_dynamics import InteractionSet, _Trainer, random_walk_noise, train_dynamics
+
+# The learning test's data and model: the tiny tree, 16-step pushes, a 32-wide 2-step network.
+LEARN = [
+    "interactions.steps_per_trajectory=16",
+    "model.latent=32",
+    "model.mp_steps=2",
+    "model.noise_std=3e-5",
+    "train.batch_graphs=64",
+    "train.lr=5e-3",
+    "train.max_epochs=10",
+    "train.patience=10",
+    "train.rollout_steps=10",
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # torch's thread pool stalls badly when the machine's cores are shared; tests use one.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def world(taichi):
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.world import World
+
+    cfg = C.preset("tiny", LEARN)
+    tree = make_tree(cfg.tree)
+    return cfg, tree, make_resolution(tree, cfg.graph), World(tree, cfg.sim, batch=32)
+
+
+@pytest.fixture(scope="module")
+def small_shard(world):
+    cfg, tree, res, w = world
+    return collect_interactions(w, res, cfg, np.random.default_rng(1), 40)
+
+
+def test_shard_layout_and_counts(world, small_shard):
+    cfg, tree, res, w = world
+    s = small_shard
+    n, t = check_shard(s)
+    assert t == 16 and n + int(s["n_unstable"]) + int(s["n_no_start"]) == 40 and n > 20
+    np.testing.assert_array_equal(s["particles"], res.candidates())
+    assert np.abs(s["actions"]).max() <= cfg.sim.max_action + 1e-9
+    assert set(np.unique(s["omega"])) <= {0, 1} and s["omega"].shape == (n, t, 8)
+    # the capsule moved by exactly the logged (clipped) actions
+    np.testing.assert_allclose(np.diff(s["ee_pos"], axis=1), s["actions"], atol=1e-5)
+    # trajectories start from rest, and the tree really is pushed
+    np.testing.assert_array_equal(
+        s["pos"][:, 0], np.broadcast_to(tree.rest[s["particles"]], s["pos"][:, 0].shape)
+    )
+    assert np.linalg.norm(s["pos"][:, -1] - s["pos"][:, 0], axis=-1).max() > 0.01
+    bad = dict(s)
+    del bad["omega"]
+    with pytest.raises(ValueError, match="missing"):
+        check_shard(bad)
+
+
+def test_pushes_start_clear_of_the_tree(world):
+    from qgmg.interactions import axis_distance
+
+    cfg, tree, res, w = world
+    rng = np.random.default_rng(0)
+    axis = np.array([1.0, 0.0, 0.0])
+    for _ in range(20):
+        start, acts = plan_push(tree, cfg.sim, cfg.interactions, rng)
+        clear = axis_distance(
+            tree.rest.astype(np.float64), start, axis, cfg.sim.capsule_half_length
+        )
+        assert clear.min() >= cfg.sim.capsule_radius + cfg.interactions.start_clearance - 1e-6
+        assert acts.shape == (16, 3) and np.abs(acts).max() <= cfg.sim.max_action
+    om = random_omegas(rng, 2000, 8)
+    counts = om.sum(1)
+    assert counts.min() == 0 and counts.max() == 8  # every resolution, minimal to full
+
+
+def test_training_rows_equal_buildgraph_of_the_true_state(world):
+    # The trainer reads graphs from stored trajectories; the planner builds them from States.
+    # Both must give the same features and the stored next step the same target.
+    cfg, tree, res, w = world
+    rng = np.random.default_rng(7)
+    shard = collect_interactions(w, res, cfg, np.random.default_rng(7), 4)
+    plans = [plan_push(tree, cfg.sim, cfg.interactions, rng) for _ in range(4)]
+    w.reset(np.stack([p[0] for p in plans] + [plans[0][0]] * 28))
+    acts = np.zeros((32, 16, 3), np.float32)
+    acts[:4] = np.stack([p[1] for p in plans])
+    states = [w.get_state()]
+    for t in range(16):
+        w.step(acts[:, t])
+        states.append(w.get_state())
+    data = InteractionSet.from_shards([shard], tree.n_particles, 5, cfg.sim.dt)
+    tr = _Trainer(data, tree, cfg)
+    env = [i for i in range(4) if np.allclose(np.clip(acts[i], -0.02, 0.02), data.actions[0])][0]
+    for t in (0, 5, 15):
+        om = data.omega[0, t]
+        g = tr.builder.build(states[t].select(env), om, action=data.actions[0, t][None])
+        g2, acc, free = tr.graph(np.array([[0, t]]))
+        torch.testing.assert_close(g2.nodes, g.nodes, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(g2.edges, g.edges, atol=1e-6, rtol=1e-5)
+        parts = g.particles[:-1].numpy()
+        s0, s1 = states[t], states[t + 1]
+        a = s1.pos[env, parts] - s0.pos[env, parts] - s0.vel_hist[env, parts, 0] * cfg.sim.dt
+        np.testing.assert_allclose(acc[:-1].numpy(), a, atol=1e-6)
+
+
+def test_random_walk_noise_statistics():
+    rng = np.random.default_rng(0)
+    vel = torch.zeros(20000, 5, 3)
+    free = torch.ones(20000, dtype=torch.bool)
+    free[:100] = False
+    nv, nx = random_walk_noise(rng, vel, free, 1e-3)
+    assert (nv[:100] == 0).all() and (nx[:100] == 0).all()
+    # the newest frame accumulates every increment: std = noise_std; the oldest only its own
+    np.testing.assert_allclose(nv[100:, 0].std().item(), 1e-3, rtol=0.03)
+    np.testing.assert_allclose(nv[100:, 4].std().item(), 1e-3 / np.sqrt(5), rtol=0.03)
+    torch.testing.assert_close(nx, nv.sum(1))
+
+
+def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
+    cfg, tree, res, w = world
+    quick = C.override(
+        cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=4"]
+    )
+    first = train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
+    assert first.epochs == 2 and len(first.history) == 2
+    assert first.best_path.exists() and first.last_path.exists()
+    for png in (first.loss_png, first.rollout_png):
+        assert png.exists() and png.stat().st_size > 10_000
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert len(metrics["error_model"]) == 4 and metrics["one_step_error_constant_velocity"] > 0
+    # resume: two more epochs continue the same history
+    more = C.override(quick, ["train.max_epochs=4"])
+    second = train_dynamics(lambda: [small_shard], tree, more, tmp_path, progress=False)
+    assert second.epochs == 4 and second.history[:2] == first.history
+    # early stopping: no epoch can improve by half, so it stops after `patience` epochs
+    stop = C.override(
+        quick, ["train.max_epochs=10", "train.patience=2", "train.min_improvement=0.5"]
+    )
+    third = train_dynamics([small_shard], tree, stop, tmp_path / "stop", progress=False)
+    assert third.stopped_early and third.epochs == 3 and third.best_epoch == 0
+    bad = dict(small_shard, particles=small_shard["particles"][::-1].copy())
+    with pytest.raises(ValueError, match="different particles"):
+        train_dynamics([small_shard, bad], tree, quick, tmp_path / "bad", progress=False)
+
+
+@pytest.mark.slow
+def test_trained_model_beats_constant_velocity(world, tmp_path):
+    # ~90 s on one thread: 800 random pushes on the tiny tree (5 s), 10 epochs (85 s). Measured:
+    # one step 0.67x and 10 steps 0.67x the constant-velocity error.
+    cfg, tree, res, w = world
+    shard = collect_interactions(w, res, cfg, np.random.default_rng(0), 800)
+    result = train_dynamics([shard], tree, cfg, tmp_path, progress=False)
+    m = result.metrics
+    assert m["held_out_trajectories"] >= 50
+    # one step over every held-out sample, and 10-step rollouts from random held-out steps
+    assert m["one_step_error_model"] <= 0.7 * m["one_step_error_constant_velocity"], m
+    assert m["error_model"][-1] <= 0.7 * m["error_constant_velocity"][-1], m
