@@ -364,8 +364,11 @@ def train_dynamics(
             opt.step()
             total += float(loss.detach())
             bar.update(1)
-            bar.set_postfix(
-                epoch=epoch, loss=f"{float(loss.detach()):.4f}", best=f"{state['best_val']:.4f}"
+            bar.set_postfix(  # refresh=False: the bar's own mininterval paces the output
+                epoch=epoch,
+                loss=f"{float(loss.detach()):.4f}",
+                best=f"{state['best_val']:.4f}",
+                refresh=False,
             )
         model.eval()
         val = tr.val_loss(model)

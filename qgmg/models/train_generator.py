@@ -359,7 +359,9 @@ def train_generator(
         save_last(epoch)
         if epoch % gcfg.plot_every == 0 or stopped or epoch == gcfg.max_epochs:
             plot_losses(history, plot_path)
-        bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=f"{best_val:.4f}")
+        bar.set_postfix(
+            train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=f"{best_val:.4f}", refresh=False
+        )
         if stopped:
             break
     bar.close()
