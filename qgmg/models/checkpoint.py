@@ -51,15 +51,21 @@ def save_checkpoint(
     return path
 
 
+def load_weights_only(path: str | Path, what: str = "checkpoint") -> Any:
+    """``torch.load`` that never unpickles code; clear errors for a missing or unreadable file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file: say which
+        raise ValueError(f"{path}: not a readable checkpoint ({e})") from e
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The raw checkpoint dict (weights only, no code); ValueError if it is not ours."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated or foreign file: say which
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from e
+    blob = load_weights_only(path)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"{path}: not a {FORMAT} checkpoint")
     if blob.get("format_version") != FORMAT_VERSION:

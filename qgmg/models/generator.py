@@ -643,13 +643,10 @@ class ModelGenerator:
     @classmethod
     def load(cls, path: str | Path, device: torch.device | str = "cpu") -> ModelGenerator:
         """Load a checkpoint written by ``save`` (weights_only: no pickled code runs)."""
+        from qgmg.models.checkpoint import load_weights_only
+
         path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no generator checkpoint at {path}")
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # a truncated or foreign file: say which
-            raise ValueError(f"{path}: not a readable checkpoint ({e})") from e
+        ckpt = load_weights_only(path, "generator checkpoint")
         try:
             return cls.from_checkpoint(ckpt, device)
         except ValueError as e:

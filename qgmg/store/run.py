@@ -300,20 +300,7 @@ class Run:
         A name that is both a table and an array group (``queries``, ``interactions``) with
         ``kind=None`` counts a shard only when both its rows and its arrays are committed.
         """
-        kinds = (
-            [kind]
-            if kind
-            else [
-                k
-                for k, names in (("table", self.schema.tables), ("arrays", self.schema.groups))
-                if name in names
-            ]
-        )
-        if not kinds:
-            raise StoreError(
-                f"unknown table or array group {name!r}; tables: {', '.join(self.schema.tables)}"
-                f"; groups: {', '.join(self.schema.groups)}"
-            )
+        kinds = self._kinds(name, kind)
         sets = [{r.shard_id for r in self.shards(name, k)} for k in kinds]
         return set.intersection(*sets)
 
@@ -495,19 +482,8 @@ class Run:
 
         A stage redone on new inputs clears its old outputs instead of resuming over them.
         """
-        kinds = (
-            [kind]
-            if kind
-            else [
-                k
-                for k, names in (("table", self.schema.tables), ("arrays", self.schema.groups))
-                if name in names
-            ]
-        )
-        if not kinds:
-            raise StoreError(f"unknown table or array group {name!r}")
         n = 0
-        for k in kinds:
+        for k in self._kinds(name, kind):
             for rec in self._records(k, name):
                 self.fs.delete_file(self._abs(record_path(k, name, rec.shard_id)))
                 data = self._abs(rec.path)
@@ -524,6 +500,22 @@ class Run:
         return sum(i.size or 0 for i in sfs.list_dir(self.fs, self.root, True) if sfs.is_file(i))
 
     # ---------------------------------------------------------------- internals
+
+    def _kinds(self, name: str, kind: str | None) -> list[str]:
+        """``[kind]``, or every kind ``name`` is (a table, an array group, or both)."""
+        if kind:
+            return [kind]
+        kinds = [
+            k
+            for k, names in (("table", self.schema.tables), ("arrays", self.schema.groups))
+            if name in names
+        ]
+        if not kinds:
+            raise StoreError(
+                f"unknown table or array group {name!r}; tables: {', '.join(self.schema.tables)}"
+                f"; groups: {', '.join(self.schema.groups)}"
+            )
+        return kinds
 
     def _abs(self, rel: str) -> str:
         return sfs.join(self.root, rel)
