@@ -44,12 +44,7 @@ _LEARN = {
 _CLASSES = [[k] for k in range(1, 8)] + [[2, 5], [3, 6], [1, 7]]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -14,15 +14,7 @@ from qgmg.optimize.stage2 import STOP_REASONS, Stage2Result, propose, stage2
 K = 8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One torch thread: on a shared 2-core machine a second spinning thread only waits."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 NEEDED = (1, 4, 6)  # the synthetic task fails without these segments at full resolution

@@ -25,13 +25,7 @@ LEARN = [
 ]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # torch's thread pool stalls badly when the machine's cores are shared; tests use one.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
