@@ -147,10 +147,12 @@ class InteractionsConfig:
     start_clearance: float = num(0.003, 0.0, 1.0)  # every particle this far outside the capsule
     max_start_tries: int = num(200, 1, 100_000)
     approach_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
-    # Push speed, fraction of sim.max_action per step (0.1-0.5: 2-10 mm per step, 4-20 cm/s, so
-    # a 40-step push goes 8-40 cm past the target; faster pushes make branches whip).
+    # Push speed, fraction of sim.max_action per step (0.1-1: 2-20 mm per step). MPPI's plans
+    # move 10-26 mm per step (max_action per axis, plus noise), so the data must reach that far:
+    # with 0.5 at most the model was queried well outside what it saw. Whipping branches drop
+    # 15% of such pushes as unstable, against 12% at 0.5.
     push_speed_min: float = num(0.1, 0.0, 1.0)
-    push_speed_max: float = num(0.5, 0.0, 1.0)
+    push_speed_max: float = num(1.0, 0.0, 1.0)
     push_turn_deg: float = num(45.0, 0.0, 90.0)
     # With this probability the capsule backs off from a random step on, so the data also shows
     # branches swinging back (what MPC sees after it releases a branch).
@@ -158,7 +160,7 @@ class InteractionsConfig:
     release_after_min: float = num(0.4, 0.0, 1.0)  # earliest release, fraction of the steps
     # Per-step Gaussian jitter of the displacement (m, per axis): MPPI's samples are noisy
     # around their mean (plan.noise_var = 3.6e-5 m^2, std 6 mm), so the model must see such.
-    action_noise: float = num(0.002, 0.0, 1.0)
+    action_noise: float = num(0.004, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -373,11 +375,14 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "graph.n_full_vertices": 120,
         "model.latent": 48,
         "model.mp_steps": 3,
-        # Many short pushes beat few long ones: 400 trajectories of 20 steps (~15 s per core).
-        "interactions.n_interactions": 8_000,
+        # Many short pushes beat few long ones: 600 trajectories of 20 steps (~20 s per core).
+        # Model accuracy is what makes resolution matter: the data and epochs are the demo's
+        # largest share of time (8K samples and 8 epochs left the full model barely better
+        # than the minimal one at planning).
+        "interactions.n_interactions": 12_000,
         "interactions.steps_per_trajectory": 20,
         "interactions.shard_size": 1_000,
-        "train.max_epochs": 8,
+        "train.max_epochs": 14,
         "train.lr": 3e-3,
         "train.batch_graphs": 32,
         "train.patience": 3,
@@ -387,22 +392,34 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.samples": 32,
         "plan.episode_steps": 20,
         "plan.demo_push_steps": 16,
-        "queries.n_trajectories": 24,
+        # 36 trajectories: 54 training queries for the generator and 18 held out (9 pushes), so
+        # the report's means are not decided by one or two trajectories.
+        "queries.n_trajectories": 36,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,
         "queries.t_window_min": 10,
         "queries.t_window_max": 20,
         "queries.test_frac": 0.25,
+        # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
+        # the tree than that cannot find contact at all, whatever the model.
+        "queries.start_clearance_min": 0.005,
+        "queries.start_clearance_max": 0.03,
+        # Goals a 20-step local episode can reach: 30 cm pushes (the paper's, over 80 steps) moved
+        # the whole tree ~25 cm, which every method missed alike.
+        "queries.push_distance_max": 0.2,
         "stage1.max_generations": 6,
-        "stage2.max_iterations": 5,
+        "stage2.max_iterations": 4,
         "stage2.i_grace": 2,
+        # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):
+        # it would accept resolutions that barely improve on standing still.
+        "stage2.eps_tol": 0.003,
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
         "generator.max_epochs": 40,  # ~4 s per epoch on ~30 queries: the demo has minutes
         "generator.batch": 16,  # ~100 training queries: batches of 64 would give 2 steps/epoch
         "generator.patience": 8,
-        "eval.n_test": 12,
+        "eval.n_test": 18,
         "eval.bootstrap": 1000,
     },
     # Tests: everything as small as still meaningful.

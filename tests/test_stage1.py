@@ -157,21 +157,51 @@ def test_batched_multi_omega_rollout_equals_single_rollouts(setup):
         gnn_rollout_omegas(dyn, query.s1.repeat(2), omegas, actions)
 
 
-def test_oracle_cost_is_zero_so_l1_empties_omega(setup):
-    # The true physics replays s_G exactly at every resolution: c_plan = 0 for all omega, and
-    # only w_dyn |omega|_1 is left, which CMA-ES drives to omega = 0.
-    from qgmg.optimize.stage1 import make_dynamics_cost, stage1
+def test_oracle_is_exact_only_at_full_resolution(setup):
+    # The true physics replays s_G exactly. Lifted to full resolution, the full graph's prediction
+    # is then exact, while a collapsed segment moves rigidly and misses the bending: coarse scores
+    # worse, which the sum over each graph's own (fewer) vertices would have hidden.
+    from qgmg.optimize.stage1 import make_dynamics_cost
     from qgmg.planning.dynamics import OracleDynamics
 
     cfg, tree, resolution, query = setup
     oracle = OracleDynamics(tree, cfg.sim, resolution, samples=1)
     cost = make_dynamics_cost(query, oracle, resolution, cfg.plan.delta)
-    omegas = np.array([[1] * tree.n_segments, [0] * tree.n_segments], dtype=np.int8)
-    np.testing.assert_array_equal(cost(omegas), [0.0, 0.0])
-    run = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10))
-    res = stage1(query, oracle, run, seed=0)
-    assert not res.omega_prior.any()
-    assert res.best_cost == 0.0
+    k = tree.n_segments
+    omegas = np.array([[1] * k, [0] * k], dtype=np.int8)
+    full, minimal = cost(omegas)
+    assert full == 0.0
+    assert minimal > 0.0
+
+
+def test_l1_weight_trades_accuracy_for_fewer_full_segments(setup):
+    from qgmg.optimize.stage1 import stage1
+    from qgmg.planning.dynamics import OracleDynamics
+
+    cfg, tree, resolution, query = setup
+    oracle = OracleDynamics(tree, cfg.sim, resolution, samples=1)
+    free = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10, w_dyn=0.0))
+    costly = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10, w_dyn=10.0))
+    accurate = stage1(query, oracle, free, seed=0)
+    cheap = stage1(query, oracle, costly, seed=0)
+    assert not cheap.omega_prior.any()  # each full segment costs more than any error here
+    assert accurate.omega_prior.sum() > 0
+    assert accurate.best_cost < cheap.best_cost
+
+
+def test_lift_is_identity_at_full_and_exact_for_rigid_motion(setup):
+    _cfg, tree, resolution, _query = setup
+    k = tree.n_segments
+    ones, zeros = np.ones(k, np.int8), np.zeros(k, np.int8)
+    ref = np.asarray(tree.rest, dtype=np.float64)
+    full = resolution.vertices(ones)
+    pos = ref[full] + np.random.default_rng(0).normal(0, 0.01, (len(full), 3))
+    np.testing.assert_array_equal(resolution.lift(ones, pos, ref), pos)
+    shift = np.array([0.03, -0.01, 0.02])
+    coarse = ref[resolution.vertices(zeros)] + shift
+    np.testing.assert_allclose(resolution.lift(zeros, coarse, ref), ref[full] + shift)
+    with pytest.raises(ValueError, match="positions for ω"):
+        resolution.lift(zeros, pos, ref)
 
 
 def test_stage1_with_a_tiny_gnn_completes(setup):

@@ -14,6 +14,10 @@ from qgmg.models.train_dynamics import InteractionSet, _Trainer, random_walk_noi
 # The learning test's data and model: the tiny tree, 16-step pushes, a 32-wide 2-step network.
 LEARN = [
     "interactions.steps_per_trajectory=16",
+    # The learning check's own data, fixed apart from the defaults (which now push faster and
+    # noisier to cover MPPI's moves): slower, smoother pushes on the tiny tree.
+    "interactions.push_speed_max=0.5",
+    "interactions.action_noise=0.002",
     "model.latent=32",
     "model.mp_steps=2",
     "model.noise_std=3e-5",

@@ -86,6 +86,33 @@ class Resolution:
         om = check_omega(omega, self.n_segments)
         return int(sum(len(self.full[k]) if om[k] else 1 for k in range(len(om))))
 
+    def lift(self, omega: Any, vertex_pos: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Full-resolution vertex positions from positions at ω, ordered as ``vertices(ones)``.
+
+        ``vertex_pos`` (..., V, 3) are the vertices of ω; ``reference`` (P, 3) particle positions
+        (the state the prediction started from). A collapsed segment moves rigidly with its
+        representative: each of its full vertices is displaced as the representative was. This
+        puts predictions of every resolution on one vertex set, so their errors compare.
+        """
+        om = check_omega(omega, self.n_segments)
+        pos = np.asarray(vertex_pos)
+        ref = np.asarray(reference)
+        if pos.shape[-2:] != (self.n_vertices(om), 3):
+            raise ValueError(
+                f"lift: expected (..., {self.n_vertices(om)}, 3) positions for ω, got {pos.shape}"
+            )
+        parts, at = [], 0
+        for k in range(len(om)):
+            if om[k]:
+                n = len(self.full[k])
+                parts.append(pos[..., at : at + n, :])
+                at += n
+            else:
+                moved = pos[..., at : at + 1, :] - ref[self.rep[k]]
+                parts.append(ref[self.full[k]] + moved)
+                at += 1
+        return np.concatenate(parts, axis=-2)
+
     def candidates(self) -> np.ndarray:
         """Sorted particles that are a vertex for some ω (every full subset and representative)."""
         return np.unique(np.concatenate([*self.full, self.rep])).astype(np.int64)

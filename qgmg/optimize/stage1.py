@@ -3,7 +3,8 @@
 CMA-ES searches a continuous omega in [0,1]^K (mean 0.7, population 20, bounds [0,1]). A candidate
 is scored by rolling the query's actions from s_1 with the dynamics model at its *binarised*
 resolution (omega_k >= threshold -> full resolution) and measuring c_plan between the predicted
-final vertices and the goal graph, plus w_dyn * |omega|_1 of the *continuous* omega. The L1 term
+final vertices, lifted to full resolution, and the full-resolution goal graph, plus
+w_dyn * |omega|_1 of the *continuous* omega. The L1 term
 uses the continuous value on purpose: the rollout only sees the binary omega, so without it the
 objective is flat inside each binary cell and CMA-ES gets no signal pushing a segment that does
 not matter toward 0; with it, such a segment slides down until it crosses the threshold.
@@ -235,27 +236,31 @@ def rollout_omegas(
 def make_dynamics_cost(
     query: Query, dynamics: Dynamics, resolution: Resolution, delta: float, batch_graphs: int = 0
 ) -> BatchedCost:
-    """The batched stage-1 cost of one query: c_plan(final prediction at omega, goal at omega).
+    """The batched stage-1 cost of one query: c_plan(prediction at omega, lifted; goal at 1^K).
 
-    The goal graph uses the same vertex particles as the prediction and the eq. 1 mask restricted
-    to them, exactly as the MPC planner scores its rollouts, so stage 1 ranks resolutions by the
-    cost the planner will see. Only the final step is compared: the query stores s_G, not the
-    true intermediate states, and s_G is what the planner is asked to reach.
+    c_plan sums over vertices, so compared on each omega's own vertices a coarse graph would
+    always score lower simply for having fewer of them, and CMA-ES would collapse everything
+    whatever the accuracy. Every prediction is therefore lifted to the full-resolution vertex
+    set (a collapsed segment moves rigidly with its representative, ``Resolution.lift``) and
+    scored against the goal there with the eq. 1 mask: one scale for all resolutions, the
+    paper's c_plan units, so w_dyn keeps its meaning. Only the final step is compared: the
+    query stores s_G, not the true intermediate states, and s_G is what the planner must reach.
     """
     from qgmg.planning.cost import c_plan, moved_mask, vertex_goal_mask
 
-    moved = moved_mask(query.s1.pos[0], query.sg.pos[0], delta)
-    goal = np.asarray(query.sg.pos[0], dtype=np.float32)
+    s1 = np.asarray(query.s1.pos[0], dtype=np.float32)
+    moved = moved_mask(s1, query.sg.pos[0], delta)
+    full = resolution.vertices(np.ones(resolution.n_segments, np.int8))
+    mask = torch.from_numpy(vertex_goal_mask(moved, full))
+    goal = torch.from_numpy(np.asarray(query.sg.pos[0], dtype=np.float32)[full])
     actions = torch.as_tensor(np.asarray(query.actions, dtype=np.float32))
 
     def cost(omegas: np.ndarray) -> np.ndarray:
         finals = rollout_omegas(dynamics, query.s1, omegas, actions, batch_graphs)
         out = np.empty(len(omegas))
         for i, (om, final) in enumerate(zip(omegas, finals, strict=True)):
-            parts = resolution.vertices(om)
-            mask = torch.from_numpy(vertex_goal_mask(moved, parts))
-            gpos = torch.from_numpy(goal[parts])
-            out[i] = float(c_plan(final, mask, gpos, mask))
+            lifted = torch.from_numpy(resolution.lift(om, np.asarray(final), s1))
+            out[i] = float(c_plan(lifted, mask, goal, mask))
         return out
 
     return cost
