@@ -37,18 +37,20 @@ def main() -> None:
     rng = np.random.default_rng(0)
     s1 = tree.rest + rng.normal(0, 0.002, tree.rest.shape).astype(np.float32)
     sg = s1 + rng.normal(0, 0.01, tree.rest.shape).astype(np.float32)
-    norm = Normaliser.fit(layout, layout.query_positions(s1, sg))
+    ee = {"ee1": s1[0] + 0.05, "eeg": sg[0] + 0.05}  # an effector beside the tree
+    norm = Normaliser.fit(layout, layout.query_positions(s1, sg, **ee))
     gen = ModelGenerator.create(layout, norm, cfg, device=args.device, seed=0)
     g = cfg.generator
     print(
         f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
-        f"{2 * layout.n_vertices} nodes, {len(layout.edges()[0])} edges) K={layout.n_segments} "
+        f"{layout.n_nodes} nodes, {len(layout.edges()[0]) + 4 * layout.effector_k} edges) "
+        f"K={layout.n_segments} "
         f"latent={g.latent} mp_steps={g.mp_steps} T={g.diffusion_steps} threads={args.threads} "
         f"device={args.device}"
     )
-    gen.sample(s1, sg, 1, seed=0)  # warm-up (allocator, first-call overheads)
+    gen.sample(s1, sg, 1, seed=0, **ee)  # warm-up (allocator, first-call overheads)
     for n in (int(x) for x in args.samples.split(",")):
-        times = [gen.sample(s1, sg, n, seed=r)[1] for r in range(args.repeats)]
+        times = [gen.sample(s1, sg, n, seed=r, **ee)[1] for r in range(args.repeats)]
         med = statistics.median(times)
         print(
             f"  1 query x n={n:<3d}: {med * 1e3:8.1f} ms per sample() call "
@@ -56,8 +58,9 @@ def main() -> None:
         )
     q = args.queries
     s1q, sgq = np.repeat(s1[None], q, 0), np.repeat(sg[None], q, 0)
+    eeq = {k: np.repeat(v[None], q, 0) for k, v in ee.items()}
     start = time.perf_counter()
-    gen.sample_queries(s1q, sgq, 1, seed=0)
+    gen.sample_queries(s1q, sgq, 1, seed=0, **eeq)
     print(f"  {q} queries x n=1 in one flat batch: {(time.perf_counter() - start) * 1e3:8.1f} ms")
 
 

@@ -290,6 +290,9 @@ class GeneratorConfig:
     mp_steps: int = num(10, 1, 64)
     mlp_layers: int = num(3, 1, 8)  # the shared core's MLP depth (paper: 3-layer MLPs)
     time_embed: int = num(32, 2, 1024)  # sinusoidal timestep embedding (the global input), even
+    # Tree vertices each end-effector vertex of z_{1-G} is joined to: the nearest ones, so the
+    # effector is in the graph even before it touches the tree (queries start clear of it).
+    effector_k: int = num(8, 1, 4096)
     lr: float = num(1e-4, 1e-7, 1.0)
     grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
     max_epochs: int = num(200, 1, 100_000)
@@ -392,14 +395,15 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.samples": 32,
         "plan.episode_steps": 20,
         "plan.demo_push_steps": 16,
-        # 36 trajectories: 54 training queries for the generator and 18 held out (9 pushes), so
-        # the report's means are not decided by one or two trajectories.
-        "queries.n_trajectories": 36,
+        # 45 trajectories: the first 27 give ~48 training queries for the generator, the last 18
+        # ~31 held out. With 9 held-out pushes (18 queries) the cost gap's 95% interval was
+        # 22 mm wide and one or two whole-tree pushes decided it; 31 queries narrow it to 15 mm.
+        "queries.n_trajectories": 45,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,
         "queries.t_window_min": 10,
         "queries.t_window_max": 20,
-        "queries.test_frac": 0.25,
+        "queries.test_frac": 0.4,
         # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
         # the tree than that cannot find contact at all, whatever the model.
         "queries.start_clearance_min": 0.005,
@@ -416,10 +420,14 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
-        "generator.max_epochs": 40,  # ~4 s per epoch on ~30 queries: the demo has minutes
-        "generator.batch": 16,  # ~100 training queries: batches of 64 would give 2 steps/epoch
-        "generator.patience": 8,
-        "eval.n_test": 18,
+        # ~0.3 s per epoch on ~45 queries; 40 epochs stopped at the cap with the validation loss
+        # still falling (best 0.43 at epoch 38); with room it stops early near epoch 100 (0.30).
+        "generator.max_epochs": 150,
+        "generator.batch": 16,  # ~45 training queries: batches of 64 would give 1 step per epoch
+        "generator.patience": 20,
+        # Sampling time is planning time: 50 denoising steps take half of the paper's 100.
+        "generator.diffusion_steps": 50,
+        "eval.n_test": 36,
         "eval.bootstrap": 1000,
     },
     # Tests: everything as small as still meaningful.

@@ -122,9 +122,13 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str], ids: list
     for c0 in range(0, len(pick), 16):  # 16 queries' samples denoised as one flat batch
         chunk = pick[c0 : c0 + 16]
         qs = [run.load_query(ids[i]) for i in chunk]
-        s1 = np.stack([q["s1_pos"] for q in qs])
-        sg = np.stack([q["sg_pos"] for q in qs])
-        samples, _s = gen.sample_queries(s1, sg, cfg.eval.class_samples, seed=cfg.seed + c0)
+        s1, sg, ee1, eeg = (
+            np.stack([q[name] for q in qs])
+            for name in ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos")
+        )
+        samples, _s = gen.sample_queries(
+            s1, sg, cfg.eval.class_samples, ee1=ee1, eeg=eeg, seed=cfg.seed + c0
+        )
         for i, smp in zip(chunk, samples, strict=True):
             omegas.extend(smp.tolist())
             labs.extend([labels[i]] * len(smp))

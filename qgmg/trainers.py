@@ -59,19 +59,23 @@ def generator_data(run: Run):
         raise ValueError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
     rows = view.select(["array_shard", "array_index", "query_class_label", "omega_star"])
     rows = rows.to_pylist()
-    s1, sg = [], []
+    names = ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos")
+    cols: dict[str, list[np.ndarray]] = {n: [] for n in names}
     by_shard: dict[str, dict[str, np.ndarray]] = {}
     for r in rows:
         sid = r["array_shard"]
-        if sid not in by_shard:  # each shard read once, only the two arrays needed
-            by_shard[sid] = run.read_arrays("queries", sid, ["s1_pos", "sg_pos"])
-        s1.append(by_shard[sid]["s1_pos"][r["array_index"]])
-        sg.append(by_shard[sid]["sg_pos"][r["array_index"]])
+        if sid not in by_shard:  # each shard read once, only the arrays needed
+            by_shard[sid] = run.read_arrays("queries", sid, list(names))
+        for n in names:
+            cols[n].append(by_shard[sid][n][r["array_index"]])
     labels = [r["query_class_label"] for r in rows]
     codes = {lab: i for i, lab in enumerate(sorted(set(labels)))}
+    s1, sg, ee1, eeg = (np.stack(cols[n]).astype(np.float32) for n in names)
     return GeneratorData(
-        s1=np.stack(s1).astype(np.float32),
-        sg=np.stack(sg).astype(np.float32),
+        s1=s1,
+        sg=sg,
+        ee1=ee1,
+        eeg=eeg,
         omega_star=np.asarray([r["omega_star"] for r in rows], np.int8),
         labels=np.asarray([codes[lab] for lab in labels], np.int64),
     )

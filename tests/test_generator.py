@@ -57,29 +57,45 @@ def layout(tree):
     return QueryLayout.from_tree(tree, C.preset("tiny"))
 
 
-def _queries(tree, n: int, seed: int, moves) -> tuple[np.ndarray, np.ndarray]:
-    """n (s1, sG) pairs near rest; in query i the segments ``moves[i]`` shift rigidly 3-8 cm."""
+def _queries(tree, n: int, seed: int, moves, beside=None) -> tuple[np.ndarray, ...]:
+    """n (s1, sG, ee1, eeG) near rest; in query i the segments ``moves[i]`` shift rigidly 3-8 cm.
+
+    The effector starts 2 cm from a particle of segment ``beside[i]`` (default: a random
+    particle) and ends 5 cm further on.
+    """
     rng = np.random.default_rng(seed)
     shape = (n, tree.n_particles, 3)
     s1 = (tree.rest[None] + rng.normal(0, 0.002, shape)).astype(np.float32)
     sg = (s1 + rng.normal(0, 0.001, shape)).astype(np.float32)
+    ee1 = np.empty((n, 3), np.float32)
     for i in range(n):
         for k in moves[i]:
             d = rng.normal(size=3)
             d *= rng.uniform(0.03, 0.08) / np.linalg.norm(d)
             sg[i, tree.segment == k] += d.astype(np.float32)
-    return s1, sg
+        pool = np.arange(tree.n_particles) if beside is None else tree.segment == beside[i]
+        at = rng.choice(np.flatnonzero(pool))
+        off = rng.normal(size=3)
+        ee1[i] = tree.rest[at] + 0.02 * off / np.linalg.norm(off)
+    off = rng.normal(size=(n, 3))
+    eeg = (ee1 + 0.05 * off / np.linalg.norm(off, axis=1, keepdims=True)).astype(np.float32)
+    return s1, sg, ee1, eeg
+
+
+def _ee(data: GeneratorData, i) -> dict:
+    """Query i's effector positions as ``sample`` keywords."""
+    return {"ee1": data.ee1[i], "eeg": data.eeg[i]}
 
 
 def _multiclass(tree, n: int, seed: int) -> GeneratorData:
     """ω* = exactly the segments that move between s1 and sG."""
     labels = np.random.default_rng(seed).integers(0, len(_CLASSES), n)
     moves = [_CLASSES[c] for c in labels]
-    s1, sg = _queries(tree, n, seed + 1, moves)
+    s1, sg, ee1, eeg = _queries(tree, n, seed + 1, moves)
     om = np.zeros((n, tree.n_segments), np.int8)
     for i, m in enumerate(moves):
         om[i, m] = 1
-    return GeneratorData(s1, sg, om, labels)
+    return GeneratorData(s1, sg, ee1, eeg, om, labels)
 
 
 # ---- schedule, noising, sampler ------------------------------------------------------------
@@ -154,11 +170,11 @@ class _Oracle(nn.Module):
 def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
     cfg = C.preset("tiny", {"generator.diffusion_steps": 100})
     omega = np.array([1, 0, 0, 1, 1, 0, 1, 0], np.int8)
-    s1, sg = _queries(tree, 1, 3, [[3]])
-    norm = Normaliser.fit(layout, layout.query_positions(s1, sg))
+    s1, sg, ee1, eeg = _queries(tree, 1, 3, [[3]])
+    norm = Normaliser.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
     gen = ModelGenerator.create(layout, norm, cfg)
     gen.net = _Oracle(to_signed(omega), gen.schedule)
-    samples, seconds = gen.sample(s1[0], sg[0], 16, seed=0)
+    samples, seconds = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0)
     assert samples.dtype == np.int8 and samples.shape == (16, 8)
     assert (samples == omega).all() and seconds > 0
 
@@ -191,7 +207,7 @@ def test_mode_baseline_picks_most_frequent_with_deterministic_ties():
 # ---- z_{1-G} and ε_θ -----------------------------------------------------------------------
 
 
-def test_query_layout_is_buildgraph_full_resolution_plus_twin_edges(tree, layout):
+def test_query_layout_is_buildgraph_full_resolution_plus_twin_and_effector_edges(tree, layout):
     cfg = C.preset("tiny")
     res = make_resolution(tree, cfg.graph)
     topo = GraphBuilder(tree, res, cfg.graph, cfg.sim).topology(np.ones(8, np.int8))
@@ -204,18 +220,31 @@ def test_query_layout_is_buildgraph_full_resolution_plus_twin_edges(tree, layout
     assert np.array_equal(s[: topo.n_edges], topo.senders)
     assert np.array_equal(s[topo.n_edges : 2 * topo.n_edges], topo.senders + v)
     fwd, bwd = types == EDGE_FORWARD, types == EDGE_BACKWARD
-    assert np.array_equal(r[fwd] - s[fwd], np.full(v, v))  # z_1 vertex -> its z_G twin
-    assert np.array_equal(s[bwd] - r[bwd], np.full(v, v))
-    s1, sg = _queries(tree, 2, 0, [[2], [4]])
-    pos = layout.query_positions(s1, sg)
-    assert pos.shape == (2, 2 * v, 3)
-    assert np.array_equal(pos[1, v:], sg[1, layout.particles])
+    # z_1 vertex -> its z_G twin for the V tree vertices, then z_1 effector -> z_G effector.
+    assert np.array_equal(r[fwd] - s[fwd], np.r_[np.full(v, v), 1])
+    assert np.array_equal(s[bwd] - r[bwd], np.r_[np.full(v, v), 1])
+    assert s[fwd][-1] == 2 * v and r[fwd][-1] == 2 * v + 1
+    s1, sg, ee1, eeg = _queries(tree, 2, 0, [[2], [4]])
+    pos = layout.query_positions(s1, sg, ee1, eeg)
+    assert pos.shape == (2, 2 * v + 2, 3) and layout.n_nodes == 2 * v + 2
+    assert np.array_equal(pos[1, v : 2 * v], sg[1, layout.particles])
+    assert np.array_equal(pos[:, 2 * v], ee1) and np.array_equal(pos[:, 2 * v + 1], eeg)
+    # Each effector is joined both ways to its k nearest tree vertices of its own state.
+    k = layout.effector_k
+    es, er = layout.effector_edges(torch.from_numpy(pos))
+    assert es.shape == (2, 4 * k)
+    for q in range(2):
+        for state, ee_row in ((0, 2 * v), (1, 2 * v + 1)):
+            d = np.linalg.norm(pos[q, state * v : (state + 1) * v] - pos[q, ee_row], axis=1)
+            want = set((np.argsort(d)[:k] + state * v).tolist())
+            out = er[q][es[q] == ee_row].tolist()
+            back = es[q][er[q] == ee_row].tolist()
+            assert set(out) == want and set(back) == want
 
 
 def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
     cfg = C.preset("tiny")
-    s1, sg = _queries(tree, 3, 5, [[1], [2, 6], [7]])
-    pos = layout.query_positions(s1, sg)
+    pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
     gen = ModelGenerator.create(layout, Normaliser.fit(layout, pos), cfg, seed=0)
     x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
     t = torch.tensor([1, 7, 20])
@@ -258,7 +287,9 @@ def trained(tree, tmp_path_factory):
 def test_generator_learns_which_segments_move(tree, trained):
     cfg, data, out, result = trained
     test = _multiclass(tree, 40, seed=1234)
-    samples, seconds = result.generator.sample_queries(test.s1, test.sg, 1, seed=0)
+    samples, seconds = result.generator.sample_queries(
+        test.s1, test.sg, 1, ee1=test.ee1, eeg=test.eeg, seed=0
+    )
     exact = (samples[:, 0] == test.omega_star).all(1).mean()
     mode = mode_baseline(data.omega_star)
     mode_exact = (test.omega_star == mode).all(1).mean()
@@ -271,6 +302,25 @@ def test_generator_learns_which_segments_move(tree, trained):
     assert (out / "generator_loss.png").stat().st_size > 1000
 
 
+def test_generator_reads_where_the_effector_starts(tree, tmp_path):
+    # No segment moves in any query: only the effector's start says which segment ω* keeps at
+    # full resolution (the segment it starts beside), so this fails if the effector vertices or
+    # their edges do not reach the segment outputs.
+    cfg = C.preset("tiny", {**_LEARN, "generator.max_epochs": 60, "generator.patience": 60})
+    n, m = 160, 40
+    segs = np.random.default_rng(31).integers(1, 8, n + m)
+    s1, sg, ee1, eeg = _queries(tree, n + m, seed=32, moves=[[]] * (n + m), beside=segs)
+    om = np.zeros((n + m, 8), np.int8)
+    om[np.arange(n + m), segs] = 1
+    data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om[:n], segs[:n])
+    result = train_generator(data, tree, cfg, tmp_path, progress=False)
+    samples, _ = result.generator.sample_queries(
+        s1[n:], sg[n:], 1, ee1=ee1[n:], eeg=eeg[n:], seed=0
+    )
+    exact = (samples[:, 0] == om[n:]).all(1).mean()
+    assert exact >= 0.8, f"exact-match {exact:.3f} from the effector's position alone"
+
+
 def test_checkpoint_round_trip(tree, trained):
     cfg, data, out, result = trained
     loaded = ModelGenerator.load(out / "best.pt")
@@ -278,11 +328,11 @@ def test_checkpoint_round_trip(tree, trained):
     assert np.array_equal(loaded.layout.mesh_senders, result.generator.layout.mesh_senders)
     for k, v in result.generator.net.state_dict().items():
         torch.testing.assert_close(loaded.net.state_dict()[k], v, atol=0, rtol=0)
-    a, _ = loaded.sample(data.s1[0], data.sg[0], 8, seed=3)
-    b, _ = result.generator.sample(data.s1[0], data.sg[0], 8, seed=3)
+    a, _ = loaded.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    b, _ = result.generator.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
     assert np.array_equal(a, b)
     blob = torch.load(out / "best.pt", weights_only=True)
-    assert blob["format_version"] == 1 and blob["data_schema_version"] == 1
+    assert blob["format_version"] == 2 and blob["data_schema_version"] == 1
     assert C.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
     torch.save(blob, out / "future.pt")
@@ -292,13 +342,20 @@ def test_checkpoint_round_trip(tree, trained):
         ModelGenerator.load(out / "missing.pt")
 
 
-def test_resume_refuses_another_config_or_other_data(tree, trained):
+def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained, tmp_path_factory):
     cfg, data, out, _ = trained
     with pytest.raises(ValueError, match="generator.latent"):
         train_generator(data, tree, C.override(cfg, {"generator.latent": 16}), out, progress=False)
-    other = GeneratorData(data.s1, data.sg, 1 - data.omega_star, data.labels)
+    other = GeneratorData(data.s1, data.sg, data.ee1, data.eeg, 1 - data.omega_star, data.labels)
     with pytest.raises(ValueError, match="other examples"):
         train_generator(other, tree, cfg, out, progress=False)
+    # A checkpoint from before the effector vertices cannot be resumed by this code.
+    old = tmp_path_factory.mktemp("old-generator")
+    blob = torch.load(out / "last.pt", weights_only=True)
+    blob["format_version"] = 1
+    torch.save(blob, old / "last.pt")
+    with pytest.raises(ValueError, match="format_version 1; this code writes 2"):
+        train_generator(data, tree, cfg, old, progress=False)
 
 
 def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
@@ -320,14 +377,15 @@ def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
 def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
     cfg = C.preset("tiny", _LEARN)
     n = 160
-    s1, sg = _queries(tree, n + 1, seed=21, moves=[[5]] * (n + 1))
+    s1, sg, ee1, eeg = _queries(tree, n + 1, seed=21, moves=[[5]] * (n + 1))
     a = np.zeros(8, np.int8)
     a[5] = 1
     b = a.copy()
     b[1] = 1
     om = np.stack([a if i % 2 == 0 else b for i in range(n)])
-    result = train_generator(GeneratorData(s1[:n], sg[:n], om), tree, cfg, tmp_path, progress=False)
-    samples, _ = result.generator.sample(s1[n], sg[n], 100, seed=0)
+    data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om)
+    result = train_generator(data, tree, cfg, tmp_path, progress=False)
+    samples, _ = result.generator.sample(s1[n], sg[n], 100, ee1=ee1[n], eeg=eeg[n], seed=0)
     frac_a = (samples == a).all(1).mean()
     frac_b = (samples == b).all(1).mean()
     assert 0.3 <= frac_a <= 0.7 and 0.3 <= frac_b <= 0.7, (frac_a, frac_b)
@@ -341,33 +399,40 @@ def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
     _, data, _, result = trained
     gen = result.generator
     p = tree.n_particles
+    ee = _ee(data, 0)
     with pytest.raises(ValueError, match=f"P = {p}"):
-        gen.sample(data.s1[0][:-1], data.sg[0][:-1], 2)
+        gen.sample(data.s1[0][:-1], data.sg[0][:-1], 2, **ee)
     with pytest.raises(ValueError, match="s1 point cloud"):
-        gen.sample(data.s1[0][:, :2], data.sg[0], 2)
+        gen.sample(data.s1[0][:, :2], data.sg[0], 2, **ee)
     with pytest.raises(ValueError, match="one query"):
-        gen.sample(data.s1[:2], data.sg[:2], 2)
+        gen.sample(data.s1[:2], data.sg[:2], 2, **_ee(data, slice(0, 2)))
     with pytest.raises(ValueError, match="same number of queries"):
-        gen.sample_queries(data.s1[:2], data.sg[:3], 2)
+        gen.sample_queries(data.s1[:2], data.sg[:3], 2, **_ee(data, slice(0, 2)))
     with pytest.raises(ValueError, match="n must be"):
-        gen.sample(data.s1[0], data.sg[0], 0)
+        gen.sample(data.s1[0], data.sg[0], 0, **ee)
     bad = data.s1[0].copy()
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
-        gen.sample(bad, data.sg[0], 1)
+        gen.sample(bad, data.sg[0], 1, **ee)
+    # The effector is part of the query: plain clouds without it, or a misshapen one, are refused.
+    with pytest.raises(ValueError, match="ee1: the end-effector position is part of the query"):
+        gen.sample(data.s1[0], data.sg[0], 1)
+    with pytest.raises(ValueError, match=r"eeg \(end-effector position\) must be \(3,\)"):
+        gen.sample(data.s1[0], data.sg[0], 1, ee1=data.ee1[0], eeg=data.eeg[:2])
+    with pytest.raises(ValueError, match=r"ee1 \(end-effector position\) holds non-finite"):
+        gen.sample(data.s1[0], data.sg[0], 1, ee1=[np.nan, 0, 0], eeg=data.eeg[0])
     cfg = C.preset("tiny")
+    four = (data.s1[:4], data.sg[:4], data.ee1[:4], data.eeg[:4])
     with pytest.raises(ValueError, match=r"\(N, K\) = \(4, 8\)"):
         train_generator(
-            GeneratorData(data.s1[:4], data.sg[:4], data.omega_star[:4, :7]),
-            tree,
-            cfg,
-            tmp_path,
-            progress=False,
+            GeneratorData(*four, data.omega_star[:4, :7]), tree, cfg, tmp_path, progress=False
         )
     with pytest.raises(ValueError, match="0/1"):
-        GeneratorData(data.s1[:4], data.sg[:4], data.omega_star[:4] * 2).check(p, 8)
+        GeneratorData(*four, data.omega_star[:4] * 2).check(p, 8)
     with pytest.raises(ValueError, match="sG must have the shape"):
-        GeneratorData(data.s1[:4], data.sg[:3], data.omega_star[:4]).check(p, 8)
+        GeneratorData(four[0], data.sg[:3], *four[2:], data.omega_star[:4]).check(p, 8)
+    with pytest.raises(ValueError, match=r"eeg must be \(N, 3\) = \(4, 3\)"):
+        GeneratorData(*four[:3], data.eeg[:3], data.omega_star[:4]).check(p, 8)
     with pytest.raises(ValueError, match="Tree or a QueryLayout"):
         train_generator(data, make_resolution(tree, cfg.graph), cfg, tmp_path, progress=False)
 
@@ -392,6 +457,6 @@ def test_cuda_sampling_matches_cpu(trained):
     _, data, out, _ = trained
     cpu = ModelGenerator.load(out / "best.pt")
     gpu = ModelGenerator.load(out / "best.pt", device="cuda")
-    a, _ = cpu.sample(data.s1[0], data.sg[0], 32, seed=1)
-    b, _ = gpu.sample(data.s1[0], data.sg[0], 32, seed=1)
+    a, _ = cpu.sample(data.s1[0], data.sg[0], 32, seed=1, **_ee(data, 0))
+    b, _ = gpu.sample(data.s1[0], data.sg[0], 32, seed=1, **_ee(data, 0))
     assert (a == b).mean() > 0.95  # float differences may flip a sample sitting on 0

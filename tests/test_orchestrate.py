@@ -102,7 +102,9 @@ def test_an_item_that_raises_is_recorded_and_the_rest_completes(ray_local, tmp_p
 def test_a_task_past_its_timeout_is_retried(ray_local, tmp_path):
     pool = _pool(tmp_path, n=1)
     items = [("slow", {"x": 7, "sleep": 30.0}), ("fast", {"x": 8})]
-    outs = {o.item_id: o for o in O.fan_out(pool, "run", items, timeout_s=2.0, max_retries=1)}
+    # The retry's clock starts at resubmission, while the killed actor may still be restarting
+    # (seconds on a loaded machine): a 4 s timeout and two retries leave room for that.
+    outs = {o.item_id: o for o in O.fan_out(pool, "run", items, timeout_s=4.0, max_retries=2)}
     assert outs["slow"].ok and outs["slow"].attempts >= 2
     assert outs["fast"].ok
 

@@ -1,11 +1,14 @@
 """The query-guided model generator: a DDPM over ω conditioned on the query graph z_{1-G}.
 
 ε_θ(ω, s_1, s_G, t) (paper, Algorithm "Procedure for ε_θ") runs the shared Encode-Process-Decode
-core on z_{1-G}: the full-resolution vertices of s_1 and of s_G, the k-NN edges within each, and
-correspondence edges between every z_1 vertex and its z_G twin (both directions, displacement and
-direction as attributes). Each vertex gets its position and the noisy ω of its segment; the global
-input is a sinusoidal embedding of the diffusion step. The per-vertex scalar outputs are averaged
-over each segment's vertices (both copies) to give the K noise predictions.
+core on z_{1-G} = (BuildGraph(s_1, 1), BuildGraph(s_G, 1)): the full-resolution vertices of s_1
+and of s_G with the k-NN edges within each, one end-effector vertex per state (s_t holds the
+end-effector, and where it starts decides which segments it pushes) joined to its nearest tree
+vertices, and correspondence edges between every z_1 vertex and its z_G twin (both directions,
+displacement and direction as attributes). Each tree vertex gets its position and the noisy ω of
+its segment; the global input is a sinusoidal embedding of the diffusion step. The per-vertex
+scalar outputs are averaged over each segment's tree vertices (both copies) to give the K noise
+predictions.
 
 Schedule and sampler follow Ho et al. (DDPM) with the cosine β schedule of Nichol & Dhariwal:
 ω ∈ {0,1} is mapped to {-1,1}, sampling uses the posterior q(x_{t-1} | x_t, x̂_0) with the
@@ -31,14 +34,16 @@ from qgmg.models.gnn import EncodeProcessDecode
 
 # Checkpoint identity, the same keys as the dynamics checkpoints (qgmg.models.checkpoint).
 FORMAT = "qgmg.generator"
-FORMAT_VERSION = 1  # of the checkpoint layout written by ModelGenerator.checkpoint
+# Of the checkpoint layout written by ModelGenerator.checkpoint; 2 added the end-effector vertices.
+FORMAT_VERSION = 2
 DATA_SCHEMA_VERSION = 1  # of the (s_1, s_G, ω*) examples the generator was trained on
 
-# Edge types of z_{1-G}: within s_1 or s_G (k-NN), correspondence z_1 -> z_G, and z_G -> z_1.
-EDGE_WITHIN, EDGE_FORWARD, EDGE_BACKWARD = 0, 1, 2
-N_EDGE_TYPES = 3
+# Edge types of z_{1-G}: within s_1 or s_G (k-NN), correspondence z_1 -> z_G and z_G -> z_1
+# (tree twins and the two effector vertices), and effector <-> its nearest tree vertices.
+EDGE_WITHIN, EDGE_FORWARD, EDGE_BACKWARD, EDGE_EFFECTOR = 0, 1, 2, 3
+N_EDGE_TYPES = 4
 # Edge features, as BuildGraph's: d = x_sender - x_receiver (3) scaled per edge type, |d| (1),
-# the unit direction d/|d| (3), one-hot type (3).
+# the unit direction d/|d| (3), one-hot type (N_EDGE_TYPES).
 EDGE_IN = 3 + 1 + 3 + N_EDGE_TYPES
 
 
@@ -207,7 +212,10 @@ def mode_baseline(omega_star: np.ndarray) -> np.ndarray:
 class QueryLayout:
     """The fixed structure of z_{1-G} for one tree: full-resolution vertices and their edges.
 
-    Rows 0..V-1 are the z_1 vertices, rows V..2V-1 their z_G twins (same particles, same order).
+    Rows 0..V-1 are the z_1 tree vertices, rows V..2V-1 their z_G twins (same particles, same
+    order), row 2V the z_1 end-effector and row 2V+1 the z_G one. Each effector vertex is joined
+    (both ways) to its ``effector_k`` nearest tree vertices of the same state; those edges depend
+    on the query and are found when a batch is built.
     """
 
     particles: np.ndarray  # (V,) int64 particle of each vertex, ordered by segment
@@ -216,6 +224,7 @@ class QueryLayout:
     mesh_receivers: np.ndarray  # (Em,) int64
     n_segments: int  # K
     n_particles: int  # P of the tree the point clouds come from
+    effector_k: int  # tree vertices each effector vertex is joined to
 
     def __post_init__(self) -> None:
         v = len(self.particles)
@@ -232,6 +241,8 @@ class QueryLayout:
         missing = np.setdiff1d(np.arange(self.n_segments), self.segment)
         if len(missing):
             raise ValueError(f"segments {missing.tolist()} have no vertex; expected all K")
+        if not 1 <= self.effector_k <= v:
+            raise ValueError(f"effector_k must be in [1, V={v}], got {self.effector_k}")
 
     @classmethod
     def from_tree(
@@ -252,31 +263,59 @@ class QueryLayout:
             mesh_receivers=np.asarray(topo.receivers, dtype=np.int64),
             n_segments=int(tree.n_segments),
             n_particles=int(tree.n_particles),
+            effector_k=min(int(cfg.generator.effector_k), len(topo.particles)),
         )
 
     @property
     def n_vertices(self) -> int:
-        """V, vertices per state (z_{1-G} has 2V nodes)."""
+        """V, tree vertices per state (z_{1-G} has 2V + 2 nodes with the two effectors)."""
         return int(self.particles.shape[0])
 
+    @property
+    def n_nodes(self) -> int:
+        """2V + 2: both states' tree vertices, then the z_1 and z_G end-effector vertices."""
+        return 2 * self.n_vertices + 2
+
     def edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(senders, receivers, type) of one z_{1-G}: mesh of z_1, mesh of z_G, twins both ways."""
+        """(senders, receivers, type) of the query-independent edges of one z_{1-G}: mesh of z_1,
+        mesh of z_G, then twins both ways (the V tree pairs and the effector pair)."""
         v = self.n_vertices
         s, r = self.mesh_senders, self.mesh_receivers
-        twin = np.arange(v, dtype=np.int64)
-        senders = np.concatenate([s, s + v, twin, twin + v])
-        receivers = np.concatenate([r, r + v, twin + v, twin])
+        twin = np.arange(v + 1, dtype=np.int64)
+        twin[v] = 2 * v  # the z_1 effector's twin is the z_G effector at 2V + 1
+        senders = np.concatenate([s, s + v, twin, twin + np.r_[np.full(v, v), 1]])
+        receivers = np.concatenate([r, r + v, twin + np.r_[np.full(v, v), 1], twin])
         types = np.concatenate(
             [
                 np.full(2 * len(s), EDGE_WITHIN),
-                np.full(v, EDGE_FORWARD),
-                np.full(v, EDGE_BACKWARD),
+                np.full(v + 1, EDGE_FORWARD),
+                np.full(v + 1, EDGE_BACKWARD),
             ]
         ).astype(np.int64)
         return senders, receivers, types
 
-    def check_clouds(self, s1: Any, sg: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Point clouds as (Q, P, 3) float32 (a (P, 3) pair or B=1 States become Q = 1)."""
+    def effector_edges(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-query (senders, receivers), each (Q, 4k): every effector vertex to its k nearest
+        tree vertices of the same state and back, for node positions (Q, 2V + 2, 3)."""
+        v, k = self.n_vertices, self.effector_k
+        rows = []
+        for state, ee in ((0, 2 * v), (1, 2 * v + 1)):
+            tree = positions[:, state * v : (state + 1) * v]
+            dist = (tree - positions[:, ee : ee + 1]).norm(dim=-1)
+            near = dist.topk(k, dim=1, largest=False).indices + state * v
+            rows.append((torch.full_like(near, ee), near))
+        ee_rows = torch.cat([e for e, _ in rows], dim=1)
+        near = torch.cat([n for _, n in rows], dim=1)
+        return torch.cat([ee_rows, near], dim=1), torch.cat([near, ee_rows], dim=1)
+
+    def check_clouds(
+        self, s1: Any, sg: Any, ee1: Any = None, eeg: Any = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Point clouds as (Q, P, 3) and effector positions as (Q, 3), float32.
+
+        ``s1`` / ``sg`` are States (their ``ee_pos`` is the effector) or position arrays, a
+        (P, 3) pair or (Q, P, 3); with arrays, ``ee1`` / ``eeg`` give the effector, (3,) or (Q, 3).
+        """
         a, b = _positions(s1, "s1"), _positions(sg, "sG")
         a = a[None] if a.ndim == 2 else a
         b = b[None] if b.ndim == 2 else b
@@ -290,12 +329,27 @@ class QueryLayout:
             raise ValueError(
                 f"s1 and sG must hold the same number of queries, got {a.shape[0]} and {b.shape[0]}"
             )
-        return a, b
+        effectors = []
+        for name, state, ee in (("ee1", s1, ee1), ("eeg", sg, eeg)):
+            e = _effector(state, ee, name)
+            e = e[None] if e.ndim == 1 else e
+            if e.shape != (a.shape[0], 3):
+                raise ValueError(
+                    f"{name} (end-effector position) must be (3,) or (Q, 3) with Q = {a.shape[0]}, "
+                    f"got shape {e.shape}"
+                )
+            if not np.isfinite(e).all():
+                raise ValueError(f"{name} (end-effector position) holds non-finite values")
+            effectors.append(e)
+        return a, b, effectors[0], effectors[1]
 
-    def query_positions(self, s1: Any, sg: Any) -> np.ndarray:
-        """Node positions (Q, 2V, 3) float32 of z_{1-G}: the z_1 vertices, then their z_G twins."""
-        a, b = self.check_clouds(s1, sg)
-        return np.concatenate([a[:, self.particles], b[:, self.particles]], axis=1)
+    def query_positions(self, s1: Any, sg: Any, ee1: Any = None, eeg: Any = None) -> np.ndarray:
+        """Node positions (Q, 2V + 2, 3) float32 of z_{1-G}: the z_1 tree vertices, their z_G
+        twins, then the z_1 and z_G end-effectors (arguments as ``check_clouds``)."""
+        a, b, e1, eg = self.check_clouds(s1, sg, ee1, eeg)
+        return np.concatenate(
+            [a[:, self.particles], b[:, self.particles], e1[:, None], eg[:, None]], axis=1
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Checkpoint-safe form (tensors and ints only)."""
@@ -306,6 +360,7 @@ class QueryLayout:
             "mesh_receivers": torch.from_numpy(self.mesh_receivers),
             "n_segments": self.n_segments,
             "n_particles": self.n_particles,
+            "effector_k": self.effector_k,
         }
 
     @classmethod
@@ -317,6 +372,7 @@ class QueryLayout:
             mesh_receivers=d["mesh_receivers"].numpy().astype(np.int64),
             n_segments=int(d["n_segments"]),
             n_particles=int(d["n_particles"]),
+            effector_k=int(d["effector_k"]),
             **arr,
         )
 
@@ -331,33 +387,57 @@ def _positions(x: Any, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be an array of particle positions or a State") from e
 
 
+def _effector(state: Any, ee: Any, name: str) -> np.ndarray:
+    """The effector position(s) given explicitly, else the State's ``ee_pos``."""
+    if ee is None:
+        if not hasattr(state, "ee_pos"):
+            raise ValueError(
+                f"{name}: the end-effector position is part of the query; pass it, (3,) or "
+                f"(Q, 3), when the states are plain position arrays"
+            )
+        ee = state.ee_pos
+    try:
+        return np.asarray(ee, dtype=np.float32)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be an array of end-effector positions") from e
+
+
 @dataclass(frozen=True)
 class Normaliser:
     """Input scaling fitted on training queries: positions centred and scaled, edges per type."""
 
     pos_centre: tuple[float, float, float]
-    pos_scale: float  # RMS distance of vertices from the centre
+    pos_scale: float  # RMS distance of tree vertices from the centre
     within_scale: float  # RMS length of the k-NN edges
     corr_scale: float  # RMS displacement between twins (what moved between s_1 and s_G)
+    effector_scale: float  # RMS length of the effector <-> nearest tree vertex edges
 
     @classmethod
     def fit(cls, layout: QueryLayout, positions: np.ndarray) -> Normaliser:
-        """Statistics of query node positions (N, 2V, 3) (the training split)."""
-        if positions.ndim != 3 or positions.shape[0] == 0:
-            raise ValueError(f"cannot fit a normaliser on positions of shape {positions.shape}")
+        """Statistics of query node positions (N, 2V + 2, 3) (the training split)."""
+        if positions.ndim != 3 or positions.shape[0] == 0 or positions.shape[1] != layout.n_nodes:
+            raise ValueError(
+                f"cannot fit a normaliser on positions of shape {positions.shape}; expected "
+                f"(N, {layout.n_nodes}, 3) with N >= 1"
+            )
         v = layout.n_vertices
         pos = positions.astype(np.float64)
-        centre = pos.reshape(-1, 3).mean(0)
-        pos_scale = max(float(np.sqrt(((pos - centre) ** 2).sum(-1).mean())), 1e-6)
+        tree = pos[:, : 2 * v]
+        centre = tree.reshape(-1, 3).mean(0)
+        pos_scale = max(float(np.sqrt(((tree - centre) ** 2).sum(-1).mean())), 1e-6)
         s, r = layout.mesh_senders, layout.mesh_receivers
         within = ((pos[:, s] - pos[:, r]) ** 2).sum(-1) if len(s) else np.ones(1)
-        corr = ((pos[:, v:] - pos[:, :v]) ** 2).sum(-1)
+        corr = ((pos[:, v : 2 * v] - pos[:, :v]) ** 2).sum(-1)
+        es, er = layout.effector_edges(torch.from_numpy(pos))
+        idx = np.arange(len(pos))[:, None]
+        ee = ((pos[idx, es.numpy()] - pos[idx, er.numpy()]) ** 2).sum(-1)
         floor = 1e-6 * pos_scale  # a set of still queries must not divide by zero
         return cls(
             pos_centre=(float(centre[0]), float(centre[1]), float(centre[2])),
             pos_scale=pos_scale,
             within_scale=max(float(np.sqrt(within.mean())), floor),
             corr_scale=max(float(np.sqrt(corr.mean())), floor),
+            effector_scale=max(float(np.sqrt(ee.mean())), floor),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -367,6 +447,7 @@ class Normaliser:
             "pos_scale": self.pos_scale,
             "within_scale": self.within_scale,
             "corr_scale": self.corr_scale,
+            "effector_scale": self.effector_scale,
         }
 
     @classmethod
@@ -378,6 +459,7 @@ class Normaliser:
             float(d["pos_scale"]),
             float(d["within_scale"]),
             float(d["corr_scale"]),
+            float(d["effector_scale"]),
         )
 
 
@@ -385,10 +467,12 @@ class Normaliser:
 class FlatBatch:
     """G query graphs z_{1-G} concatenated into one flat graph, as tensors ready for ε_θ."""
 
-    static_nodes: torch.Tensor  # (N, 3 + 1 + K): position, start/goal flag, segment one-hot
+    static_nodes: torch.Tensor  # (N, 3 + 1 + K + 1): position, goal flag, segment, effector flag
     node_graph: torch.Tensor  # (N,) int64 graph of each node
-    node_slot: torch.Tensor  # (N,) int64 graph * K + segment: where its ω sits in x_t.flatten()
-    slot_count: torch.Tensor  # (G * K,) float32 nodes per (graph, segment), for segment means
+    # (N,) int64 graph * K + segment: where a tree vertex's ω sits in x_t.flatten(); the
+    # effector vertices point one past the end (G * K), a slot that always holds 0.
+    node_slot: torch.Tensor
+    slot_count: torch.Tensor  # (G * K,) float32 tree vertices per (graph, segment)
     edges: torch.Tensor  # (E, EDGE_IN)
     senders: torch.Tensor  # (E,) int64
     receivers: torch.Tensor  # (E,) int64
@@ -406,59 +490,70 @@ class BatchBuilder:
         self.device = torch.device(device)
         dev = self.device
         s, r, types = layout.edges()
-        self.senders = torch.from_numpy(s).to(dev)
-        self.receivers = torch.from_numpy(r).to(dev)
+        n_dyn = 4 * layout.effector_k  # effector edges per query, both states, both ways
+        types = np.concatenate([types, np.full(n_dyn, EDGE_EFFECTOR)])
+        self.static_senders = torch.from_numpy(s).to(dev)
+        self.static_receivers = torch.from_numpy(r).to(dev)
         self.edge_type = torch.from_numpy(types).to(dev)
-        self.edge_scale = torch.tensor(
-            [norm.within_scale, norm.corr_scale, norm.corr_scale], device=dev
-        )[self.edge_type].unsqueeze(-1)
+        scales = [norm.within_scale, norm.corr_scale, norm.corr_scale, norm.effector_scale]
+        self.edge_scale = torch.tensor(scales, device=dev)[self.edge_type].unsqueeze(-1)
         self.type_onehot = nn.functional.one_hot(self.edge_type, N_EDGE_TYPES).to(torch.float32)
         v, k = layout.n_vertices, layout.n_segments
-        seg = np.concatenate([layout.segment, layout.segment])
-        self.node_segment = torch.from_numpy(seg).to(dev)
-        flag = torch.cat([torch.zeros(v), torch.ones(v)]).unsqueeze(-1).to(dev)
-        onehot = nn.functional.one_hot(self.node_segment, k).to(torch.float32)
-        self.node_static = torch.cat([flag, onehot], dim=-1)  # (2V, 1 + K)
+        seg = torch.from_numpy(np.concatenate([layout.segment, layout.segment])).to(dev)
+        goal = torch.cat([torch.zeros(v), torch.ones(v), torch.tensor([0.0, 1.0])])
+        onehot = torch.cat(
+            [nn.functional.one_hot(seg, k).to(torch.float32), torch.zeros(2, k, device=dev)]
+        )
+        is_effector = torch.cat([torch.zeros(2 * v), torch.ones(2)])
+        self.node_static = torch.cat(
+            [goal.unsqueeze(-1).to(dev), onehot, is_effector.unsqueeze(-1).to(dev)], dim=-1
+        )  # (2V + 2, 1 + K + 1)
+        self.node_segment = seg  # (2V,) segments of the tree rows
         self.centre = torch.tensor(norm.pos_centre, dtype=torch.float32, device=dev)
-        self.seg_count = torch.bincount(self.node_segment, minlength=k).to(torch.float32)
+        self.seg_count = torch.bincount(seg, minlength=k).to(torch.float32)
 
     def build(self, positions: np.ndarray | torch.Tensor, repeats: int = 1) -> FlatBatch:
-        """A FlatBatch of queries (Q, 2V, 3), each repeated ``repeats`` times (n ω samples)."""
+        """A FlatBatch of queries (Q, 2V + 2, 3), each repeated ``repeats`` times (n ω samples)."""
         pos = torch.as_tensor(positions, dtype=torch.float32).to(self.device)
-        v2, k = 2 * self.layout.n_vertices, self.layout.n_segments
-        if pos.ndim != 3 or pos.shape[1:] != (v2, 3):
-            raise ValueError(f"query positions must be (Q, {v2}, 3), got {tuple(pos.shape)}")
+        n_nodes, k = self.layout.n_nodes, self.layout.n_segments
+        if pos.ndim != 3 or pos.shape[1:] != (n_nodes, 3):
+            raise ValueError(f"query positions must be (Q, {n_nodes}, 3), got {tuple(pos.shape)}")
+        q = pos.shape[0]
+        es, er = self.layout.effector_edges(pos)
+        senders = torch.cat([self.static_senders.expand(q, -1), es], dim=1)  # (Q, E)
+        receivers = torch.cat([self.static_receivers.expand(q, -1), er], dim=1)
         # Edge features of each distinct query once; repeats share them.
-        d = pos.index_select(1, self.senders) - pos.index_select(1, self.receivers)
-        d = d / self.edge_scale
+        rows = torch.arange(q, device=self.device).unsqueeze(1)
+        d = (pos[rows, senders] - pos[rows, receivers]) / self.edge_scale
         length = d.norm(dim=-1, keepdim=True)
         direction = d / length.clamp_min(1e-6)
-        onehot = self.type_onehot.expand(pos.shape[0], -1, -1)
+        onehot = self.type_onehot.expand(q, -1, -1)
         edges = torch.cat([d, length, direction, onehot], dim=-1)
         nodes = torch.cat(
             [
                 (pos - self.centre) / self.norm.pos_scale,
-                self.node_static.expand(pos.shape[0], -1, -1),
+                self.node_static.expand(q, -1, -1),
             ],
             dim=-1,
         )
         if repeats > 1:
             edges = edges.repeat_interleave(repeats, 0)
             nodes = nodes.repeat_interleave(repeats, 0)
+            senders = senders.repeat_interleave(repeats, 0)
+            receivers = receivers.repeat_interleave(repeats, 0)
         g = nodes.shape[0]
-        base = torch.arange(g, device=self.device) * v2
-        senders = (self.senders.unsqueeze(0) + base.unsqueeze(1)).reshape(-1)
-        receivers = (self.receivers.unsqueeze(0) + base.unsqueeze(1)).reshape(-1)
-        node_graph = torch.arange(g, device=self.device).repeat_interleave(v2)
-        node_slot = node_graph * k + self.node_segment.repeat(g)
+        base = (torch.arange(g, device=self.device) * n_nodes).unsqueeze(1)
+        node_graph = torch.arange(g, device=self.device).repeat_interleave(n_nodes)
+        tree_slot = node_graph.view(g, n_nodes)[:, :-2] * k + self.node_segment
+        sentinel = torch.full((g, 2), g * k, dtype=torch.int64, device=self.device)
         return FlatBatch(
-            static_nodes=nodes.reshape(g * v2, -1),
+            static_nodes=nodes.reshape(g * n_nodes, -1),
             node_graph=node_graph,
-            node_slot=node_slot,
+            node_slot=torch.cat([tree_slot, sentinel], dim=1).reshape(-1),
             slot_count=self.seg_count.repeat(g),
             edges=edges.reshape(-1, EDGE_IN),
-            senders=senders,
-            receivers=receivers,
+            senders=(senders + base).reshape(-1),
+            receivers=(receivers + base).reshape(-1),
             n_graphs=g,
         )
 
@@ -478,7 +573,8 @@ class EpsilonTheta(nn.Module):
         self.n_segments = int(n_segments)
         self.time_embed = int(cfg.time_embed)
         self.core = EncodeProcessDecode(
-            node_in=3 + 1 + 1 + self.n_segments,  # position, ω of its segment, flag, one-hot
+            # position, ω of its segment, goal flag, segment one-hot, effector flag
+            node_in=3 + 1 + 1 + self.n_segments + 1,
             edge_in=EDGE_IN,
             out_dim=1,
             latent=cfg.latent,
@@ -492,13 +588,15 @@ class EpsilonTheta(nn.Module):
         g, k = batch.n_graphs, self.n_segments
         if x_t.shape != (g, k):
             raise ValueError(f"x_t must be (G, K) = ({g}, {k}), got {tuple(x_t.shape)}")
-        omega_v = x_t.reshape(-1).index_select(0, batch.node_slot).unsqueeze(-1)
+        # Slot G * K holds 0: the effector vertices have no segment and no ω.
+        slots = torch.cat([x_t.reshape(-1), x_t.new_zeros(1)])
+        omega_v = slots.index_select(0, batch.node_slot).unsqueeze(-1)
         s = batch.static_nodes
         nodes = torch.cat([s[:, :3], omega_v, s[:, 3:]], dim=-1)
         glob = timestep_embedding(t, self.time_embed)
         out = self.core(nodes, batch.edges, batch.senders, batch.receivers, glob, batch.node_graph)
-        sums = torch.zeros(g * k, device=out.device, dtype=out.dtype)
-        sums = sums.index_add(0, batch.node_slot, out[:, 0])
+        sums = torch.zeros(g * k + 1, device=out.device, dtype=out.dtype)
+        sums = sums.index_add(0, batch.node_slot, out[:, 0])[:-1]  # drop the effectors' slot
         return (sums / batch.slot_count).reshape(g, k)
 
 
@@ -545,7 +643,7 @@ class ModelGenerator:
 
     @torch.inference_mode()
     def denoise(self, positions: np.ndarray, n: int, gen: torch.Generator) -> torch.Tensor:
-        """All T reverse steps for n samples of each query (Q, 2V, 3) at once -> x_0 (Q, n, K)."""
+        """T reverse steps for n samples of each query (Q, 2V + 2, 3) at once: x_0 (Q, n, K)."""
         if int(n) != n or n < 1:
             raise ValueError(f"the number of samples n must be an integer >= 1, got {n!r}")
         self.net.eval()
@@ -562,28 +660,46 @@ class ModelGenerator:
         return x.reshape(q, int(n), k)
 
     def sample_queries(
-        self, s1: Any, sg: Any, n: int, *, seed: int | None = None
+        self,
+        s1: Any,
+        sg: Any,
+        n: int,
+        *,
+        ee1: Any = None,
+        eeg: Any = None,
+        seed: int | None = None,
     ) -> tuple[np.ndarray, float]:
-        """n ω samples (Q, n, K) int8 for each of Q queries (Q, P, 3), one flat batch; seconds."""
+        """n ω samples (Q, n, K) int8 for each of Q queries, one flat batch, and the seconds.
+
+        s1, sG: (Q, P, 3) clouds with the effector positions ee1, eeg (Q, 3), or States.
+        """
         start = time.perf_counter()
         gen = torch.Generator()
         if seed is None:
             gen.seed()
         else:
             gen.manual_seed(int(seed))
-        x = self.denoise(self.layout.query_positions(s1, sg), n, gen)
+        x = self.denoise(self.layout.query_positions(s1, sg, ee1, eeg), n, gen)
         omegas = to_binary(x)
         return omegas, time.perf_counter() - start
 
     def sample(
-        self, s1: Any, sg: Any, n: int, *, seed: int | None = None
+        self,
+        s1: Any,
+        sg: Any,
+        n: int,
+        *,
+        ee1: Any = None,
+        eeg: Any = None,
+        seed: int | None = None,
     ) -> tuple[np.ndarray, float]:
-        """n ω samples (n, K) int8 for one query (s1, sG: (P, 3) arrays or B=1 States) and the
-        seconds it took, graph building included (it is part of planning time)."""
-        a, b = self.layout.check_clouds(s1, sg)
+        """n ω samples (n, K) int8 for one query and the seconds it took, graph building
+        included (it is part of planning time). s1, sG: B=1 States, or (P, 3) clouds with the
+        effector positions ee1, eeg (3,)."""
+        a, b, e1, eg = self.layout.check_clouds(s1, sg, ee1, eeg)
         if a.shape[0] != 1:
             raise ValueError(f"sample takes one query, got {a.shape[0]} (use sample_queries)")
-        omegas, seconds = self.sample_queries(a, b, n, seed=seed)
+        omegas, seconds = self.sample_queries(a, b, n, ee1=e1, eeg=eg, seed=seed)
         return omegas[0], seconds
 
     def to(self, device: torch.device | str) -> ModelGenerator:

@@ -24,6 +24,7 @@ import torch
 
 from qgmg import config as C
 from qgmg.models.generator import (
+    FORMAT_VERSION,
     ModelGenerator,
     Normaliser,
     QueryLayout,
@@ -43,6 +44,8 @@ class GeneratorData:
 
     s1: np.ndarray  # (N, P, 3) float32 start particle positions
     sg: np.ndarray  # (N, P, 3) float32 goal particle positions
+    ee1: np.ndarray  # (N, 3) float32 start end-effector positions
+    eeg: np.ndarray  # (N, 3) float32 goal end-effector positions
     omega_star: np.ndarray  # (N, K) int8 in {0, 1}
     labels: np.ndarray | None = None  # (N,) int query class: stratifies the validation split
 
@@ -58,6 +61,12 @@ class GeneratorData:
             raise ValueError(f"sG must have the shape of s1 {s1.shape}, got {sg.shape}")
         if not (np.isfinite(s1).all() and np.isfinite(sg).all()):
             raise ValueError("s1 / sG hold non-finite positions")
+        for name in ("ee1", "eeg"):
+            ee = np.asarray(getattr(self, name))
+            if ee.shape != (n, 3):
+                raise ValueError(f"{name} must be (N, 3) = ({n}, 3), got {ee.shape}")
+            if not np.isfinite(ee).all():
+                raise ValueError(f"{name} holds non-finite positions")
         if om.shape != (n, k):
             raise ValueError(f"omega_star must be (N, K) = ({n}, {k}), got {om.shape}")
         if not np.issubdtype(om.dtype, np.integer) and om.dtype != bool:
@@ -180,6 +189,12 @@ def _layout(tree_or_layout: Any, cfg: C.Config) -> QueryLayout:
 
 
 def _check_resume(ckpt: dict[str, Any], cfg: C.Config, layout: QueryLayout, fp: int) -> None:
+    if ckpt.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"out_dir holds a generator checkpoint of format_version "
+            f"{ckpt.get('format_version')!r}; this code writes {FORMAT_VERSION}: "
+            "use a fresh out_dir"
+        )
     old = C.from_dict(json.loads(ckpt["config"]))
     for f in C.GeneratorConfig.__dataclass_fields__:
         if f in _RESUMABLE:
@@ -254,7 +269,7 @@ def train_generator(
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path, plot_path = out / LAST, out / BEST, out / PLOT
 
-    positions = layout.query_positions(data.s1, data.sg)  # (N, 2V, 3), built once
+    positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # built once
     x0_all = to_signed(np.asarray(data.omega_star, dtype=np.int8))
     fp = data.fingerprint()
     train_idx, val_idx = split_indices(len(data), gcfg.val_frac, cfg.seed, data.labels)
