@@ -15,7 +15,9 @@ import numpy as np
 from qgmg import config as C
 from qgmg.store import Run
 
-METHODS = ("full", "minimal", "mode", "generator")
+# The paper's four, then `contact`: a hand rule (only the segment the capsule starts nearest at
+# full resolution) that shows how much of the generator's job the contact point alone does.
+METHODS = ("full", "minimal", "mode", "generator", "contact")
 
 
 def _plt():
@@ -209,7 +211,8 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         "",
         f"{len({r['query_id'] for r in rows})} held-out test queries, closed-loop MPC with each "
         "method (paper Fig. 4). Planning time counts all of MPPI, graph encoding and, for "
-        "`generator`, sampling ω.",
+        "`generator`, sampling ω. `contact` (not in the paper) keeps only the segment nearest the "
+        "capsule at s1 at full resolution.",
         "",
         "| method | episodes | final cost, mean (std) m | planning time, mean (std) s |",
         "| --- | --- | --- | --- |",

@@ -21,6 +21,7 @@ import numpy as np
 
 from qgmg import config as C
 from qgmg import orchestrate as O
+from qgmg.evaluate import METHODS
 from qgmg.store import Run
 
 STAGES: tuple[str, ...] = (
@@ -55,7 +56,6 @@ OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
     "evaluate": {"shards": ("eval", "trajectories")},
     "report": {"files": ("eval/report.md", "eval/plots")},
 }
-METHODS: tuple[str, ...] = ("full", "minimal", "mode", "generator")
 
 
 @dataclass
@@ -375,7 +375,8 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     # Only training queries have stage-2 rows, so the view is the training data.
     stars = ctx.run.training_view().column("omega_star").to_pylist()
     mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
-    omegas = {"full": [1] * k, "minimal": [0] * k, "mode": mode, "generator": None}
+    # generator and contact choose omega per query, in the worker.
+    omegas = {"full": [1] * k, "minimal": [0] * k, "mode": mode, "generator": None, "contact": None}
     return [
         (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m]})
         for q in ids

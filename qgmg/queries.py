@@ -91,6 +91,23 @@ def capsule_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, h
     return np.linalg.norm(d - t[:, None] * axis, axis=1)
 
 
+def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:
+    """The ``contact`` baseline: (K,) int8 with only the segment nearest the capsule at full
+    resolution (the segment of the particle closest to its axis in s1)."""
+    sim = cfg.sim
+    pos = np.asarray(s1_pos, np.float64)
+    if pos.shape != (tree.n_particles, 3):
+        raise ValueError(
+            f"s1 positions must be (P, 3) with P = {tree.n_particles}, got {pos.shape}"
+        )
+    axis = np.asarray(_AXES[sim.capsule_axis], np.float64)
+    centre = np.asarray(ee_pos, np.float64).reshape(3)
+    nearest = int(np.argmin(capsule_distance(pos, centre, axis, float(sim.capsule_half_length))))
+    omega = np.zeros(tree.n_segments, np.int8)
+    omega[int(tree.segment[nearest])] = 1
+    return omega
+
+
 def standoff(direction: np.ndarray, axis: np.ndarray, half: float, reach: float) -> float:
     """L >= 0 such that a capsule centred at p - L * direction has its axis ``reach`` from p.
 

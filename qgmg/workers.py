@@ -179,6 +179,7 @@ class Worker:
     def evaluate(self, payload: dict) -> dict:
         """One evaluation episode: a held-out query planned with one method's omega."""
         from qgmg.planning.episode import run_episode
+        from qgmg.queries import contact_omega
 
         qid, method = payload["query_id"], payload["method"]
         sid = f"{qid}--{method}"
@@ -199,7 +200,10 @@ class Worker:
             )
             omega = ep.omegas[0]
         else:
-            omega = np.asarray(payload["omega"], np.int8)
+            if method == "contact":  # chosen from this query's start, like the generator
+                omega = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
+            else:
+                omega = np.asarray(payload["omega"], np.int8)
             ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
         self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
         n_vertices = self.resolution.n_vertices(omega)

@@ -82,7 +82,7 @@ def test_a_failing_item_is_recorded_with_its_error(built):
     assert "injected failure" in failures[0]["error"]
 
 
-def test_the_report_has_all_four_methods_and_the_eval_tables_numbers(built):
+def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     ctx, out, _train, result = built
     text = (out / "eval" / "report.md").read_text()
     rows = ctx.run.read_table("eval").to_pylist()

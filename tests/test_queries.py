@@ -11,6 +11,7 @@ import pytest
 from qgmg import config as C
 from qgmg.queries import (
     capsule_distance,
+    contact_omega,
     plan_trajectory,
     query_class,
     sample_queries,
@@ -174,3 +175,21 @@ def test_query_class_picks_the_segments_that_move_most():
     assert query_class(s1, s1, seg, 5, 0.5) == ((), "")
     with pytest.raises(ValueError, match="labels"):
         query_class(s1, sg, seg[:3], 5, 0.5)
+
+
+def test_contact_baseline_keeps_the_segment_the_capsule_starts_beside(tree, cfg):
+    axis = np.array([1.0, 0.0, 0.0])  # the tiny preset's capsule lies along x
+    assert cfg.sim.capsule_axis == "x"
+    rng = np.random.default_rng(0)
+    for k in range(tree.n_segments):
+        p = rng.choice(np.flatnonzero(tree.segment == k))
+        # The capsule's axis 1 mm from particle p, approached from where no other particle is.
+        away = tree.rest[p] - tree.rest.mean(0)
+        away[0] = 0.0
+        away /= np.linalg.norm(away)
+        ee = tree.rest[p] + 0.001 * away
+        assert capsule_distance(tree.rest, ee, axis, cfg.sim.capsule_half_length).argmin() == p
+        omega = contact_omega(tree, cfg, tree.rest, ee)
+        assert omega.dtype == np.int8 and omega.tolist() == [int(j == k) for j in range(8)]
+    with pytest.raises(ValueError, match=r"\(P, 3\) with P = "):
+        contact_omega(tree, cfg, tree.rest[:-1], tree.rest[0])
