@@ -397,7 +397,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.demo_push_steps": 16,
         # 45 trajectories: the first 27 give ~48 training queries for the generator, the last 18
         # ~31 held out. With 9 held-out pushes (18 queries) the cost gap's 95% interval was
-        # 22 mm wide and one or two whole-tree pushes decided it; 31 queries narrow it to 15 mm.
+        # 22 mm wide and one or two whole-tree pushes decided it; 31 queries narrow it to 17 mm.
         "queries.n_trajectories": 45,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,

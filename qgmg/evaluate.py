@@ -109,27 +109,32 @@ def class_frequencies(
     return {lab: np.asarray(v, float).mean(axis=0) for lab, v in by.items() if len(v) >= min_count}
 
 
-def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str], ids: list[str]):
-    """Generator samples for (a subset of) training queries, per class, as Fig. 3's bottom row."""
+def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
+    """Generator samples for (a subset of) training queries, per class, as Fig. 3's bottom row.
+
+    ``labels`` are the classes of the training view's rows, in its order.
+    """
     from qgmg.models.generator import ModelGenerator
+    from qgmg.trainers import generator_data
     from qgmg.workers import GENERATOR_CKPT
 
     path = Path(run.path(GENERATOR_CKPT, mkdir=False))
     if not path.exists():
         return {}
     gen = ModelGenerator.load(path)
+    data = generator_data(run)  # the training view's clouds, each query shard read once
     rng = np.random.default_rng(cfg.seed)
-    pick = rng.permutation(len(ids))[: cfg.eval.class_queries]
+    pick = rng.permutation(len(labels))[: cfg.eval.class_queries]
     omegas, labs = [], []
     for c0 in range(0, len(pick), 16):  # 16 queries' samples denoised as one flat batch
         chunk = pick[c0 : c0 + 16]
-        qs = [run.load_query(ids[i]) for i in chunk]
-        s1, sg, ee1, eeg = (
-            np.stack([q[name] for q in qs])
-            for name in ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos")
-        )
         samples, _s = gen.sample_queries(
-            s1, sg, cfg.eval.class_samples, ee1=ee1, eeg=eeg, seed=cfg.seed + c0
+            data.s1[chunk],
+            data.sg[chunk],
+            cfg.eval.class_samples,
+            ee1=data.ee1[chunk],
+            eeg=data.eeg[chunk],
+            seed=cfg.seed + c0,
         )
         for i, smp in zip(chunk, samples, strict=True):
             omegas.extend(smp.tolist())
@@ -202,7 +207,7 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     view = run.training_view().to_pylist()
     labels = [r["query_class_label"] for r in view]
     target = class_frequencies([r["omega_star"] for r in view], labels)
-    learned = _generator_frequencies(run, cfg, labels, [r["query_id"] for r in view])
+    learned = _generator_frequencies(run, cfg, labels)
     counts = {lab: labels.count(lab) for lab in target}
     _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
 

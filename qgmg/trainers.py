@@ -51,7 +51,8 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
 
 
 def generator_data(run: Run):
-    """The generator's training examples: train queries' s1, sG positions and their omega*."""
+    """The generator's training examples: the training view's s1 and sG particle and effector
+    positions and their omega*, in the view's row order."""
     from qgmg.models.train_generator import GeneratorData
 
     view = run.training_view()

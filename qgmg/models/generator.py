@@ -674,14 +674,7 @@ class ModelGenerator:
         s1, sG: (Q, P, 3) clouds with the effector positions ee1, eeg (Q, 3), or States.
         """
         start = time.perf_counter()
-        gen = torch.Generator()
-        if seed is None:
-            gen.seed()
-        else:
-            gen.manual_seed(int(seed))
-        x = self.denoise(self.layout.query_positions(s1, sg, ee1, eeg), n, gen)
-        omegas = to_binary(x)
-        return omegas, time.perf_counter() - start
+        return self._draw(self.layout.query_positions(s1, sg, ee1, eeg), n, seed, start)
 
     def sample(
         self,
@@ -696,11 +689,26 @@ class ModelGenerator:
         """n ω samples (n, K) int8 for one query and the seconds it took, graph building
         included (it is part of planning time). s1, sG: B=1 States, or (P, 3) clouds with the
         effector positions ee1, eeg (3,)."""
-        a, b, e1, eg = self.layout.check_clouds(s1, sg, ee1, eeg)
-        if a.shape[0] != 1:
-            raise ValueError(f"sample takes one query, got {a.shape[0]} (use sample_queries)")
-        omegas, seconds = self.sample_queries(a, b, n, ee1=e1, eeg=eg, seed=seed)
+        start = time.perf_counter()
+        positions = self.layout.query_positions(s1, sg, ee1, eeg)
+        if positions.shape[0] != 1:
+            raise ValueError(
+                f"sample takes one query, got {positions.shape[0]} (use sample_queries)"
+            )
+        omegas, seconds = self._draw(positions, n, seed, start)
         return omegas[0], seconds
+
+    def _draw(
+        self, positions: np.ndarray, n: int, seed: int | None, start: float
+    ) -> tuple[np.ndarray, float]:
+        """n thresholded samples (Q, n, K) for query node positions, and seconds since start."""
+        gen = torch.Generator()
+        if seed is None:
+            gen.seed()
+        else:
+            gen.manual_seed(int(seed))
+        omegas = to_binary(self.denoise(positions, n, gen))
+        return omegas, time.perf_counter() - start
 
     def to(self, device: torch.device | str) -> ModelGenerator:
         """Move the network and the batch index tensors to ``device`` (returns self)."""
