@@ -16,6 +16,7 @@ from qgmg.models.generator import (
     EDGE_BACKWARD,
     EDGE_FORWARD,
     EDGE_WITHIN,
+    BatchBuilder,
     EpsilonTheta,
     ModelGenerator,
     Normaliser,
@@ -242,6 +243,23 @@ def test_query_layout_is_buildgraph_full_resolution_plus_twin_and_effector_edges
             assert set(out) == want and set(back) == want
 
 
+def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
+    pos = layout.query_positions(*_queries(tree, 2, 3, [[2], [5]]))
+    norm = Normaliser.fit(layout, pos)
+    nodes = BatchBuilder(layout, norm).build(pos).static_nodes.reshape(2, layout.n_nodes, -1)
+    off, near = nodes[..., -4:-1].numpy(), nodes[..., -1].numpy()
+    v = layout.n_vertices
+    for state, ee_row in ((0, 2 * v), (1, 2 * v + 1)):
+        rows = slice(state * v, (state + 1) * v)
+        want = (pos[:, ee_row, None] - pos[:, rows]) / norm.pos_scale
+        np.testing.assert_allclose(off[:, rows], want, rtol=1e-5, atol=1e-6)
+        # Proximity falls with distance: the nearest vertex has the largest.
+        d = np.linalg.norm(pos[:, rows] - pos[:, ee_row, None], axis=-1)
+        assert (np.argmax(near[:, rows], 1) == np.argmin(d, 1)).all()
+    assert ((near[:, : 2 * v] > 0) & (near[:, : 2 * v] <= 1)).all()
+    assert (nodes[:, 2 * v :, -4:] == 0).all()  # the effector vertices carry none
+
+
 def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
     cfg = C.preset("tiny")
     pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
@@ -332,7 +350,7 @@ def test_checkpoint_round_trip(tree, trained):
     b, _ = result.generator.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
     assert np.array_equal(a, b)
     blob = torch.load(out / "best.pt", weights_only=True)
-    assert blob["format_version"] == 2 and blob["data_schema_version"] == 1
+    assert blob["format_version"] == 3 and blob["data_schema_version"] == 1
     assert C.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
     torch.save(blob, out / "future.pt")
@@ -349,12 +367,12 @@ def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained
     other = GeneratorData(data.s1, data.sg, data.ee1, data.eeg, 1 - data.omega_star, data.labels)
     with pytest.raises(ValueError, match="other examples"):
         train_generator(other, tree, cfg, out, progress=False)
-    # A checkpoint from before the effector vertices cannot be resumed by this code.
+    # A checkpoint from before the effector node features cannot be resumed by this code.
     old = tmp_path_factory.mktemp("old-generator")
     blob = torch.load(out / "last.pt", weights_only=True)
-    blob["format_version"] = 1
+    blob["format_version"] = 2
     torch.save(blob, old / "last.pt")
-    with pytest.raises(ValueError, match="format_version 1; this code writes 2"):
+    with pytest.raises(ValueError, match="format_version 2; this code writes 3"):
         train_generator(data, tree, cfg, old, progress=False)
 
 

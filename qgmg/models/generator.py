@@ -5,8 +5,11 @@ core on z_{1-G} = (BuildGraph(s_1, 1), BuildGraph(s_G, 1)): the full-resolution 
 and of s_G with the k-NN edges within each, one end-effector vertex per state (s_t holds the
 end-effector, and where it starts decides which segments it pushes) joined to its nearest tree
 vertices, and correspondence edges between every z_1 vertex and its z_G twin (both directions,
-displacement and direction as attributes). Each tree vertex gets its position and the noisy ω of
-its segment; the global input is a sinusoidal embedding of the diffusion step. The per-vertex
+displacement and direction as attributes). Each tree vertex gets its position, the noisy ω of
+its segment and where its state's end-effector is from it (offset and a proximity in (0, 1]): the
+segment under the effector is then a per-vertex fact, not something message passing must carry
+from the few vertices next to it, and the generator learns it from tens of labels, not
+thousands. The global input is a sinusoidal embedding of the diffusion step. The per-vertex
 scalar outputs are averaged over each segment's tree vertices (both copies) to give the K noise
 predictions.
 
@@ -34,8 +37,9 @@ from qgmg.models.gnn import EncodeProcessDecode
 
 # Checkpoint identity, the same keys as the dynamics checkpoints (qgmg.models.checkpoint).
 FORMAT = "qgmg.generator"
-# Of the checkpoint layout written by ModelGenerator.checkpoint; 2 added the end-effector vertices.
-FORMAT_VERSION = 2
+# Of the checkpoint layout written by ModelGenerator.checkpoint; 2 added the end-effector vertices,
+# 3 the per-vertex effector offset and proximity.
+FORMAT_VERSION = 3
 DATA_SCHEMA_VERSION = 1  # of the (s_1, s_G, ω*) examples the generator was trained on
 
 # Edge types of z_{1-G}: within s_1 or s_G (k-NN), correspondence z_1 -> z_G and z_G -> z_1
@@ -45,6 +49,8 @@ N_EDGE_TYPES = 4
 # Edge features, as BuildGraph's: d = x_sender - x_receiver (3) scaled per edge type, |d| (1),
 # the unit direction d/|d| (3), one-hot type (N_EDGE_TYPES).
 EDGE_IN = 3 + 1 + 3 + N_EDGE_TYPES
+# Node features from the effector of the vertex's own state: offset (3) and proximity (1).
+EFFECTOR_FEATURES = 4
 
 
 # --------------------------------------------------------------------------------------------
@@ -467,7 +473,9 @@ class Normaliser:
 class FlatBatch:
     """G query graphs z_{1-G} concatenated into one flat graph, as tensors ready for ε_θ."""
 
-    static_nodes: torch.Tensor  # (N, 3 + 1 + K + 1): position, goal flag, segment, effector flag
+    # (N, 3 + 1 + K + 1 + 4): position, goal flag, segment, effector flag, effector offset and
+    # proximity (zero on the effector vertices themselves)
+    static_nodes: torch.Tensor
     node_graph: torch.Tensor  # (N,) int64 graph of each node
     # (N,) int64 graph * K + segment: where a tree vertex's ω sits in x_t.flatten(); the
     # effector vertices point one past the end (G * K), a slot that always holds 0.
@@ -512,6 +520,20 @@ class BatchBuilder:
         self.centre = torch.tensor(norm.pos_centre, dtype=torch.float32, device=dev)
         self.seg_count = torch.bincount(seg, minlength=k).to(torch.float32)
 
+    def _effector_features(self, pos: torch.Tensor) -> torch.Tensor:
+        """(Q, 2V + 2, 4): each tree vertex's offset to its own state's effector (in pos_scale
+        units) and proximity s / (s + |offset|) with s the effector edge scale; 0 on effectors."""
+        v = self.layout.n_vertices
+        ee = pos[:, 2 * v :]  # (Q, 2, 3): the effector at s_1, at s_G
+        off = torch.cat(
+            [ee[:, :1] - pos[:, :v], ee[:, 1:] - pos[:, v : 2 * v], torch.zeros_like(ee)], dim=1
+        )
+        dist = off.norm(dim=-1, keepdim=True)
+        scale = self.norm.effector_scale
+        near = scale / (scale + dist)
+        near[:, 2 * v :] = 0.0
+        return torch.cat([off / self.norm.pos_scale, near], dim=-1)
+
     def build(self, positions: np.ndarray | torch.Tensor, repeats: int = 1) -> FlatBatch:
         """A FlatBatch of queries (Q, 2V + 2, 3), each repeated ``repeats`` times (n ω samples)."""
         pos = torch.as_tensor(positions, dtype=torch.float32).to(self.device)
@@ -533,6 +555,7 @@ class BatchBuilder:
             [
                 (pos - self.centre) / self.norm.pos_scale,
                 self.node_static.expand(q, -1, -1),
+                self._effector_features(pos),
             ],
             dim=-1,
         )
@@ -573,8 +596,9 @@ class EpsilonTheta(nn.Module):
         self.n_segments = int(n_segments)
         self.time_embed = int(cfg.time_embed)
         self.core = EncodeProcessDecode(
-            # position, ω of its segment, goal flag, segment one-hot, effector flag
-            node_in=3 + 1 + 1 + self.n_segments + 1,
+            # position, ω of its segment, goal flag, segment one-hot, effector flag, offset to
+            # the effector and proximity
+            node_in=3 + 1 + 1 + self.n_segments + 1 + EFFECTOR_FEATURES,
             edge_in=EDGE_IN,
             out_dim=1,
             latent=cfg.latent,
