@@ -6,12 +6,11 @@ and of s_G with the k-NN edges within each, one end-effector vertex per state (s
 end-effector, and where it starts decides which segments it pushes) joined to its nearest tree
 vertices, and correspondence edges between every z_1 vertex and its z_G twin (both directions,
 displacement and direction as attributes). Each tree vertex gets its position, the noisy ω of
-its segment and where its state's end-effector is from it (offset and a proximity in (0, 1]): the
-segment under the effector is then a per-vertex fact, not something message passing must carry
-from the few vertices next to it, and the generator learns it from tens of labels, not
-thousands. The global input is a sinusoidal embedding of the diffusion step. The per-vertex
-scalar outputs are averaged over each segment's tree vertices (both copies) to give the K noise
-predictions.
+its segment and where its state's end-effector is from it (offset and a proximity in (0, 1]), so
+the segment under the effector is a per-vertex fact rather than something message passing must
+carry from the few vertices joined to it. The global input is a sinusoidal embedding of the
+diffusion step. The per-vertex scalar outputs are averaged over each segment's tree vertices (both
+copies) to give the K noise predictions.
 
 Schedule and sampler follow Ho et al. (DDPM) with the cosine β schedule of Nichol & Dhariwal:
 ω ∈ {0,1} is mapped to {-1,1}, sampling uses the posterior q(x_{t-1} | x_t, x̂_0) with the
