@@ -232,7 +232,7 @@ def test_query_layout_is_buildgraph_full_resolution_plus_twin_and_effector_edges
     assert np.array_equal(pos[:, 2 * v], ee1) and np.array_equal(pos[:, 2 * v + 1], eeg)
     # Each effector is joined both ways to its k nearest tree vertices of its own state.
     k = layout.effector_k
-    es, er = layout.effector_edges(torch.from_numpy(pos))
+    es, er = layout.effector_edges(layout.effector_offsets(torch.from_numpy(pos)))
     assert es.shape == (2, 4 * k)
     for q in range(2):
         for state, ee_row in ((0, 2 * v), (1, 2 * v + 1)):

@@ -299,18 +299,27 @@ class QueryLayout:
         ).astype(np.int64)
         return senders, receivers, types
 
-    def effector_edges(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def effector_offsets(self, positions: torch.Tensor) -> torch.Tensor:
+        """(Q, 2V, 3): from each tree vertex to the end-effector of its own state, for node
+        positions (Q, 2V + 2, 3). The effector edges and node features both derive from it."""
+        v = self.n_vertices
+        ee = positions[:, 2 * v :]  # (Q, 2, 3): the effector at s_1, at s_G
+        return torch.cat([ee[:, :1] - positions[:, :v], ee[:, 1:] - positions[:, v : 2 * v]], 1)
+
+    def effector_nearest(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(Q, 2k) rows of each effector's k nearest tree vertices, z_1's then z_G's."""
+        q, v, k = offsets.shape[0], self.n_vertices, self.effector_k
+        dist = offsets.norm(dim=-1).view(q, 2, v)
+        first = torch.tensor([0, v], device=offsets.device).view(1, 2, 1)  # z_G rows start at V
+        return (dist.topk(k, dim=2, largest=False).indices + first).reshape(q, 2 * k)
+
+    def effector_edges(self, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-query (senders, receivers), each (Q, 4k): every effector vertex to its k nearest
-        tree vertices of the same state and back, for node positions (Q, 2V + 2, 3)."""
-        v, k = self.n_vertices, self.effector_k
-        rows = []
-        for state, ee in ((0, 2 * v), (1, 2 * v + 1)):
-            tree = positions[:, state * v : (state + 1) * v]
-            dist = (tree - positions[:, ee : ee + 1]).norm(dim=-1)
-            near = dist.topk(k, dim=1, largest=False).indices + state * v
-            rows.append((torch.full_like(near, ee), near))
-        ee_rows = torch.cat([e for e, _ in rows], dim=1)
-        near = torch.cat([n for _, n in rows], dim=1)
+        tree vertices of the same state and back, from ``effector_offsets``."""
+        near = self.effector_nearest(offsets)
+        k, v = self.effector_k, self.n_vertices
+        ee_rows = (2 * v + torch.arange(2, device=near.device)).repeat_interleave(k)
+        ee_rows = ee_rows.expand_as(near)
         return torch.cat([ee_rows, near], dim=1), torch.cat([near, ee_rows], dim=1)
 
     def check_clouds(
@@ -433,9 +442,9 @@ class Normaliser:
         s, r = layout.mesh_senders, layout.mesh_receivers
         within = ((pos[:, s] - pos[:, r]) ** 2).sum(-1) if len(s) else np.ones(1)
         corr = ((pos[:, v : 2 * v] - pos[:, :v]) ** 2).sum(-1)
-        es, er = layout.effector_edges(torch.from_numpy(pos))
-        idx = np.arange(len(pos))[:, None]
-        ee = ((pos[idx, es.numpy()] - pos[idx, er.numpy()]) ** 2).sum(-1)
+        off = layout.effector_offsets(torch.from_numpy(pos))
+        near = layout.effector_nearest(off)
+        ee = (off.gather(1, near.unsqueeze(-1).expand(-1, -1, 3)) ** 2).sum(-1).numpy()
         floor = 1e-6 * pos_scale  # a set of still queries must not divide by zero
         return cls(
             pos_centre=(float(centre[0]), float(centre[1]), float(centre[2])),
@@ -519,19 +528,13 @@ class BatchBuilder:
         self.centre = torch.tensor(norm.pos_centre, dtype=torch.float32, device=dev)
         self.seg_count = torch.bincount(seg, minlength=k).to(torch.float32)
 
-    def _effector_features(self, pos: torch.Tensor) -> torch.Tensor:
-        """(Q, 2V + 2, 4): each tree vertex's offset to its own state's effector (in pos_scale
-        units) and proximity s / (s + |offset|) with s the effector edge scale; 0 on effectors."""
-        v = self.layout.n_vertices
-        ee = pos[:, 2 * v :]  # (Q, 2, 3): the effector at s_1, at s_G
-        off = torch.cat(
-            [ee[:, :1] - pos[:, :v], ee[:, 1:] - pos[:, v : 2 * v], torch.zeros_like(ee)], dim=1
-        )
-        dist = off.norm(dim=-1, keepdim=True)
+    def _effector_features(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(Q, 2V + 2, 4): each tree vertex's offset to its state's effector (in pos_scale units)
+        and proximity s / (s + |offset|) with s the effector edge scale; 0 on the effectors."""
         scale = self.norm.effector_scale
-        near = scale / (scale + dist)
-        near[:, 2 * v :] = 0.0
-        return torch.cat([off / self.norm.pos_scale, near], dim=-1)
+        near = scale / (scale + offsets.norm(dim=-1, keepdim=True))
+        tree = torch.cat([offsets / self.norm.pos_scale, near], dim=-1)
+        return torch.cat([tree, tree.new_zeros(tree.shape[0], 2, EFFECTOR_FEATURES)], dim=1)
 
     def build(self, positions: np.ndarray | torch.Tensor, repeats: int = 1) -> FlatBatch:
         """A FlatBatch of queries (Q, 2V + 2, 3), each repeated ``repeats`` times (n ω samples)."""
@@ -540,7 +543,8 @@ class BatchBuilder:
         if pos.ndim != 3 or pos.shape[1:] != (n_nodes, 3):
             raise ValueError(f"query positions must be (Q, {n_nodes}, 3), got {tuple(pos.shape)}")
         q = pos.shape[0]
-        es, er = self.layout.effector_edges(pos)
+        offsets = self.layout.effector_offsets(pos)  # once, for the edges and the node features
+        es, er = self.layout.effector_edges(offsets)
         senders = torch.cat([self.static_senders.expand(q, -1), es], dim=1)  # (Q, E)
         receivers = torch.cat([self.static_receivers.expand(q, -1), er], dim=1)
         # Edge features of each distinct query once; repeats share them.
@@ -554,7 +558,7 @@ class BatchBuilder:
             [
                 (pos - self.centre) / self.norm.pos_scale,
                 self.node_static.expand(q, -1, -1),
-                self._effector_features(pos),
+                self._effector_features(offsets),
             ],
             dim=-1,
         )
