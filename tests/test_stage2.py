@@ -43,7 +43,10 @@ def cfg2(**kw) -> C.Stage2Config:
 def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: C.Stage2Config) -> None:
     """Everything Algorithm 1 promises, checked step by step from the history alone."""
     assert res.stop_reason in STOP_REASONS
-    assert res.n_mpc == len(res.history) >= 1
+    # One episode per distinct candidate: a repeat reuses its earlier cost.
+    distinct = {step.omega.tobytes() for step in res.history}
+    assert res.n_mpc == len(distinct) >= 1
+    assert [s.reused for s in res.history].count(False) == res.n_mpc
     assert res.history[0].accepted and np.array_equal(res.history[0].omega, prior)
     assert res.omega_star.sum() <= prior.sum()
     assert np.all(res.omega_star <= prior)  # only ever zeroes segments of the prior
@@ -129,6 +132,25 @@ def test_grace_stops_after_consecutive_rejections():
     assert res.n_mpc == 1 + cfg.i_grace and res.stop_reason == "grace"
     assert np.array_equal(res.omega_star, prior)
     assert [s.k_max for s in res.history] == [3, 2, 1, 1, 1]
+
+
+def test_a_repeated_candidate_reuses_its_cost_and_runs_no_episode():
+    # A one-segment prior has one reduction; once it is rejected, every later draw repeats it.
+    cfg = cfg2(i_grace=3, max_iterations=10)
+    prior = np.zeros(K, dtype=np.int8)
+    prior[2] = 1
+    calls: list[bytes] = []
+
+    def evaluate(om: np.ndarray) -> float:
+        calls.append(om.tobytes())
+        return 1.0 - om.sum()  # removing the segment costs 1 m: always rejected
+
+    res = stage2(evaluate, prior, cfg, seed=0)
+    check_invariants(res, prior, cfg)
+    assert len(calls) == len(set(calls)) == res.n_mpc == 2
+    assert [s.reused for s in res.history] == [False, False, True, True]
+    assert all(s.cost == 1.0 and not s.accepted for s in res.history[1:])
+    assert res.stop_reason == "grace" and np.array_equal(res.omega_star, prior)
 
 
 def test_max_iterations_caps_the_episodes():

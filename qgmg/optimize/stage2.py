@@ -3,6 +3,8 @@
 Starting from stage 1's prior, each iteration runs one closed-loop MPC episode at a candidate
 resolution and accepts it when its task cost is within eps_tol of the best cost seen; the next
 candidate zeroes up to K_max random full-resolution segments of the accepted resolution. The
+episode is deterministic for a given resolution (the caller plans every candidate with the same
+MPPI noise), so a candidate drawn again reuses its measured cost instead of rerunning it. The
 paper writes the while condition inverted; it is run here as "while omega* changed within the last
 I_grace iterations and |omega*|_1 > 0" (plus a cap of max_iterations episodes).
 
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +39,7 @@ class Stage2Step:
     accepted: bool  # c^i <= c* + eps_tol, with c* as updated in this same iteration
     c_star: float  # c* after this iteration's update
     k_max: int  # K_max after this iteration's update
+    reused: bool = False  # a repeat of an earlier candidate: its cost was reused, no episode run
 
 
 @dataclass
@@ -47,7 +50,7 @@ class Stage2Result:
     c_star: float  # best task cost seen over all candidates
     cost_star: float  # task cost of omega_star when it was accepted
     history: list[Stage2Step] = field(default_factory=list)
-    n_mpc: int = 0  # closed-loop episodes run (= len(history))
+    n_mpc: int = 0  # closed-loop episodes run (len(history) less the reused repeats)
     stop_reason: str = ""  # one of STOP_REASONS
     wall_s: float = 0.0
 
@@ -63,7 +66,7 @@ def propose(
     omega_star: np.ndarray,
     k_max: int,
     rng: np.random.Generator,
-    tried: set[bytes] | None = None,
+    tried: Collection[bytes] | None = None,
     redraws: int = 0,
 ) -> np.ndarray:
     """omega* with k ~ U{1..min(K_max, |omega*|_1)} of its ones set to 0, uniformly chosen.
@@ -114,11 +117,14 @@ def stage2(
     k_max = int(cfg.k_max0)
     c_star = cost_star = math.inf
     rejections = 0  # iterations in a row without a change of omega*
-    tried: set[bytes] = set()
+    costs: dict[bytes, float] = {}  # every candidate evaluated so far, by its bytes
     history: list[Stage2Step] = []
     while True:
-        cost = _as_cost(evaluate_omega(candidate.copy()))
-        tried.add(candidate.tobytes())
+        key = candidate.tobytes()
+        reused = key in costs
+        if not reused:
+            costs[key] = _as_cost(evaluate_omega(candidate.copy()))
+        cost = costs[key]
         if not history or cost < c_star:
             c_star = cost
         # The first candidate (the prior) is accepted by definition (c^1 = c*). Later ones must
@@ -133,7 +139,7 @@ def stage2(
         else:
             k_max = max(k_max - 1, cfg.k_max_min)
             rejections += 1
-        history.append(Stage2Step(candidate.copy(), cost, bool(accepted), c_star, k_max))
+        history.append(Stage2Step(candidate.copy(), cost, bool(accepted), c_star, k_max, reused))
         if not omega_star.any():
             reason = "all_zero"
         elif rejections >= cfg.i_grace:
@@ -141,7 +147,7 @@ def stage2(
         elif len(history) >= cfg.max_iterations:
             reason = "max_iterations"
         else:
-            candidate = propose(omega_star, k_max, rng, tried, cfg.redraws)
+            candidate = propose(omega_star, k_max, rng, costs.keys(), cfg.redraws)
             continue
         break
     return Stage2Result(
@@ -149,7 +155,7 @@ def stage2(
         c_star=c_star,
         cost_star=cost_star,
         history=history,
-        n_mpc=len(history),
+        n_mpc=len(costs),
         stop_reason=reason,
         wall_s=time.perf_counter() - t0,
     )
