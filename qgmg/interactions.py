@@ -16,47 +16,12 @@ from typing import Any
 import numpy as np
 
 from qgmg.config import Config, InteractionsConfig, SimConfig
-from qgmg.graph import Resolution, capsule_axis
+from qgmg.graph import Resolution
+from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z, standoff, turn, unit
 
 # Layout version of the arrays below (saved with every model trained on them).
 SCHEMA_VERSION = 1
 KEYS = ("particles", "pos", "vel_hist0", "ee_pos", "ee_hist0", "actions", "omega")
-
-
-def axis_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, half: float):
-    """Distance of each point (N, 3) to the capsule axis segment ``centre ± half * axis``."""
-    d = points - centre
-    t = np.clip(d @ axis, -half, half)
-    return np.linalg.norm(d - t[:, None] * axis, axis=1)
-
-
-def _standoff(target: np.ndarray, d: np.ndarray, axis: np.ndarray, half: float, reach: float):
-    """L such that the capsule centred at target - L d has its axis ``reach`` from the target.
-
-    The distance grows monotonically with L, so bisection finds it.
-    """
-    lo, hi = 0.0, reach + half + 1.0
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        if axis_distance(target[None], target - mid * d, axis, half)[0] < reach:
-            lo = mid
-        else:
-            hi = mid
-    return hi
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
-def _turn(d: np.ndarray, max_deg: float, rng: np.random.Generator) -> np.ndarray:
-    perp = rng.standard_normal(3)
-    perp -= (perp @ d) * d
-    n = np.linalg.norm(perp)
-    if n < 1e-9:
-        return d
-    ang = np.deg2rad(rng.uniform(0.0, max_deg))
-    return _unit(np.cos(ang) * d + np.sin(ang) * perp / n)
 
 
 def plan_push(
@@ -71,20 +36,20 @@ def plan_push(
     free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
     if free.size == 0:
         raise ValueError("the tree has no free (unpinned) particle to push")
-    axis = capsule_axis(sim).astype(np.float64)
+    axis = axis_vector(sim.capsule_axis)
     half, radius, amax = sim.capsule_half_length, sim.capsule_radius, sim.max_action
     steps = icfg.steps_per_trajectory
     for _ in range(icfg.max_start_tries):
         target = rest[int(rng.choice(free))]
-        d = _unit(rng.standard_normal(3))
+        d = unit(rng.standard_normal(3))
         gap = rng.uniform(icfg.start_gap_min, icfg.start_gap_max)
-        start = target - _standoff(target, d, axis, half, radius + gap) * d
-        low = start[2] - half * abs(axis[2]) - radius
-        if low < 0 or axis_distance(rest, start, axis, half).min() < radius + icfg.start_clearance:
+        start = target - standoff(d, axis, half, radius + gap) * d
+        clear = capsule_distance(rest, start, axis, half).min()
+        if lowest_z(start, axis, half, radius) < 0 or clear < radius + icfg.start_clearance:
             continue
         speed = icfg.approach_speed * amax
         n_app = int(np.clip(np.ceil(gap / speed), 1, max(steps // 2, 1)))
-        push = _turn(d, icfg.push_turn_deg, rng)
+        push = turn(d, icfg.push_turn_deg, rng)
         n_push = steps - n_app
         p_speed = rng.uniform(icfg.push_speed_min, icfg.push_speed_max) * amax
         acts = np.concatenate(

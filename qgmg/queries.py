@@ -22,13 +22,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from qgmg.config import Config
+from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z, standoff, turn, unit
 
 if TYPE_CHECKING:
     from qgmg.sim.state import State
     from qgmg.sim.tree import Tree
     from qgmg.sim.world import World
-
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
 @dataclass
@@ -84,13 +83,6 @@ def trajectory_rng(seed: int, trajectory_id: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(trajectory_id)])
 
 
-def capsule_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, half: float):
-    """Distance of each point (N, 3) to the capsule's axis segment centre ± half * axis."""
-    d = points - centre
-    t = np.clip(d @ axis, -half, half)
-    return np.linalg.norm(d - t[:, None] * axis, axis=1)
-
-
 def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:
     """The ``contact`` baseline: (K,) int8 with only the segment nearest the capsule at full
     resolution (the segment of the particle closest to its axis in s1)."""
@@ -100,44 +92,12 @@ def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarra
         raise ValueError(
             f"s1 positions must be (P, 3) with P = {tree.n_particles}, got {pos.shape}"
         )
-    axis = np.asarray(_AXES[sim.capsule_axis], np.float64)
+    axis = axis_vector(sim.capsule_axis)
     centre = np.asarray(ee_pos, np.float64).reshape(3)
     nearest = int(np.argmin(capsule_distance(pos, centre, axis, float(sim.capsule_half_length))))
     omega = np.zeros(tree.n_segments, np.int8)
     omega[int(tree.segment[nearest])] = 1
     return omega
-
-
-def standoff(direction: np.ndarray, axis: np.ndarray, half: float, reach: float) -> float:
-    """L >= 0 such that a capsule centred at p - L * direction has its axis ``reach`` from p.
-
-    The distance from p to the axis segment grows monotonically with L; with a = |d . u| and
-    w^2 = 1 - a^2 it is L w while L a <= half, else sqrt(L^2 w^2 + (L a - half)^2).
-    """
-    a = abs(float(direction @ axis))
-    w2 = max(1.0 - a * a, 0.0)
-    if w2 > 0 and reach * a <= half * np.sqrt(w2):
-        return reach / np.sqrt(w2)
-    return a * half + float(np.sqrt(max(reach * reach - half * half * w2, 0.0)))
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
-def _turn(direction: np.ndarray, max_deg: float, rng: np.random.Generator) -> np.ndarray:
-    """``direction`` turned by an angle ~ U[0, max_deg] toward a uniformly random perpendicular."""
-    ref = rng.standard_normal(3)
-    perp = ref - (ref @ direction) * direction
-    norm = np.linalg.norm(perp)
-    if norm < 1e-9:
-        return direction
-    ang = np.deg2rad(rng.uniform(0.0, max_deg))
-    return _unit(np.cos(ang) * direction + np.sin(ang) * perp / norm)
-
-
-def _lowest_z(centre: np.ndarray, axis: np.ndarray, half: float, radius: float) -> float:
-    return float(centre[2] - half * abs(axis[2]) - radius)
 
 
 def plan_trajectory(
@@ -150,7 +110,7 @@ def plan_trajectory(
     """
     q, sim = cfg.queries, cfg.sim
     rng = trajectory_rng(seed, trajectory_id)
-    axis = np.asarray(_AXES[sim.capsule_axis], dtype=np.float64)
+    axis = axis_vector(sim.capsule_axis)
     half, radius = float(sim.capsule_half_length), float(sim.capsule_radius)
     rest = np.asarray(tree.rest, dtype=np.float64)
     free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
@@ -160,16 +120,16 @@ def plan_trajectory(
     step_max = float(sim.max_action)
     for _ in range(q.max_start_tries):
         target = int(rng.choice(free))
-        d = _unit(rng.standard_normal(3))
+        d = unit(rng.standard_normal(3))
         gap = rng.uniform(q.start_clearance_min, q.start_clearance_max)
         start = rest[target] - standoff(d, axis, half, radius + gap) * d
         clear = capsule_distance(rest, start, axis, half).min() - radius
-        if clear <= 0.5 * q.start_clearance_min or _lowest_z(start, axis, half, radius) < 0:
+        if clear <= 0.5 * q.start_clearance_min or lowest_z(start, axis, half, radius) < 0:
             continue
         # Approach: cover the gap at approach_speed (at least one step, at most half the steps).
         a_speed = max(q.approach_speed * step_max, 1e-9)
         n_app = int(np.clip(np.ceil(gap / a_speed), 1, max(steps // 2, 1)))
-        push_dir = _turn(d, q.push_turn_deg, rng)
+        push_dir = turn(d, q.push_turn_deg, rng)
         depth = rng.uniform(q.push_distance_min, q.push_distance_max)
         n_push = steps - n_app
         p_speed = min(depth / max(n_push, 1), step_max)
@@ -179,7 +139,7 @@ def plan_trajectory(
         # Per-axis bound: |component| <= speed <= max_action by construction; clip guards rounding.
         acts = np.clip(acts, -step_max, step_max).astype(np.float32)
         end = start + acts.astype(np.float64).sum(0)
-        if _lowest_z(end, axis, half, radius) < 0:
+        if lowest_z(end, axis, half, radius) < 0:
             continue
         span = np.arange(q.t_window_min, q.t_window_max + 1)
         windows = np.sort(rng.choice(span, size=q.queries_per_trajectory, replace=False))

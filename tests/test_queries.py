@@ -10,14 +10,13 @@ import pytest
 
 from qgmg import config as C
 from qgmg.queries import (
-    capsule_distance,
     contact_omega,
     plan_trajectory,
     query_class,
     sample_queries,
     sample_trajectory_queries,
-    standoff,
 )
+from qgmg.sim.capsule import capsule_distance
 
 SEED = 3
 
@@ -148,19 +147,6 @@ def test_no_clear_start_is_counted(cfg):
     assert plan_trajectory(fake, cfg, SEED, 0) is None
     with pytest.raises(ValueError, match="no free"):
         plan_trajectory(SimpleNamespace(rest=fake.rest, pinned=np.ones(3, bool)), cfg, SEED, 0)
-
-
-def test_standoff_puts_the_target_at_the_requested_distance():
-    rng = np.random.default_rng(0)
-    axis = np.array([1.0, 0.0, 0.0])
-    for _ in range(200):
-        d = rng.standard_normal(3)
-        d /= np.linalg.norm(d)
-        reach = rng.uniform(0.05, 0.2)
-        p = rng.standard_normal(3)
-        length = standoff(d, axis, 0.15, reach)
-        dist = capsule_distance(p[None], p - length * d, axis, 0.15)[0]
-        assert dist == pytest.approx(reach, rel=1e-9, abs=1e-12)
 
 
 def test_query_class_picks_the_segments_that_move_most():

@@ -70,14 +70,14 @@ def test_shard_layout_and_counts(world, small_shard):
 
 
 def test_pushes_start_clear_of_the_tree(world):
-    from qgmg.interactions import axis_distance
+    from qgmg.sim.capsule import capsule_distance
 
     cfg, tree, res, w = world
     rng = np.random.default_rng(0)
     axis = np.array([1.0, 0.0, 0.0])
     for _ in range(20):
         start, acts = plan_push(tree, cfg.sim, cfg.interactions, rng)
-        clear = axis_distance(
+        clear = capsule_distance(
             tree.rest.astype(np.float64), start, axis, cfg.sim.capsule_half_length
         )
         assert clear.min() >= cfg.sim.capsule_radius + cfg.interactions.start_clearance - 1e-6

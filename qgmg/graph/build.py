@@ -36,6 +36,7 @@ import torch
 from qgmg.config import GraphConfig, SimConfig
 from qgmg.graph.edges import contact_pairs, knn_connected, segment_closest
 from qgmg.graph.resolution import Resolution, check_omega
+from qgmg.sim.capsule import axis_vector
 
 N_TYPES = 3  # free object, pinned object, effector
 # d (3), |d|, d - d_rest (3), |d| - |d_rest|, contact flag, d_next (3), |d_next|
@@ -47,9 +48,6 @@ def node_feature_size(n_segments: int, history: int) -> int:
     return 3 + 3 + 3 * history + n_segments + 1 + N_TYPES + 3
 
 
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
-
-
 def global_feature_size(history: int) -> int:
     """Width of a graph's global feature row: effector position, action, H velocities."""
     return 3 + 3 + 3 * history
@@ -59,9 +57,7 @@ def capsule_axis(sim_cfg: SimConfig) -> np.ndarray:
     """Unit vector of the capsule's axis (the world keeps the capsule's orientation fixed)."""
     raw = getattr(sim_cfg, "capsule_axis", "x")
     if isinstance(raw, str):
-        if raw not in _AXES:
-            raise ValueError(f"capsule axis {raw!r}: expected one of {', '.join(_AXES)}")
-        raw = _AXES[raw]
+        raw = axis_vector(raw)
     axis = np.asarray(raw, dtype=np.float64)
     norm = np.linalg.norm(axis) if axis.shape == (3,) else 0.0
     if norm == 0:

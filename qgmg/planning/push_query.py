@@ -14,13 +14,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from qgmg.planning.cost import moved_mask
+from qgmg.sim.capsule import axis_vector, capsule_distance
 
 if TYPE_CHECKING:
     from qgmg.config import PlanConfig
     from qgmg.sim.state import State
     from qgmg.sim.world import World
-
-_AXES = {"x": 0, "y": 1, "z": 2}
 
 
 @dataclass
@@ -32,17 +31,6 @@ class PushQuery:
     actions: np.ndarray  # (T, 3)
     target: int  # the particle pushed toward
     tries: int  # samples drawn until one was collision-free, stable and moved something
-
-
-def capsule_distance(
-    points: np.ndarray, centre: np.ndarray, axis: int, half_length: float
-) -> np.ndarray:
-    """Distance of each point (N, 3) to the capsule's axis segment (subtract the radius for the
-    distance to its surface)."""
-    d = np.asarray(points, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
-    t = np.clip(d[:, axis], -half_length, half_length)
-    d[:, axis] -= t
-    return np.linalg.norm(d, axis=1)
 
 
 def sample_push_query(
@@ -57,7 +45,7 @@ def sample_push_query(
         raise ValueError(f"sample_push_query: steps must be >= 1, got {steps}")
     cfg, tree = world.cfg, world.tree
     rest = np.asarray(tree.rest, dtype=np.float64)
-    axis = _AXES[cfg.capsule_axis]
+    axis = axis_vector(cfg.capsule_axis)
     free = np.flatnonzero(~np.asarray(tree.pinned))
     rng = np.random.default_rng(seed)
     speed = plan_cfg.demo_push_speed * cfg.max_action
@@ -65,7 +53,7 @@ def sample_push_query(
         target = int(rng.choice(free))
         # Push across the capsule's axis (its side does the pushing), in a random direction.
         d = rng.normal(size=3)
-        d[axis] = 0.0
+        d -= (d @ axis) * axis
         d /= np.linalg.norm(d)
         start = rest[target] - d * (cfg.capsule_radius + plan_cfg.demo_clearance)
         if capsule_distance(rest, start, axis, cfg.capsule_half_length).min() <= cfg.capsule_radius:

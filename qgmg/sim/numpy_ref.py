@@ -11,11 +11,10 @@ import math
 import numpy as np
 
 from qgmg.config import SimConfig
+from qgmg.sim.capsule import AXES
 from qgmg.sim.layout import build_layout
 from qgmg.sim.state import State
 from qgmg.sim.tree import Tree
-
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
 def quat_mat(q: np.ndarray) -> np.ndarray:
@@ -120,7 +119,7 @@ class NumpyWorld:
         self.h = np.float32(cfg.dt / cfg.substeps)
         self.damp = np.float32(math.exp(-cfg.damping * cfg.dt / cfg.substeps))
         self.g = np.array([0.0, 0.0, cfg.gravity], np.float32)
-        self.axis = np.array(_AXES[cfg.capsule_axis], np.float32)
+        self.axis = np.array(AXES[cfg.capsule_axis], np.float32)
         from qgmg.sim.world import default_ee
 
         self._default_ee = default_ee(tree, cfg)
@@ -169,7 +168,7 @@ class NumpyWorld:
         t = np.clip(d @ u, -cfg.capsule_half_length, cfg.capsule_half_length)[..., None]
         n = d - t * u
         dist = np.linalg.norm(n, axis=-1, keepdims=True)
-        fallback = np.array(_AXES["x" if cfg.capsule_axis == "z" else "z"], np.float32)
+        fallback = np.array(AXES["x" if cfg.capsule_axis == "z" else "z"], np.float32)
         nn = np.where(dist > 1e-9, n / np.maximum(dist, 1e-9), fallback)
         inside = dist < cfg.capsule_radius
         return np.where(inside, e[:, None, :] + t * u + cfg.capsule_radius * nn, x)

@@ -32,11 +32,10 @@ import numpy as np
 import taichi as ti
 
 from qgmg.config import SimConfig
+from qgmg.sim.capsule import AXES, axis_vector, capsule_distance
 from qgmg.sim.layout import Layout, build_layout
 from qgmg.sim.state import State
 from qgmg.sim.tree import Tree
-
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
 @ti.func
@@ -176,8 +175,8 @@ class World:
         sub_dt = cfg.dt / cfg.substeps
         self._h = float(sub_dt)
         self._damp = float(math.exp(-cfg.damping * sub_dt))
-        self._axis = _AXES[cfg.capsule_axis]
-        self._normal = _AXES["x" if cfg.capsule_axis == "z" else "z"]
+        self._axis = AXES[cfg.capsule_axis]
+        self._normal = AXES["x" if cfg.capsule_axis == "z" else "z"]
         self._pad = max(1, -(-cfg.parallel_items // self.batch))
 
         # dynamic per-env state
@@ -446,14 +445,6 @@ class World:
                     self.flag[b] = 1
 
 
-def capsule_distance(points: np.ndarray, centre: np.ndarray, cfg: SimConfig) -> np.ndarray:
-    """Distance from ``points`` (..., 3) to the capsule's axis segment at ``centre`` (3,)."""
-    u = np.array(_AXES[cfg.capsule_axis])
-    d = np.asarray(points, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
-    t = np.clip(d @ u, -cfg.capsule_half_length, cfg.capsule_half_length)
-    return np.linalg.norm(d - t[..., None] * u, axis=-1)
-
-
 def approach(tree: Tree, cfg: SimConfig, particle: int, gap: float = 0.01):
     """A capsule start beside ``particle`` and a unit push direction that bends its branch.
 
@@ -466,7 +457,7 @@ def approach(tree: Tree, cfg: SimConfig, particle: int, gap: float = 0.01):
     s = int(tree.slice_of[particle])
     par = int(tree.slice_parent[s])
     tangent = tree.slice_center[s] - tree.slice_center[par] if par >= 0 else np.array([0, 0, 1.0])
-    axis = np.array(_AXES[cfg.capsule_axis])
+    axis = axis_vector(cfg.capsule_axis)
     d = np.cross(axis, tangent)
     if np.linalg.norm(d) < 1e-6 * np.linalg.norm(tangent):
         d = np.cross(axis, [0.0, 0.0, 1.0]) if cfg.capsule_axis != "z" else np.array([1.0, 0, 0])
@@ -476,7 +467,7 @@ def approach(tree: Tree, cfg: SimConfig, particle: int, gap: float = 0.01):
     best = None
     for cand in (d, -d):
         start = tree.rest[particle] - cand * (cfg.capsule_radius + gap)
-        clear = capsule_distance(tree.rest, start, cfg).min()
+        clear = capsule_distance(tree.rest, start, axis, cfg.capsule_half_length).min()
         if best is None or clear > best[0] + 1e-3:
             best = (clear, start, cand)
     _, start, d = best
