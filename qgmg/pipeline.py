@@ -367,7 +367,12 @@ def stage_train_generator(ctx: Context) -> dict:
 
 
 def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
-    """(query, method) episodes on the held-out queries; ``mode`` from the training omega*."""
+    """(query, method) episodes on the held-out queries; ``mode`` from the training omega*.
+
+    Methods with the same fixed omega (``mode`` is often ``minimal``'s) share one episode: it is
+    deterministic given the query, omega and seed, so its rows are written for each of them
+    (``also``) and the item is named after the first.
+    """
     from qgmg.models.generator import mode_baseline
 
     cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
@@ -377,11 +382,18 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
     # generator and contact choose omega per query, in the worker.
     omegas = {"full": [1] * k, "minimal": [0] * k, "mode": mode, "generator": None, "contact": None}
-    return [
-        (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m]})
-        for q in ids
-        for m in METHODS
-    ]
+    sharing: dict[tuple[int, ...], list[str]] = {}
+    for m in METHODS:
+        if omegas[m] is not None:
+            sharing.setdefault(tuple(omegas[m]), []).append(m)
+    items = []
+    for q in ids:
+        for m in METHODS:
+            group = sharing.get(tuple(omegas[m] or ()), [m])
+            if group[0] == m:
+                payload = {"query_id": q, "method": m, "omega": omegas[m], "also": group[1:]}
+                items.append((f"{q}--{m}", payload))
+    return items
 
 
 def stage_evaluate(ctx: Context) -> dict:

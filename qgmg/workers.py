@@ -207,6 +207,11 @@ class Worker:
             ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
         self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
         n_vertices = self.resolution.n_vertices(omega)
+        # Methods sharing this episode first, the item's own row last: once it is committed the
+        # item counts as done, so a crash in between reruns the whole item.
+        for other in payload.get("also", []):
+            row = records.eval_row(qid, other, omega, ep, n_vertices, sid)
+            self.run.write_rows("eval", f"{qid}--{other}", [row])
         row = records.eval_row(qid, method, omega, ep, n_vertices, sid)
         self.run.write_rows("eval", sid, [row])
         return {"shard_id": sid, "final_cost": ep.final_cost, "planning_s": ep.planning_s}

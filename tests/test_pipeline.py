@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -73,6 +74,42 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     assert sorted((r["query_id"], r["method"]) for r in ev) == sorted(
         (q, m) for q in test for m in P.METHODS
     )
+    # Fixed-omega methods with the same omega on a query point at one shared episode.
+    rows = run.read_table("eval").to_pylist()
+    fixed = [r for r in rows if r["method"] in ("full", "minimal", "mode")]
+    for r in fixed:
+        twins = [x for x in fixed if x["query_id"] == r["query_id"] and x["omega"] == r["omega"]]
+        assert len({(x["traj_shard"], x["final_cost"], x["planning_s"]) for x in twins}) == 1
+    assert len(run.committed("trajectories")) == len({(r["traj_shard"]) for r in rows})
+
+
+@pytest.mark.parametrize(
+    ("rows", "shared"),
+    [
+        ([(0, 0), (0, 0), (1, 0)], {"minimal": ["mode"]}),  # mode is minimal's omega
+        ([(1, 1), (1, 1), (0, 0)], {"full": ["mode"]}),  # mode is full's
+        ([(1, 0), (1, 0), (1, 1)], {}),  # mode is a third omega: its own episode
+    ],
+)
+def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, rows, shared):
+    import pyarrow as pa
+
+    cfg = _cfg()
+    k = cfg.tree.n_segments
+    # (first, rest): segment 0 and the other K - 1 segments of each training omega*.
+    stars = [[a] + [b] * (k - 1) for a, b in rows]
+    run = SimpleNamespace(training_view=lambda: pa.table({"omega_star": stars}))
+    monkeypatch.setattr(P, "_query_ids", lambda run, split: ["q1", "q2"])
+    items = P.eval_plan(P.Context(cfg=cfg, run=run, log=lambda m: None))
+    assert len(items) == 2 * (len(P.METHODS) - sum(map(len, shared.values())))
+    for q in ("q1", "q2"):
+        mine = {p["method"]: p for i, p in items if p["query_id"] == q}
+        also = {m: p["also"] for m, p in mine.items() if p["also"]}
+        assert also == shared
+        # Every method has exactly one row: its own item's or a sharer's.
+        covered = sorted([*mine, *(m for a in also.values() for m in a)])
+        assert covered == sorted(P.METHODS)
+        assert all(f"{q}--{p['method']}" == i for i, p in items if p["query_id"] == q)
 
 
 def test_a_failing_item_is_recorded_with_its_error(built):
