@@ -176,15 +176,16 @@ class Worker:
             "work_s": work[0],
         }
 
-    def evaluate(self, payload: dict) -> dict:
-        """One evaluation episode: a held-out query planned with one method's omega."""
+    def episode(self, query: Any, method: str, omega: Any = None) -> tuple[np.ndarray, Any]:
+        """One closed-loop episode of ``query`` planned with ``method``: (its omega, episode).
+
+        ``generator`` samples omega from the trained model (its time counted as planning) and
+        ``contact`` picks it from the query's start; other methods plan with the given omega.
+        """
         from qgmg.planning.episode import run_episode
         from qgmg.queries import contact_omega
 
-        qid, method = payload["query_id"], payload["method"]
-        sid = f"{qid}--{method}"
-        _maybe_fail(sid)
-        query = records.query_from(self.run.load_query(qid))
+        qid = query.query_id
         world, dyn = self.world(1), self.dynamics()
         mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)  # the same noise for every method
         if method == "generator":
@@ -198,13 +199,21 @@ class Worker:
             ep = run_episode(
                 world, dyn, query.s1, query.sg, None, self.cfg.plan, seed=mpc_seed, generator=sample
             )
-            omega = ep.omegas[0]
+            return ep.omegas[0], ep
+        if method == "contact":  # chosen from this query's start, like the generator
+            omega = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
         else:
-            if method == "contact":  # chosen from this query's start, like the generator
-                omega = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
-            else:
-                omega = np.asarray(payload["omega"], np.int8)
-            ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
+            omega = np.asarray(omega, np.int8)
+        ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
+        return omega, ep
+
+    def evaluate(self, payload: dict) -> dict:
+        """One evaluation episode: a held-out query planned with one method's omega."""
+        qid, method = payload["query_id"], payload["method"]
+        sid = f"{qid}--{method}"
+        _maybe_fail(sid)
+        query = records.query_from(self.run.load_query(qid))
+        omega, ep = self.episode(query, method, payload["omega"])
         self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
         n_vertices = self.resolution.n_vertices(omega)
         # Methods sharing this episode first, the item's own row last: once it is committed the
@@ -215,6 +224,33 @@ class Worker:
         row = records.eval_row(qid, method, omega, ep, n_vertices, sid)
         self.run.write_rows("eval", sid, [row])
         return {"shard_id": sid, "final_cost": ep.final_cost, "planning_s": ep.planning_s}
+
+    def fresh_queries(self, payload: dict) -> list[dict]:
+        """Every method on the queries of a trajectory outside the run (drawn as the run's are,
+        from its seed): one row per (query, method), nothing stored."""
+        from qgmg.queries import sample_trajectory_queries
+
+        tid = int(payload["trajectory_id"])
+        sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid)
+        rows = []
+        for query in sample.queries:
+            done: dict[tuple, tuple] = {}  # fixed-omega methods with one omega share an episode
+            for method in payload["methods"]:
+                fixed = payload["omegas"].get(method)
+                key = tuple(fixed) if fixed is not None else (method,)
+                if key not in done:
+                    done[key] = self.episode(query, method, fixed)
+                omega, ep = done[key]
+                rows.append(
+                    {
+                        "query_id": query.query_id,
+                        "method": method,
+                        "omega": [int(v) for v in omega],
+                        "final_cost": float(ep.final_cost),
+                        "planning_s": float(ep.planning_s),
+                    }
+                )
+        return rows
 
 
 def _maybe_fail(item_id: str) -> None:

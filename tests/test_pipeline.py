@@ -133,6 +133,24 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     assert "Sanity" in text and "Headline" in text
 
 
+def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(built):
+    from benchmarks.fresh_queries import fixed_omegas, main
+
+    ctx, out, _train, _ = built
+    n = ctx.cfg.queries.n_trajectories
+    with pytest.raises(SystemExit, match=f"expected --first >= {n}"):
+        main(["--run", str(out), "--first", str(n - 1)])
+    res = main(["--run", str(out), "--trajectories", "2", "--json"])
+    assert res["trajectories"] == [n, n + 2] and res["failed_trajectories"] == 0
+    assert res["n_queries"] >= 1
+    assert set(res["methods"]) == {"full", "minimal", "mode", "generator"}
+    assert res["speedup"] > 0 and np.isfinite(res["cost_gap"])
+    omegas = fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
+    for twin in ("full", "minimal"):  # the same omega plans the same episode
+        if omegas["mode"] == omegas[twin]:
+            assert res["methods"]["mode"] == res["methods"][twin]
+
+
 def _manifest_times(out: Path) -> dict[str, float]:
     return {str(p): p.stat().st_mtime_ns for p in (out / "manifest").rglob("*.json")}
 

@@ -1,0 +1,131 @@
+"""A finished run's methods on fresh queries: trajectories the run never drew, sampled as its own.
+
+    python -m benchmarks.fresh_queries --run runs/demo [--trajectories 20] [--first N] [--json]
+
+The run's test split is one draw of a few dozen queries; its headline moves with which pushes
+landed in it. This evaluates the run's trained models on queries of trajectories ``first`` ..
+``first + trajectories - 1`` (by default right after the run's own ``queries.n_trajectories``, so
+never in its train or test split), with the evaluation's seeds and the report's headline
+statistics (paired bootstrap intervals). Nothing is written to the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from qgmg import config as C
+from qgmg import orchestrate as O
+from qgmg.evaluate import headline, method_table, paired
+from qgmg.models.generator import mode_baseline
+from qgmg.store import Run
+
+METHODS = ("full", "minimal", "mode", "generator")
+
+
+def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
+    """The fixed-omega methods of the run's evaluation: full, minimal and the training mode."""
+    stars = run.training_view().column("omega_star").to_pylist()
+    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
+    return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="a run folder with trained models")
+    ap.add_argument("--trajectories", type=int, default=20, help="fresh trajectories to draw")
+    ap.add_argument("--first", type=int, default=None, help="first trajectory id (default: N)")
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes (one CPU each)")
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    args = ap.parse_args(argv)
+
+    run = Run.open(args.run)
+    cfg = C.from_dict(run.config)
+    n_own = cfg.queries.n_trajectories
+    first = n_own if args.first is None else args.first
+    if first < n_own:
+        raise SystemExit(
+            f"--first {first}: trajectories 0..{n_own - 1} are the run's own queries; "
+            f"expected --first >= {n_own}"
+        )
+    if args.trajectories < 1:
+        raise SystemExit(f"--trajectories must be >= 1, got {args.trajectories}")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = sorted(set(methods) - {"full", "minimal", "mode", "generator", "contact"})
+    if unknown or "full" not in methods:
+        raise SystemExit(
+            f"--methods {args.methods!r}: expected full plus any of minimal, mode, generator, "
+            f"contact{f' (unknown: {unknown})' if unknown else ''}"
+        )
+    omegas = fixed_omegas(run, cfg.tree.n_segments)
+
+    import ray
+
+    from qgmg.workers import Worker
+
+    owned = not ray.is_initialized()  # a caller's own Ray connection is left as it was
+    O.init_ray("local", num_cpus=args.workers, object_store_gib=cfg.ray.object_store_gib)
+    t0 = time.perf_counter()
+    ids = range(first, first + args.trajectories)
+    items = [
+        (f"t{tid}", {"trajectory_id": tid, "methods": methods, "omegas": omegas}) for tid in ids
+    ]
+    pool = O.make_pool(
+        O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=args.workers)
+    )
+    try:
+        outcomes = O.fan_out(
+            pool,
+            "fresh_queries",
+            items,
+            max_in_flight=args.workers,
+            timeout_s=cfg.ray.task_timeout_s,
+            max_retries=cfg.ray.max_retries,
+            progress=O.Progress(len(items), "fresh queries"),
+        )
+    finally:
+        for actor in pool:
+            ray.kill(actor)
+        if owned:  # before printing: the workers' log lines would follow the JSON
+            ray.shutdown()
+    failed = [o for o in outcomes if not o.ok]
+    for o in failed:
+        print(f"{o.item_id}: {o.error}", file=sys.stderr)
+    rows = [r for o in outcomes if o.ok for r in o.result]
+    cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
+    head = headline(cost, time_, cfg)
+    out = {
+        "bench": "fresh_queries",
+        "run": str(args.run),
+        "trajectories": [first, first + args.trajectories],
+        "n_queries": len({r["query_id"] for r in rows}),
+        "failed_trajectories": len(failed),
+        "methods": {
+            r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
+            for r in method_table(cost, time_)
+        },
+        **{k: v for k, v in head.items() if k != "resolution_matters"},
+        "resolution_matters": head.get("resolution_matters"),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{out['n_queries']} fresh queries from trajectories {first}..{ids[-1]}:")
+        for m, v in out["methods"].items():
+            print(f"  {m:9s} cost {v['cost_mean']:.4f} m   planning {v['planning_s_mean']:.2f} s")
+        for key in ("speedup", "cost_gap", "minimal_over_full_cost"):
+            if key in out:
+                ci = out.get(f"{key}_ci")
+                interval = f" (95% CI {ci[0]:.4g}, {ci[1]:.4g})" if ci else ""
+                print(f"  {key} {out[key]:.4g}{interval}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
