@@ -16,22 +16,13 @@ import json
 import sys
 import time
 
-import numpy as np
-
 from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg.evaluate import headline, method_table, paired
-from qgmg.models.generator import mode_baseline
+from qgmg.pipeline import fixed_omegas
 from qgmg.store import Run
 
 METHODS = ("full", "minimal", "mode", "generator")
-
-
-def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
-    """The fixed-omega methods of the run's evaluation: full, minimal and the training mode."""
-    stars = run.training_view().column("omega_star").to_pylist()
-    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
-    return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -366,6 +366,17 @@ def stage_train_generator(ctx: Context) -> dict:
     return _finish(ctx, "train_generator", summary, files=[GENERATOR_CKPT])
 
 
+def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
+    """The methods whose omega is the same for every query: ``full``, ``minimal`` and ``mode``
+    (the most frequent training omega*; all ones before any stage-2 row exists)."""
+    from qgmg.models.generator import mode_baseline
+
+    # Only training queries have stage-2 rows, so the view is the training data.
+    stars = run.training_view().column("omega_star").to_pylist()
+    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
+    return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
+
+
 def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     """(query, method) episodes on the held-out queries; ``mode`` from the training omega*.
 
@@ -373,15 +384,10 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     deterministic given the query, omega and seed, so its rows are written for each of them
     (``also``) and the item is named after the first.
     """
-    from qgmg.models.generator import mode_baseline
-
     cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
     ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
-    # Only training queries have stage-2 rows, so the view is the training data.
-    stars = ctx.run.training_view().column("omega_star").to_pylist()
-    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
     # generator and contact choose omega per query, in the worker.
-    omegas = {"full": [1] * k, "minimal": [0] * k, "mode": mode, "generator": None, "contact": None}
+    omegas = {"generator": None, "contact": None, **fixed_omegas(ctx.run, k)}
     sharing: dict[tuple[int, ...], list[str]] = {}
     for m in METHODS:
         if omegas[m] is not None:

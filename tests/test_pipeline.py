@@ -134,7 +134,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
 
 
 def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(built):
-    from benchmarks.fresh_queries import fixed_omegas, main
+    from benchmarks.fresh_queries import main
 
     ctx, out, _train, _ = built
     n = ctx.cfg.queries.n_trajectories
@@ -145,7 +145,7 @@ def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(bu
     assert res["n_queries"] >= 1
     assert set(res["methods"]) == {"full", "minimal", "mode", "generator"}
     assert res["speedup"] > 0 and np.isfinite(res["cost_gap"])
-    omegas = fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
+    omegas = P.fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
     for twin in ("full", "minimal"):  # the same omega plans the same episode
         if omegas["mode"] == omegas[twin]:
             assert res["methods"]["mode"] == res["methods"][twin]
