@@ -51,6 +51,21 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
+def shared_episodes(eval_rows: list[dict]) -> dict[str, str]:
+    """``{method: twin}`` for methods whose every row points at the twin's episode (the
+    evaluation runs one episode for methods with the same fixed ω)."""
+    shard: dict[str, dict[str, str | None]] = {}
+    for r in eval_rows:
+        shard.setdefault(r["method"], {})[r["query_id"]] = r["traj_shard"]
+    out = {}
+    for m, mine in shard.items():
+        if all(sid and not sid.endswith(f"--{m}") for sid in mine.values()):
+            twins = {sid.rsplit("--", 1)[1] for sid in mine.values() if sid}
+            if len(twins) == 1:
+                out[m] = twins.pop()
+    return out
+
+
 def method_table(cost: dict, time_: dict) -> list[dict[str, Any]]:
     """Mean (std) final cost and mean planning time per method, in METHODS order."""
     rows = []
@@ -228,6 +243,9 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
             f"{r['planning_s_mean']:.3f} ({r['planning_s_std']:.3f}) |"
         )
     lines.append("")
+    for method, twin in shared_episodes(rows).items():
+        note = f"`{method}` plans with `{twin}`'s ω here, so its rows are `{twin}`'s episodes."
+        lines += [note, ""]
     matters = head.get("resolution_matters")
     if matters is not None:
         verdict = (

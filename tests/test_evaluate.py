@@ -1,0 +1,62 @@
+"""The report's statistics: paired bootstrap headline, the sanity verdict, shared episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qgmg import config as C
+from qgmg.evaluate import bootstrap_ci, headline, paired, shared_episodes
+
+
+def _rows(costs: dict[str, list[float]], times: dict[str, list[float]]) -> list[dict]:
+    return [
+        {"query_id": f"q{i}", "method": m, "final_cost": c, "planning_s": times[m][i]}
+        for m, cs in costs.items()
+        for i, c in enumerate(cs)
+    ]
+
+
+def test_headline_is_the_paired_ratio_and_difference_with_intervals_around_them():
+    rng = np.random.default_rng(0)
+    full = rng.uniform(0.01, 0.05, 40)
+    costs = {"full": full, "minimal": full * 2.0, "generator": full + 0.004}
+    times = {"full": np.full(40, 4.0), "minimal": np.full(40, 1.0), "generator": np.full(40, 2.0)}
+    rows = _rows({m: list(v) for m, v in costs.items()}, {m: list(v) for m, v in times.items()})
+    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"))
+    assert head["speedup"] == pytest.approx(2.0) and head["cost_gap"] == pytest.approx(0.004)
+    # Every query moved by the same amount: the paired interval has no width.
+    assert head["cost_gap_ci"] == pytest.approx((0.004, 0.004))
+    assert head["minimal_over_full_cost"] == pytest.approx(2.0) and head["resolution_matters"]
+
+
+def test_resolution_does_not_matter_when_minimal_is_as_good_as_full():
+    full = [0.02, 0.03, 0.01, 0.04]
+    rows = _rows({"full": full, "minimal": full}, {"full": [1.0] * 4, "minimal": [0.2] * 4})
+    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"))
+    assert head["minimal_over_full_cost"] == pytest.approx(1.0)
+    assert head["resolution_matters"] is False
+    assert "speedup" not in head  # no generator rows, no headline
+
+
+def test_bootstrap_interval_covers_the_mean_and_narrows_with_more_rows():
+    rng = np.random.default_rng(3)
+    small, large = rng.normal(1.0, 1.0, 20), rng.normal(1.0, 1.0, 2000)
+    lo_s, hi_s = bootstrap_ci(small, np.mean, 500, seed=0)
+    lo_l, hi_l = bootstrap_ci(large, np.mean, 500, seed=0)
+    assert lo_s < small.mean() < hi_s and lo_l < large.mean() < hi_l
+    assert hi_l - lo_l < (hi_s - lo_s) / 3
+    assert np.isnan(bootstrap_ci(np.array([]), np.mean, 10, seed=0)).all()
+
+
+def test_shared_episodes_names_methods_whose_rows_all_point_at_a_twin():
+    rows = []
+    for q in ("q1", "q2"):
+        rows += [
+            {"query_id": q, "method": "minimal", "traj_shard": f"{q}--minimal"},
+            {"query_id": q, "method": "mode", "traj_shard": f"{q}--minimal"},
+            {"query_id": q, "method": "full", "traj_shard": f"{q}--full"},
+        ]
+    assert shared_episodes(rows) == {"mode": "minimal"}
+    rows[4]["traj_shard"] = "q2--mode"  # one query ran mode's own episode: not shared
+    assert shared_episodes(rows) == {}
