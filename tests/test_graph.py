@@ -215,3 +215,18 @@ def test_fps_spreads_points_and_allocate_sums():
     assert out.sum() == 20 and (out >= 1).all() and (out <= [100, 10, 1, 1]).all()
     with pytest.raises(ValueError):
         farthest_point_sampling(pts, 0)
+
+
+def test_lift_is_identity_at_full_and_exact_for_rigid_motion(setup):
+    _cfg, tree, resolution, _builder = setup
+    k = tree.n_segments
+    ones, zeros = np.ones(k, np.int8), np.zeros(k, np.int8)
+    ref = np.asarray(tree.rest, dtype=np.float64)
+    full = resolution.vertices(ones)
+    pos = ref[full] + np.random.default_rng(0).normal(0, 0.01, (len(full), 3))
+    np.testing.assert_array_equal(resolution.lift(ones, pos, ref), pos)
+    shift = np.array([0.03, -0.01, 0.02])
+    coarse = ref[resolution.vertices(zeros)] + shift
+    np.testing.assert_allclose(resolution.lift(zeros, coarse, ref), ref[full] + shift)
+    with pytest.raises(ValueError, match="positions for ω"):
+        resolution.lift(zeros, pos, ref)

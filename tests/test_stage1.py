@@ -189,21 +189,6 @@ def test_l1_weight_trades_accuracy_for_fewer_full_segments(setup):
     assert accurate.best_cost < cheap.best_cost
 
 
-def test_lift_is_identity_at_full_and_exact_for_rigid_motion(setup):
-    _cfg, tree, resolution, _query = setup
-    k = tree.n_segments
-    ones, zeros = np.ones(k, np.int8), np.zeros(k, np.int8)
-    ref = np.asarray(tree.rest, dtype=np.float64)
-    full = resolution.vertices(ones)
-    pos = ref[full] + np.random.default_rng(0).normal(0, 0.01, (len(full), 3))
-    np.testing.assert_array_equal(resolution.lift(ones, pos, ref), pos)
-    shift = np.array([0.03, -0.01, 0.02])
-    coarse = ref[resolution.vertices(zeros)] + shift
-    np.testing.assert_allclose(resolution.lift(zeros, coarse, ref), ref[full] + shift)
-    with pytest.raises(ValueError, match="positions for ω"):
-        resolution.lift(zeros, pos, ref)
-
-
 def test_stage1_with_a_tiny_gnn_completes(setup):
     from qgmg.optimize.stage1 import stage1
 
