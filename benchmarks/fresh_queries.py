@@ -19,7 +19,7 @@ import time
 from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg.evaluate import headline, method_table, paired
-from qgmg.pipeline import fixed_omegas
+from qgmg.pipeline import episode_groups, fixed_omegas
 from qgmg.store import Run
 
 METHODS = ("full", "minimal", "mode", "generator")
@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"contact{f' (unknown: {unknown})' if unknown else ''}"
         )
     omegas = fixed_omegas(run, cfg.tree.n_segments)
+    groups = episode_groups(methods, omegas)  # methods with one omega share an episode
 
     import ray
 
@@ -63,9 +64,7 @@ def main(argv: list[str] | None = None) -> dict:
     O.init_ray("local", num_cpus=args.workers, object_store_gib=cfg.ray.object_store_gib)
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
-    items = [
-        (f"t{tid}", {"trajectory_id": tid, "methods": methods, "omegas": omegas}) for tid in ids
-    ]
+    items = [(f"t{tid}", {"trajectory_id": tid, "groups": groups, "omegas": omegas}) for tid in ids]
     pool = O.make_pool(
         O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=args.workers)
     )

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -377,6 +377,22 @@ def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
     return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
 
 
+def episode_groups(
+    methods: Sequence[str], omegas: dict[str, list[int] | None]
+) -> list[tuple[str, list[str]]]:
+    """(method, others) pairs, in ``methods`` order: each method with a fixed omega leads the
+    later ones with the same omega (they share its deterministic episode); a method that picks
+    omega per query (None) leads alone."""
+    groups: dict[tuple, tuple[str, list[str]]] = {}
+    for m in methods:
+        key = tuple(omegas[m]) if omegas.get(m) is not None else (m,)
+        if key in groups:
+            groups[key][1].append(m)
+        else:
+            groups[key] = (m, [])
+    return list(groups.values())
+
+
 def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     """(query, method) episodes on the held-out queries; ``mode`` from the training omega*.
 
@@ -388,18 +404,11 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
     # generator and contact choose omega per query, in the worker.
     omegas = {"generator": None, "contact": None, **fixed_omegas(ctx.run, k)}
-    sharing: dict[tuple[int, ...], list[str]] = {}
-    for m in METHODS:
-        if omegas[m] is not None:
-            sharing.setdefault(tuple(omegas[m]), []).append(m)
-    items = []
-    for q in ids:
-        for m in METHODS:
-            group = sharing.get(tuple(omegas[m] or ()), [m])
-            if group[0] == m:
-                payload = {"query_id": q, "method": m, "omega": omegas[m], "also": group[1:]}
-                items.append((f"{q}--{m}", payload))
-    return items
+    return [
+        (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m], "also": also})
+        for q in ids
+        for m, also in episode_groups(METHODS, omegas)
+    ]
 
 
 def stage_evaluate(ctx: Context) -> dict:

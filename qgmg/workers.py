@@ -234,22 +234,18 @@ class Worker:
         sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid)
         rows = []
         for query in sample.queries:
-            done: dict[tuple, tuple] = {}  # fixed-omega methods with one omega share an episode
-            for method in payload["methods"]:
-                fixed = payload["omegas"].get(method)
-                key = tuple(fixed) if fixed is not None else (method,)
-                if key not in done:
-                    done[key] = self.episode(query, method, fixed)
-                omega, ep = done[key]
-                rows.append(
+            for method, also in payload["groups"]:  # pipeline.episode_groups
+                omega, ep = self.episode(query, method, payload["omegas"].get(method))
+                rows += [
                     {
                         "query_id": query.query_id,
-                        "method": method,
+                        "method": m,
                         "omega": [int(v) for v in omega],
                         "final_cost": float(ep.final_cost),
                         "planning_s": float(ep.planning_s),
                     }
-                )
+                    for m in (method, *also)
+                ]
         return rows
 
 
