@@ -50,7 +50,11 @@ def _kill_cluster(temp_dir: Path) -> None:
 def head(tmp_path_factory):
     """A Ray head with a dashboard (job server) on 127.0.0.1, on free ports, with 2 CPUs."""
     temp = Path("/tmp") / f"qgmg-raytest-{os.getpid()}"  # short: Ray's socket paths are limited
-    gcs, dash, client, mgr, obj, w0 = _free_ports(6)
+    gcs, dash, client, mgr, obj, agent = named = _free_ports(6)
+    # Ray's worker ports are a window of 200: it must hold none of the named ports above.
+    w0 = next(
+        w for w in _free_ports(20) if w + 200 <= 65535 and not any(w < p <= w + 200 for p in named)
+    )
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
     env.pop("RAY_ADDRESS", None)
     cmd = [
@@ -64,6 +68,7 @@ def head(tmp_path_factory):
         f"--ray-client-server-port={client}",
         f"--node-manager-port={mgr}",
         f"--object-manager-port={obj}",
+        f"--dashboard-agent-listen-port={agent}",  # its default, 52365, could fall in the window
         f"--min-worker-port={w0 + 1}",
         f"--max-worker-port={w0 + 200}",
         "--num-cpus=2",
@@ -71,7 +76,10 @@ def head(tmp_path_factory):
         "--disable-usage-stats",
         f"--temp-dir={temp}",
     ]
-    subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=120)
+    started = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    if started.returncode != 0:
+        _kill_cluster(temp)
+        pytest.fail(f"ray start --head failed ({started.returncode}):\n{started.stderr[-3000:]}")
     address = f"http://127.0.0.1:{dash}"
     try:
         yield address, env
