@@ -19,6 +19,7 @@ import time
 from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg.evaluate import headline, method_table, paired
+from qgmg.pipeline import METHODS as ALL_METHODS
 from qgmg.pipeline import episode_groups, fixed_omegas
 from qgmg.store import Run
 
@@ -47,11 +48,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.trajectories < 1:
         raise SystemExit(f"--trajectories must be >= 1, got {args.trajectories}")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = sorted(set(methods) - {"full", "minimal", "mode", "generator", "contact"})
+    unknown = sorted(set(methods) - set(ALL_METHODS))
     if unknown or "full" not in methods:
+        others = ", ".join(m for m in ALL_METHODS if m != "full")
         raise SystemExit(
-            f"--methods {args.methods!r}: expected full plus any of minimal, mode, generator, "
-            f"contact{f' (unknown: {unknown})' if unknown else ''}"
+            f"--methods {args.methods!r}: expected full plus any of {others}"
+            f"{f' (unknown: {unknown})' if unknown else ''}"
         )
     omegas = fixed_omegas(run, cfg.tree.n_segments)
     groups = episode_groups(methods, omegas)  # methods with one omega share an episode
@@ -99,8 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
             r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
             for r in method_table(cost, time_)
         },
-        **{k: v for k, v in head.items() if k != "resolution_matters"},
-        "resolution_matters": head.get("resolution_matters"),
+        **head,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     if args.json:

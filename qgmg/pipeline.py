@@ -404,10 +404,11 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
     # generator and contact choose omega per query, in the worker.
     omegas = {"generator": None, "contact": None, **fixed_omegas(ctx.run, k)}
+    groups = episode_groups(METHODS, omegas)  # the same for every query
     return [
         (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m], "also": also})
         for q in ids
-        for m, also in episode_groups(METHODS, omegas)
+        for m, also in groups
     ]
 
 
