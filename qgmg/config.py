@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from qgmg.errors import QgmgError
 
-class ConfigError(ValueError):
+
+class ConfigError(QgmgError, ValueError):
     """A config key is unknown, or a value has the wrong type or is out of its allowed range."""
 
 

@@ -1,5 +1,8 @@
 """The store's error type: a ValueError whose message names the file or column at fault."""
 
 
-class StoreError(ValueError):
+from qgmg.errors import QgmgError
+
+
+class StoreError(QgmgError, ValueError):
     """A run, shard or request is invalid; the message names the file or column at fault."""
