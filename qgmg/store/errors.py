@@ -1,6 +1,5 @@
 """The store's error type: a ValueError whose message names the file or column at fault."""
 
-
 from qgmg.errors import QgmgError
 
 
