@@ -341,6 +341,11 @@ class StoreConfig:
     parquet_level: int = num(3, 1, 22)  # zstd/gzip level; snappy and none ignore it
     zarr_level: int = num(3, 1, 22)  # zstd level of every Zarr chunk
     chunk_bytes: int = num(1 << 20, 1 << 12, 1 << 30)  # target uncompressed bytes per Zarr chunk
+    # A run's lock on an object store is a file kept fresh by its holder (on a local disk the
+    # kernel's flock needs neither): rewritten this often, and judged abandoned this long after
+    # its last beat (several beats, so a slow store does not cost a live driver its lock).
+    lock_heartbeat_s: float = num(10.0, 0.1, 3600.0)
+    lock_stale_s: float = num(60.0, 1.0, 86400.0)
 
 
 @dataclass(frozen=True)
@@ -675,3 +680,27 @@ def from_arguments(args: Any) -> Config:
     """The config named by parsed ``add_arguments`` options."""
     cfg = load(args.config) if args.config else preset(args.preset)
     return override(cfg, args.overrides) if args.overrides else cfg
+
+
+def section(name: str, values: dict[str, Any]) -> Any:
+    """One config section (e.g. ``store``) from a {key: value} dict, every field checked as in
+    ``validate``; ConfigError naming the key. Lets a layer check its own section alone."""
+    default = getattr(Config(), name, None)
+    if not dataclasses.is_dataclass(default):
+        raise ConfigError(f"unknown config section {name!r}")
+    if not isinstance(values, dict):
+        raise ConfigError(f"config section {name!r} must be an object, got {values!r}")
+    names = {f.name: f for f in dataclasses.fields(default)}
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown config key {name}.{unknown[0]}; {name} has: {', '.join(names)}")
+    coerced = {
+        k: float(v)
+        if isinstance(names[k].default, float) and isinstance(v, int) and not isinstance(v, bool)
+        else v
+        for k, v in values.items()
+    }
+    sec = dataclasses.replace(default, **coerced)
+    for f in dataclasses.fields(sec):
+        _check(f"{name}.{f.name}", f, getattr(sec, f.name))
+    return sec

@@ -172,7 +172,7 @@ def test_every_table_round_trips(run, table):
     run.write_rows(
         table, "s1", pa.Table.from_pylist(rows[3:], schema=SCHEMA.table(table).arrow_schema())
     )
-    assert rec.rows == 3 and rec.path == f"{table}/s0.parquet"
+    assert rec.rows == 3 and rec.path == f"{table}/s0.{rec.commit}.parquet"
     back = run.read_table(table)
     assert back.schema.equals(SCHEMA.table(table).arrow_schema(), check_metadata=False)
     assert back.to_pylist() == rows
@@ -185,7 +185,7 @@ def test_every_table_round_trips(run, table):
 def test_every_array_group_round_trips(run, group):
     arrays = sample_arrays(group, run.dims, seed=2)
     rec = run.write_arrays(group, "a0", arrays)
-    assert rec.rows == FREE_DIMS["N"] and rec.path == f"{group}/a0.zarr"
+    assert rec.rows == FREE_DIMS["N"] and rec.path == f"{group}/a0.{rec.commit}.zarr"
     back = run.read_arrays(group, "a0")
     assert set(back) == set(arrays)
     for name, arr in arrays.items():
@@ -202,7 +202,7 @@ def test_arrays_are_compressed_and_chunked_along_samples(tmp_path):
     arrays = sample_arrays("queries", run.dims, n=100)
     arrays["s1_pos"] = np.zeros_like(arrays["s1_pos"])  # compressible
     rec = run.write_arrays("queries", "a0", arrays)
-    meta = json.loads(open(run.path("queries/a0.zarr/s1_pos/zarr.json")).read())
+    meta = json.loads(open(run.path(f"{rec.path}/s1_pos/zarr.json")).read())
     rows = 4096 // (7 * 3 * 4)  # samples per ~4 KiB chunk of float32 (P=7, 3)
     assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [rows, 7, 3]
     assert any(c["name"] == "zstd" for c in meta["codecs"])
@@ -283,11 +283,11 @@ def _stage2_row(k: int, **kw) -> dict:
 )
 def test_bad_rows_are_refused_naming_the_column(run, change, message):
     good = _stage2_row(8, c_star=0.5)
-    run.write_rows("stage2", "q0", [good])
-    before = open(run.path("stage2/q0.parquet"), "rb").read()
+    rec = run.write_rows("stage2", "q0", [good])
+    before = open(run.path(rec.path), "rb").read()
     with pytest.raises(StoreError, match=message):
         run.write_rows("stage2", "q0", [_stage2_row(8, **change)])
-    assert open(run.path("stage2/q0.parquet"), "rb").read() == before
+    assert open(run.path(rec.path), "rb").read() == before
     assert run.read_table("stage2").to_pylist() == [good]
     assert not [p for p in os.listdir(os.path.join(run.root, "stage2")) if p.startswith(".tmp")]
 
@@ -375,7 +375,9 @@ def test_parquet_file_of_another_version_is_refused(run):
     table = table.replace_schema_metadata({"qgmg.schema_version": "2"})
     pq.write_table(table, path)
     _rewrite_record(run, "table", "eval", "e0", path)
-    with pytest.raises(StoreError, match=r"e0.parquet: schema_version '2', this qgmg reads 1"):
+    with pytest.raises(
+        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '2', this qgmg reads 1"
+    ):
         run.read_table("eval")
 
 
@@ -400,17 +402,21 @@ def _rewrite_record(run, kind, name, shard_id, data_path):
 def test_read_arrays_subset_and_missing_data(run):
     arrays = sample_arrays("queries", run.dims)
     run.write_arrays("queries", "t0", arrays)
-    run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
+    rec = run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
     part = run.read_arrays("queries", "t0", ["sg_pos", "action_len"])
     assert set(part) == {"sg_pos", "action_len"}
     assert np.array_equal(part["sg_pos"], arrays["sg_pos"])
     with pytest.raises(StoreError, match="no array 'nope'"):
         run.read_arrays("queries", "t0", ["nope"])
-    # data deleted behind the store's back: not visible, and verify says so
-    os.remove(run.path("eval/e0.parquet"))
-    assert run.committed("eval") == set() and run.read_table("eval").num_rows == 0
+    # data deleted behind the store's back: not committed (a rerun redoes it), verify says so,
+    # and a read says so too instead of silently leaving its rows out
+    os.remove(run.path(rec.path))
+    assert run.committed("eval") == set()
     problems = run.verify().problems
     assert [(p.shard_id, p.reason.split(":")[0]) for p in problems] == [("e0", "missing")]
+    with pytest.raises(StoreError, match=r"table 'eval': 1 bad shard\(s\) set aside.*missing"):
+        run.read_table("eval")
+    assert run.read_table("eval").num_rows == 0 and run.verify().ok
 
 
 def test_rerun_of_a_shard_replaces_it(run):
@@ -428,34 +434,73 @@ def test_rerun_of_a_shard_replaces_it(run):
     assert report.ok and report.orphans == [] and report.checked == 2
 
 
-def test_corruption_is_detected_and_repair_makes_resume_redo_it(run):
+def _flip(path: str, where: int) -> None:
+    data = bytearray(open(path, "rb").read())
+    data[where] ^= 0x01
+    open(path, "wb").write(bytes(data))
+
+
+def test_corruption_is_caught_on_read_set_aside_and_healed_by_a_rewrite(run):
     rec = run.write_rows("eval", "e0", sample_rows("eval", 3, run.dims))
     run.write_rows("eval", "e1", sample_rows("eval", 3, run.dims, prefix="r"))
     arec = run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims))
-    # same-size bit flip in the Parquet file, and in one Zarr chunk
+    # same-size single-bit flips: one in the Parquet file, one in a Zarr chunk
     path = run.path(rec.path)
-    data = bytearray(open(path, "rb").read())
-    data[len(data) // 2] ^= 0xFF
-    open(path, "wb").write(bytes(data))
+    _flip(path, rec.bytes // 2)
     chunk = next(k for k in arec.files if "/c/" in k and k.startswith("pos/"))
-    cpath = run.path(f"{arec.path}/{chunk}")
-    cdata = bytearray(open(cpath, "rb").read())
-    cdata[-1] ^= 0x01
-    open(cpath, "wb").write(bytes(cdata))
-    with pytest.raises(StoreError, match=r"pos/c/.*checksum mismatch"):
-        run.read_arrays("interactions", "i0")
+    _flip(run.path(f"{arec.path}/{chunk}"), -1)
     report = run.verify()
-    bad = {(p.name, p.shard_id) for p in report.problems}
-    assert bad == {("eval", "e0"), ("interactions", "i0")} and report.checked == 3
-    # truncation is caught by a plain read too, naming the file
-    open(path, "wb").write(bytes(data[:100]))
-    with pytest.raises(StoreError, match=r"e0.parquet: 100 bytes, the manifest recorded"):
+    assert {(p.name, p.shard_id) for p in report.problems} == {
+        ("eval", "e0"),
+        ("interactions", "i0"),
+    }
+    assert report.checked == 3 and run.committed("eval") == {"e0", "e1"}  # verify changes nothing
+    with pytest.raises(StoreError, match=r"pos/c/.*checksum mismatch.*set aside"):
+        run.read_arrays("interactions", "i0")
+    with pytest.raises(
+        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: checksum mismatch.*set aside"
+    ):
         run.read_table("eval")
-    assert run.committed("eval") == {"e0", "e1"}
-    repaired = run.verify(repair=True)
-    assert len(repaired.uncommitted) == 2
+    # set aside: no longer committed (a rerun redoes them), their records kept for inspection
     assert run.committed("eval") == {"e1"} and run.committed("interactions", "arrays") == set()
-    assert run.read_table("eval").num_rows == 3 and run.verify().ok
+    kept = sorted(os.listdir(run.path("quarantine/manifest/tables/eval", mkdir=False)))
+    assert len(kept) == 1 and kept[0].startswith("e0.json.")
+    note = json.loads(open(run.path(f"quarantine/manifest/tables/eval/{kept[0]}")).read())
+    assert "checksum mismatch" in note["reason"] and json.loads(note["content"])["shard_id"] == "e0"
+    assert run.read_table("eval").num_rows == 3
+    # the rerun rewrites the shard; the bad data is an orphan that --repair removes
+    run.write_rows("eval", "e0", sample_rows("eval", 3, run.dims))
+    assert run.committed("eval") == {"e0", "e1"} and run.read_table("eval").num_rows == 6
+    report = run.verify()
+    assert report.ok and path in report.orphans and len(report.orphans) == 2
+    repaired = run.verify(repair=True)
+    assert sorted(repaired.removed) == sorted(report.orphans) and not os.path.exists(path)
+    assert run.verify().orphans == []
+
+
+def test_parquet_page_checksums_catch_what_a_matching_record_would_miss(run):
+    rec = run.write_rows("eval", "e0", sample_rows("eval", 3, run.dims))
+    path = run.path(rec.path)
+    col = pq.ParquetFile(path).metadata.row_group(0).column(0)
+    _flip(path, col.data_page_offset + col.total_compressed_size - 1)  # the first page's data
+    _rewrite_record(run, "table", "eval", "e0", path)  # the file sha256 now agrees
+    with pytest.raises(StoreError, match="not a readable Parquet file.*CRC"):
+        run.read_table("eval")
+
+
+def test_truncated_shard_is_not_committed_and_verify_repair_sets_it_aside(run):
+    rec = run.write_rows("stage1", "q0", sample_rows("stage1", 2, run.dims))
+    run.write_rows("stage1", "q1", sample_rows("stage1", 2, run.dims, prefix="r"))
+    path = run.path(rec.path)
+    open(path, "r+b").truncate(100)
+    assert run.committed("stage1") == {"q1"}  # a rerun redoes q0 instead of skipping it
+    with pytest.raises(StoreError, match=r"100 bytes, the manifest recorded"):
+        run.read_table("stage1")
+    run.write_rows("stage1", "q0", sample_rows("stage1", 2, run.dims))
+    assert run.committed("stage1") == {"q0", "q1"}
+    open(run.path(run.shards("stage1")[0].path), "r+b").truncate(10)
+    repaired = run.verify(repair=True)
+    assert repaired.uncommitted == ["table:stage1/q0"] and run.verify().ok
 
 
 def test_resume_skips_exactly_the_committed_shards(run):
@@ -503,27 +548,26 @@ _CRASH_SCRIPT = textwrap.dedent(
 def test_killed_writer_leaves_no_visible_partial_data(run, kind):
     name, sid = ("eval", "e0") if kind == "table" else ("trajectories", "t0")
     old = None
-    if kind == "table":  # a committed shard that a crashed rerun must leave intact
+    if kind == "table":  # a committed shard that a crashed rewrite must leave intact
         old = sample_rows("eval", 3, run.dims)
         run.write_rows("eval", "e0", old)
-    for point in ("before_rename", "before_manifest"):
+    for point in ("before_rename", "before_record"):
         code = _CRASH_SCRIPT.format(tests=os.path.dirname(__file__), uri=run.uri, kind=kind)
         env = {**os.environ, CRASH_ENV: point}
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
         assert proc.returncode == 86, proc.stderr.decode()[-2000:]
-        if point == "before_rename" and old is not None:
+        # at either point the old shard (if any) is still the visible one, whole
+        if old is not None:
             assert run.read_table("eval").to_pylist() == old
             assert run.committed(name) == {sid}
-        elif point == "before_rename":
+        else:
             assert run.committed(name) == set()
             with pytest.raises(StoreError, match="no committed shard"):
                 run.read_arrays(name, sid)
-        else:  # renamed but not recorded: invisible, and the old record was withdrawn
-            assert run.committed(name, kind) == set()
-            if kind == "table":
-                assert run.read_table("eval").num_rows == 0
         _assert_manifest_names_only_present_data(run)
-        assert any(".tmp-" in p for p in run.verify().orphans) or point == "before_manifest"
+        orphans = run.verify().orphans  # a temp name before the rename, a data key after it
+        tmp = [p for p in orphans if ".tmp-" in p]
+        assert len(tmp) == 1 if point == "before_rename" else len(orphans) == 2
     # a rerun in this process commits it
     if kind == "table":
         run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims, seed=9))
@@ -531,6 +575,7 @@ def test_killed_writer_leaves_no_visible_partial_data(run, kind):
     else:
         run.write_arrays("trajectories", "t0", sample_arrays("trajectories", run.dims))
     assert run.committed(name) == {sid} and run.verify().ok
+    assert len(run.verify(repair=True).removed) == 2 and run.verify().orphans == []
 
 
 def _assert_manifest_names_only_present_data(run):
@@ -716,7 +761,7 @@ def test_qgmg_info_prints_what_the_run_holds(run, cli, capsys):
     assert line.split()[1:3] == ["2", "3"]  # shards, rows
     line = next(ln for ln in out.splitlines() if ln.startswith("interactions ") and "KiB" in ln)
     assert "verify: 3 shards checked, 0 bad" in out and line
-    path = run.path("eval/e1.parquet")
+    path = run.path(next(r.path for r in run.shards("eval") if r.shard_id == "e1"))
     open(path, "r+b").write(b"XXXX")
     assert cli(["info", run.uri, "--verify"]) == 1
     assert "BAD table eval/e1: checksum mismatch" in capsys.readouterr().out
@@ -775,3 +820,186 @@ def test_clear_withdraws_every_shard_and_remove_deletes_free_files(run):
         run.remove("manifest")
     with pytest.raises(StoreError, match="unknown table"):
         run.clear("nope")
+
+
+# --------------------------------------------------------------------------------------------
+# a run folder is untrusted input
+# --------------------------------------------------------------------------------------------
+
+
+def _record_file(run, kind, name, shard_id) -> str:
+    return run.path(f"manifest/{'tables' if kind == 'table' else 'arrays'}/{name}/{shard_id}.json")
+
+
+@pytest.mark.parametrize("target", ["../victim", "ABS", "eval/e1.parquet", "eval/../../victim"])
+def test_a_record_naming_a_path_outside_its_shard_deletes_nothing(run, tmp_path, target):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "precious.txt").write_text("keep me")
+    run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
+    other = run.write_rows("eval", "e1", sample_rows("eval", 2, run.dims, prefix="r"))
+    rec_file = _record_file(run, "table", "eval", "e0")
+    rec = json.loads(open(rec_file).read())
+    rec["path"] = str(victim) if target == "ABS" else target
+    if target == "eval/e1.parquet":
+        rec["path"] = other.path  # another shard's data
+    open(rec_file, "w").write(json.dumps(rec))
+    with pytest.raises(StoreError, match=r"manifest record .*e0\.json: path .* is not this shard"):
+        run.clear("eval")
+    assert (victim / "precious.txt").read_text() == "keep me"
+    assert os.path.exists(run.path(other.path))  # nothing at all was deleted
+    with pytest.raises(StoreError, match=r"e0\.json.*--verify --repair"):
+        run.read_table("eval")
+    report = run.verify(repair=True)  # repair sets the record aside and carries on
+    assert [p.shard_id for p in report.problems] == ["e0"] and (victim / "precious.txt").exists()
+    assert run.committed("eval") == {"e1"} and run.read_table("eval").num_rows == 2
+
+
+@pytest.mark.parametrize("key", ["../../etc/hostname", "/etc/hostname", "pos/../../x", "a\\b"])
+def test_file_keys_outside_a_zarr_shard_are_refused_unread(run, key):
+    run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims))
+    rec_file = _record_file(run, "arrays", "interactions", "i0")
+    rec = json.loads(open(rec_file).read())
+    rec["files"][key] = "0" * 64
+    open(rec_file, "w").write(json.dumps(rec))
+    with pytest.raises(StoreError, match="is not a relative path inside the shard"):
+        run.read_arrays("interactions", "i0")
+    problems = run.verify().problems
+    assert len(problems) == 1 and "not a relative path inside the shard" in problems[0].reason
+
+
+def test_a_corrupt_record_blocks_reads_until_repair_quarantines_it(run, cli, capsys):
+    run.write_rows("stage1", "q0", sample_rows("stage1", 2, run.dims))
+    run.write_rows("stage1", "q1", sample_rows("stage1", 2, run.dims, prefix="r"))
+    rec_file = _record_file(run, "table", "stage1", "q0")
+    open(rec_file, "w").write('{"kind": "table", "na')
+    with pytest.raises(StoreError, match=r"q0\.json is corrupt.*--verify --repair"):
+        run.committed("stage1")
+    assert cli(["info", run.uri, "--verify"]) == 1  # reported, not a crash
+    assert "q0.json is corrupt" in capsys.readouterr().out
+    assert cli(["info", run.uri, "--verify", "--repair"]) == 1
+    assert "withdrawn: table:stage1/q0" in capsys.readouterr().out
+    assert run.committed("stage1") == {"q1"}
+    kept = os.listdir(run.path("quarantine/manifest/tables/stage1", mkdir=False))
+    note = json.loads(open(run.path(f"quarantine/manifest/tables/stage1/{kept[0]}")).read())
+    assert note["content"] == '{"kind": "table", "na' and "corrupt" in note["reason"]
+    assert cli(["info", run.uri, "--verify"]) == 0
+
+
+def test_leftover_temp_files_are_reported_and_repair_removes_them(run):
+    run.write_rows("stage1", "q0", sample_rows("stage1", 2, run.dims))
+    strays = [
+        run.path("stage1/.tmp-q1.parquet-1-deadbeef"),
+        run.path("manifest/tables/stage1/.tmp-q1.json-1-deadbeef"),
+        run.path("models/dynamics/.tmp-best.pt-1-deadbeef"),
+        run.path(".tmp-run.json-1-deadbeef"),
+    ]
+    for path in strays:
+        open(path, "wb").write(b"partial")
+    assert sorted(run.verify().orphans) == sorted(strays)
+    assert sorted(run.verify(repair=True).removed) == sorted(strays)
+    assert not any(os.path.exists(p) for p in strays) and run.verify().orphans == []
+    assert run.committed("stage1") == {"q0"}
+
+
+# --------------------------------------------------------------------------------------------
+# one writer per run
+# --------------------------------------------------------------------------------------------
+
+_HOLD_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, time
+    from qgmg.store import Run
+    run = Run.open({uri!r})
+    lock = run.lock()
+    lock.acquire()
+    print("held", flush=True)
+    if {die!r}:
+        os._exit(9)  # a driver killed while holding the run
+    time.sleep(60)
+    """
+)
+
+
+def _hold(run, die: bool) -> subprocess.Popen:
+    code = _HOLD_SCRIPT.format(uri=run.uri, die=die)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_second_driver_is_refused_naming_the_holder(run):
+    from qgmg.store.lock import RunLockedError
+
+    holder = _hold(run, die=False)
+    try:
+        with pytest.raises(
+            RunLockedError, match=rf"held by another driver \(host .*, pid {holder.pid}, since"
+        ):
+            run.lock().acquire()
+        with pytest.raises(RunLockedError):
+            run.verify(repair=True)  # repair never races a writer
+    finally:
+        holder.kill()
+        holder.wait()
+    with run.lock() as lock:  # its holder is gone: taken over at once
+        assert lock.took_over["pid"] == holder.pid
+        with run.lock():  # the same process may nest
+            pass
+        assert Run.open(run.uri).lock().holder()["pid"] == os.getpid()
+    assert run.lock().holder() is None  # released
+
+
+def test_a_lock_whose_holder_died_is_taken_over(run):
+    dead = _hold(run, die=True)
+    dead.wait()
+    with run.lock() as lock:
+        assert lock.took_over["pid"] == dead.pid
+
+
+def _create_with_seed(uri: str, cfg: dict, seed: int) -> str:
+    try:
+        Run.create(uri, cfg, seed=seed)
+        return "created"
+    except StoreError as e:
+        return str(e)
+
+
+def test_racing_creates_of_one_run_with_different_seeds_leave_exactly_one(tmp_path):
+    ctx = multiprocessing.get_context("spawn")
+    for attempt in range(3):
+        uri = str(tmp_path / f"run{attempt}")
+        with ctx.Pool(4) as pool:
+            results = pool.starmap(_create_with_seed, [(uri, _cfg(), s) for s in range(4)])
+        winner = Run.open(uri).seed
+        assert results[winner] == "created", results
+        losers = [r for s, r in enumerate(results) if s != winner]
+        assert all(f"existing run has seed {winner}" in r for r in losers), results
+
+
+def _rewrite_one_shard(uri: str, worker: int, n: int) -> int:
+    run = Run.open(uri)
+    for j in range(n):
+        run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims, seed=j))
+    return worker
+
+
+def test_writers_of_one_zarr_shard_never_fail_and_one_consistent_shard_wins(run):
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(4) as pool:
+        assert sorted(pool.starmap(_rewrite_one_shard, [(run.uri, w, 30) for w in range(4)])) == [
+            0,
+            1,
+            2,
+            3,
+        ]
+    (rec,) = run.shards("interactions", "arrays")
+    back = run.read_arrays("interactions", "i0")
+    seeds = [
+        j
+        for j in range(30)
+        if np.array_equal(back["pos"], sample_arrays("interactions", run.dims, seed=j)["pos"])
+    ]
+    assert len(seeds) == 1  # one whole write, not a mix of two
+    report = run.verify(repair=True)  # losers' data, if any, is an orphan: removed
+    assert report.ok and run.verify().orphans == [] and run.read_arrays("interactions", "i0")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from qgmg.store.errors import StoreError
+
 DEFAULT_LIMIT = 50  # rows printed by `qgmg query` unless --limit says otherwise
 
 
@@ -81,25 +83,28 @@ def info_text(run: Any) -> str:
         f"disk      {_size(run.disk_usage())}",
         "",
     ]
+    unreadable: list[str] = []
+
+    def line(name: str, kind: str) -> tuple:
+        try:
+            shards = run.shards(name, kind)
+        except StoreError as e:  # a corrupt record: say so, and show the rest
+            unreadable.append(str(e))
+            return (name, "?", "?", "?")
+        return (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
+
     rows = [("table", "shards", "rows", "bytes")]
-    for name in run.tables():
-        shards = run.shards(name, "table")
-        rows.append(
-            (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
-        )
+    rows += [line(name, "table") for name in run.tables()]
     rows.append(("", "", "", ""))
     rows.append(("array group", "shards", "samples", "bytes"))
-    for name in run.groups():
-        shards = run.shards(name, "arrays")
-        rows.append(
-            (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
-        )
+    rows += [line(name, "arrays") for name in run.groups()]
     widths = [max(len(str(r[i])) for r in rows) for i in range(4)]
     for r in rows:
         cells = [str(r[0]).ljust(widths[0])] + [
             str(c).rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)
         ]
         lines.append("  ".join(cells).rstrip())
+    lines += [f"unreadable: {msg}" for msg in unreadable]
     return "\n".join(lines)
 
 

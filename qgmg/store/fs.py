@@ -74,10 +74,65 @@ def temp_name(path: str) -> str:
 
 
 def write_atomic(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> None:
-    """Write a single file so readers see either the old content or the new, never a part."""
+    """Write a single file so readers see either the old content or the new, never a part.
+
+    Locally: written aside, then renamed over the old. An object store's single put already is
+    all or nothing (and its rename is a copy), so there it is written in place."""
+    if not is_local(fs):
+        write_file(fs, path, data)
+        return
     tmp = temp_name(path)
     write_file(fs, tmp, data)
     fs.move(tmp, path)
+
+
+def is_local(fs: pafs.FileSystem) -> bool:
+    """Whether ``fs`` is this machine's file system (atomic renames, hard links, flock)."""
+    return isinstance(fs, pafs.LocalFileSystem)
+
+
+def create_exclusive(fs: pafs.FileSystem, path: str, data: bytes) -> bool:
+    """Create ``path`` holding ``data`` unless it exists; True if this call created it.
+
+    Locally the file appears whole or not at all (written aside, then hard-linked into place,
+    which fails if the name is taken), so of two racing writers exactly one wins. Other file
+    systems check and then write, which two writers can both pass: the store's callers accept
+    that there (a run's lock says so when it is not on this machine's disk).
+    """
+    if is_local(fs):
+        tmp = temp_name(path)
+        write_file(fs, tmp, data)
+        try:
+            os.link(tmp, path)
+            return True
+        except FileExistsError:
+            return False
+        finally:
+            os.unlink(tmp)
+    if is_file(file_info(fs, [path])[0]):
+        return False
+    write_file(fs, path, data)
+    return True
+
+
+def delete(fs: pafs.FileSystem, path: str) -> bool:
+    """Delete the file or folder at ``path`` if there is one; True if this call deleted it.
+
+    Another process deleting the same entry at the same time is not an error (two writers of a
+    shard both withdraw the data their records replaced)."""
+    for _ in range(3):
+        info = file_info(fs, [path])[0]
+        try:
+            if is_dir(info):
+                fs.delete_dir(path)
+            elif is_file(info):
+                fs.delete_file(path)
+            else:
+                return False
+            return True
+        except FileNotFoundError:
+            continue  # part of it went under our feet: look again
+    return False
 
 
 def file_info(fs: pafs.FileSystem, paths: list[str]) -> list[pafs.FileInfo]:

@@ -1,18 +1,23 @@
 """A run: one output URI holding run.json, committed Parquet and Zarr shards, and their manifest.
 
-Writers put each shard at a temporary name, rename it to a name derived from its ids, then commit
-a manifest record; readers see only shards whose record exists and whose data is present, so a
-killed writer leaves nothing visible and a restarted job skips exactly what ``committed`` lists.
+Writers put each write of a shard under a key of its own, then commit it by putting its manifest
+record in place (``qgmg.store.manifest``); readers see only shards whose record is sound and whose
+data is there, so a killed writer leaves nothing visible and a restarted job skips exactly what
+``committed`` lists. What is read is checked: every file's sha256 against its record (and Parquet
+page checksums), so a corrupt shard is caught on read, set aside (its record moved to
+``quarantine/``) and redone by the next run. One driver writes a run at a time (``lock``).
 Nothing here knows about Ray or trees: the schema says what a table or array group holds.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import os
 import platform
 import subprocess
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -29,10 +34,13 @@ from qgmg.config import StoreConfig
 from qgmg.store import fs as sfs
 from qgmg.store import zarr_io
 from qgmg.store.errors import StoreError
+from qgmg.store.lock import LOCK_FILE, RunLock
 from qgmg.store.manifest import (
+    RecordError,
     ShardRecord,
     check_shard_id,
     data_path,
+    new_commit,
     record_dir,
     record_path,
     store_checksum,
@@ -44,6 +52,7 @@ from qgmg.store.schema import (
     SCHEMA_VERSION,
     Schema,
     SchemaError,
+    TableSpec,
     load_schema,
     types_match,
 )
@@ -51,19 +60,20 @@ from qgmg.store.validate import conform_arrays, conform_rows
 from qgmg.store.where import parse_where
 
 RUN_FILE = "run.json"
-# Test hook: a writer process exits abruptly at this point ("before_rename" | "before_manifest"),
+QUARANTINE = "quarantine"  # records set aside (corrupt, or naming corrupt data), for inspection
+# Test hook: a writer process exits abruptly at this point ("before_rename" | "before_record"),
 # so tests can show that a killed writer leaves nothing visible.
 CRASH_ENV = "QGMG_STORE_CRASH"
 _CRASH_EXIT = 86
 _VERSIONED = ("qgmg", "numpy", "pyarrow", "zarr", "torch", "taichi", "ray", "cma", "duckdb")
-_RESERVED = ("manifest", RUN_FILE)
+_RESERVED = ("manifest", RUN_FILE, LOCK_FILE, QUARANTINE)
 # Config sections that say how to compute, not what: a run may resume with other values.
 _RESUME_FREE = ("ray",)
 
 
 @dataclass(frozen=True)
 class Problem:
-    """One shard that failed verification."""
+    """One shard (or manifest record) that failed verification."""
 
     kind: str
     name: str
@@ -74,12 +84,13 @@ class Problem:
 
 @dataclass
 class VerifyReport:
-    """What ``Run.verify`` found: shards checked, problems, unreferenced data entries."""
+    """What ``Run.verify`` found, and with ``repair`` what it set aside and removed."""
 
     checked: int = 0
     problems: list[Problem] = field(default_factory=list)
-    orphans: list[str] = field(default_factory=list)  # temp or replaced data no record names
-    uncommitted: list[str] = field(default_factory=list)  # records removed by repair=True
+    orphans: list[str] = field(default_factory=list)  # data no record names, and .tmp-* files
+    uncommitted: list[str] = field(default_factory=list)  # records set aside by repair=True
+    removed: list[str] = field(default_factory=list)  # orphans deleted by repair=True
 
     @property
     def ok(self) -> bool:
@@ -99,6 +110,10 @@ class Run:
         self.seed: int = meta["seed"]
         self.dims: dict[str, int] = schema.resolve_dims(self.config)
         self.store_config = _store_config(self.config)
+        # Parsed records by (path, mtime, size) and verified tables by their records: a worker
+        # that loads one query after another reads each record and shard once.
+        self._record_cache: dict[str, tuple[Any, ShardRecord]] = {}
+        self._table_cache: dict[str, tuple[tuple, pa.Table]] = {}
 
     # ---------------------------------------------------------------- create / open
 
@@ -106,7 +121,11 @@ class Run:
     def create(
         cls, uri: str, config_dict: dict[str, Any], seed: int, *, exist_ok: bool = True
     ) -> Run:
-        """Create a run at ``uri`` (or open it if it exists with the same config and seed)."""
+        """Create a run at ``uri`` (or open it if it exists with the same config and seed).
+
+        Of several processes creating one run at once exactly one writes run.json; the others
+        open it, and fail if it holds another config or seed.
+        """
         if not isinstance(config_dict, dict):
             raise StoreError(f"config_dict must be a dict, got {type(config_dict).__name__}")
         if not isinstance(seed, int) or isinstance(seed, bool):
@@ -115,28 +134,30 @@ class Run:
         schema.resolve_dims(config_dict)
         _store_config(config_dict)
         fs, root = sfs.resolve(uri)
-        if sfs.is_file(sfs.file_info(fs, [sfs.join(root, RUN_FILE)])[0]):
-            if not exist_ok:
-                raise StoreError(f"{uri}: a run already exists here (exist_ok=False)")
-            run = cls.open(uri)
-            _check_same(uri, run, config_dict, seed)
-            return run
-        try:
-            config_json = json.loads(json.dumps(config_dict, allow_nan=False))
-        except (TypeError, ValueError) as e:
-            raise StoreError(f"config_dict is not plain JSON data ({e})") from None
-        meta = {
-            "schema_version": SCHEMA_VERSION,
-            "schema_digest": schema.digest,
-            "seed": seed,
-            "config": config_json,
-            "dims": schema.resolve_dims(config_json),
-            "versions": _versions(),
-            "git": _git_state(),
-            "created": _now(),
-        }
-        sfs.write_atomic(fs, sfs.join(root, RUN_FILE), _json_bytes(meta))
-        return cls(uri, fs, root, meta, schema)
+        path = sfs.join(root, RUN_FILE)
+        if not sfs.is_file(sfs.file_info(fs, [path])[0]):
+            try:
+                config_json = json.loads(json.dumps(config_dict, allow_nan=False))
+            except (TypeError, ValueError) as e:
+                raise StoreError(f"config_dict is not plain JSON data ({e})") from None
+            meta = {
+                "schema_version": SCHEMA_VERSION,
+                "schema_digest": schema.digest,
+                "seed": seed,
+                "config": config_json,
+                "dims": schema.resolve_dims(config_json),
+                "versions": _versions(),
+                "git": _git_state(),
+                "created": _now(),
+            }
+            fs.create_dir(root, recursive=True)
+            if sfs.create_exclusive(fs, path, _json_bytes(meta)):
+                return cls(uri, fs, root, meta, schema)
+        if not exist_ok:
+            raise StoreError(f"{uri}: a run already exists here (exist_ok=False)")
+        run = cls.open(uri)
+        _check_same(uri, run, config_dict, seed)
+        return run
 
     @classmethod
     def open(cls, uri: str) -> Run:
@@ -153,12 +174,29 @@ class Run:
             raise StoreError(f"{path}: not valid JSON ({e})") from None
         if not isinstance(meta, dict) or "config" not in meta or "seed" not in meta:
             raise StoreError(f"{path}: not a qgmg run.json (needs config and seed)")
+        if not isinstance(meta["config"], dict):
+            raise StoreError(f"{path}: config must be an object")
         if meta.get("schema_version") != SCHEMA_VERSION:
             raise StoreError(
                 f"{path}: schema_version {meta.get('schema_version')!r}, "
                 f"this qgmg reads {SCHEMA_VERSION}"
             )
-        return cls(uri, fs, root, meta, load_schema())
+        try:
+            return cls(uri, fs, root, meta, load_schema())
+        except SchemaError as e:
+            raise StoreError(f"{path}: {e}") from None
+
+    def lock(self) -> RunLock:
+        """The run's writer lock: ``with run.lock(): ...`` (a second driver is refused, naming
+        the holder; a lock whose holder is gone is taken over)."""
+        sc = self.store_config
+        return RunLock(
+            self.fs,
+            self.root,
+            self.uri,
+            heartbeat_s=sc.lock_heartbeat_s,
+            stale_s=sc.lock_stale_s,
+        )
 
     # ---------------------------------------------------------------- writing
 
@@ -176,24 +214,24 @@ class Run:
         sc = self.store_config
         compression = sc.parquet_compression
         level = sc.parquet_level if compression in ("zstd", "gzip") else None
-        pq.write_table(data, sink, compression=compression, compression_level=level)
-        buf = sink.getvalue()
-        rel = data_path("table", table, shard_id)
-        rec = ShardRecord(
-            kind="table",
-            name=table,
-            shard_id=shard_id,
-            rows=data.num_rows,
-            path=rel,
-            checksum="sha256:" + sfs.sha256_hex(buf),
-            bytes=buf.size,
-            time=_now(),
+        pq.write_table(
+            data, sink, compression=compression, compression_level=level, write_page_checksum=True
         )
-        final = self._abs(rel)
-        tmp = sfs.temp_name(final)
-        sfs.write_file(self.fs, tmp, buf)
-        self._commit(rec, tmp, final, is_dir=False)
-        return rec
+        buf = sink.getvalue()
+
+        def write(path: str) -> None:
+            sfs.write_file(self.fs, path, buf)
+
+        return self._commit(
+            "table",
+            table,
+            shard_id,
+            write,
+            rows=data.num_rows,
+            checksum="sha256:" + sfs.sha256_hex(buf),
+            nbytes=buf.size,
+            content=_table_content(spec, data),
+        )
 
     def write_arrays(self, group: str, shard_id: str, arrays: dict[str, np.ndarray]) -> ShardRecord:
         """Validate ``arrays`` against the group's schema and commit them as one Zarr v3 store."""
@@ -209,24 +247,22 @@ class Run:
         sc = self.store_config
         files = zarr_io.encode(arrays, attrs, units, sc.zarr_level, sc.chunk_bytes)
         sums = {rel: sfs.sha256_hex(data) for rel, data in files.items()}
-        rel = data_path("arrays", group, shard_id)
-        rec = ShardRecord(
-            kind="arrays",
-            name=group,
-            shard_id=shard_id,
+
+        def write(path: str) -> None:
+            for name, data in files.items():
+                sfs.write_file(self.fs, sfs.join(path, name), data)
+
+        return self._commit(
+            "arrays",
+            group,
+            shard_id,
+            write,
             rows=n,
-            path=rel,
             checksum=store_checksum(sums),
-            bytes=sum(len(b) for b in files.values()),
-            time=_now(),
+            nbytes=sum(len(b) for b in files.values()),
+            content=_arrays_content(arrays),
             files=sums,
         )
-        final = self._abs(rel)
-        tmp = sfs.temp_name(final)
-        for name, data in files.items():
-            sfs.write_file(self.fs, sfs.join(tmp, name), data)
-        self._commit(rec, tmp, final, is_dir=True)
-        return rec
 
     def write_json(self, name: str, obj: Any) -> str:
         """Atomically write ``obj`` as JSON at ``name`` (relative to the run); returns its path."""
@@ -279,26 +315,24 @@ class Run:
         return list(self.schema.groups)
 
     def shards(self, name: str, kind: str = "table") -> list[ShardRecord]:
-        """The visible shards of a table or array group: recorded and present, by shard id."""
+        """The visible shards of a table or array group: a sound record and its data present
+        (a table shard of its recorded size), by shard id. One listing per folder, not one
+        request per shard."""
         if kind == "table":
             self._table_spec(name)
         elif kind == "arrays":
             self._group_spec(name)
         else:
             raise StoreError(f"unknown kind {kind!r}; expected 'table' or 'arrays'")
-        records = self._records(kind, name)
-        probe = [
-            self._abs(r.path) if kind == "table" else self._abs(r.path + "/zarr.json")
-            for r in records
-        ]
-        infos = sfs.file_info(self.fs, probe)
-        return [r for r, info in zip(records, infos, strict=True) if sfs.is_file(info)]
+        return self._present(kind, name)[0]
 
     def committed(self, name: str, kind: str | None = None) -> set[str]:
         """Shard ids committed for a table or array group (for resume).
 
         A name that is both a table and an array group (``queries``, ``interactions``) with
-        ``kind=None`` counts a shard only when both its rows and its arrays are committed.
+        ``kind=None`` counts a shard only when both its rows and its arrays are committed. A
+        shard whose data is missing or of another size than recorded does not count, so a rerun
+        redoes it.
         """
         kinds = self._kinds(name, kind)
         sets = [{r.shard_id for r in self.shards(name, k)} for k in kinds]
@@ -308,31 +342,34 @@ class Run:
         """Rows committed in a table."""
         return sum(r.rows for r in self.shards(name, "table"))
 
+    def content_digest(self, name: str, kind: str | None = None) -> str:
+        """One digest of what a table and/or array group holds: its shard ids and their content
+        (measured times left out), so a deterministic rewrite of a shard keeps it."""
+        h = hashlib.sha256()
+        for k in self._kinds(name, kind):
+            for rec in self.shards(name, k):
+                h.update(f"{k}\t{name}\t{rec.shard_id}\t{rec.content_digest}\n".encode())
+        return "sha256:" + h.hexdigest()
+
     # ---------------------------------------------------------------- reading
 
     def dataset(self, name: str) -> ds.Dataset:
         """A pyarrow dataset over a table's visible shards, read with the declared schema.
 
-        Every file's footer is checked first: its schema_version and column types must match.
+        Every shard is checked as it is read: its size, sha256 and Parquet page checksums, its
+        footer's schema_version and column types. A shard that fails is set aside (a rerun of
+        the stage that writes it redoes it) and a StoreError names it.
         """
         spec = self._table_spec(name)
-        schema = spec.arrow_schema()
-        records = self.shards(name, "table")
-        paths = [self._abs(r.path) for r in records]
-        for rec, info in zip(records, sfs.file_info(self.fs, paths), strict=True):
-            if info.size != rec.bytes:
-                raise StoreError(
-                    f"{info.path}: {info.size} bytes, the manifest recorded {rec.bytes}: the "
-                    "shard is truncated or was replaced outside the store (run verify)"
-                )
-        dataset = ds.dataset(paths, schema=schema, format="parquet", filesystem=self.fs)
-        for fragment in dataset.get_fragments():
-            try:
-                physical = fragment.physical_schema
-            except (pa.ArrowInvalid, OSError) as e:
-                raise StoreError(f"{fragment.path}: not a readable Parquet file ({e})") from None
-            _check_file_schema(fragment.path, physical, schema)
-        return dataset
+        records = self._visible(name)
+        key = tuple((r.shard_id, r.commit, r.checksum) for r in records)
+        cached = self._table_cache.get(name)
+        if cached is None or cached[0] != key:
+            schema = spec.arrow_schema()
+            parts = [self._read_table_shard(spec, rec) for rec in records]
+            table = pa.concat_tables(parts) if parts else schema.empty_table()
+            self._table_cache[name] = cached = (key, table)
+        return ds.dataset(cached[1])
 
     def read_table(
         self,
@@ -363,7 +400,8 @@ class Run:
         *,
         verify: bool = True,
     ) -> dict[str, np.ndarray]:
-        """The arrays (all, or ``names``) of one committed shard, each file's checksum checked."""
+        """The arrays (all, or ``names``) of one committed shard, each file's checksum checked
+        (a corrupt shard is set aside and named in the StoreError)."""
         spec = self._group_spec(group)
         for n in names or ():
             try:
@@ -385,14 +423,14 @@ class Run:
             try:
                 data = sfs.read_file(self.fs, where)
             except FileNotFoundError:
-                raise StoreError(f"{where}: missing from committed shard {shard_id!r}") from None
+                raise self._bad_shard(rec, f"{where}: missing from committed shard") from None
             if verify and sfs.sha256_hex(data) != digest:
-                raise StoreError(f"{where}: checksum mismatch, the shard is corrupt")
+                raise self._bad_shard(rec, f"{where}: checksum mismatch, the shard is corrupt")
             files[rel] = data
         try:
             attrs, arrays = zarr_io.decode(files)
         except Exception as e:  # zarr raises many types on garbage; all mean one thing here
-            raise StoreError(f"{base}: not a readable Zarr store ({e})") from None
+            raise self._bad_shard(rec, f"{base}: not a readable Zarr store ({e})") from None
         if attrs.get(META_VERSION) != SCHEMA_VERSION:
             raise StoreError(
                 f"{base}: schema_version {attrs.get(META_VERSION)!r}, this qgmg reads "
@@ -441,24 +479,38 @@ class Run:
     # ---------------------------------------------------------------- checks
 
     def verify(self, repair: bool = False) -> VerifyReport:
-        """Recompute every committed shard's checksum; with ``repair`` drop the bad records.
+        """Check every manifest record and recompute every committed shard's checksum.
 
-        Dropping a record makes a restarted job redo that shard instead of skipping it.
+        ``repair`` (holding the run's lock, so no driver is writing) sets aside each unsound
+        record and each record of a corrupt shard (moved to ``quarantine/``, kept for
+        inspection: a restarted job redoes those shards) and removes the orphans: data no record
+        names and leftover ``.tmp-*`` files.
         """
         report = VerifyReport()
-        for kind, names in (("table", self.schema.tables), ("arrays", self.schema.groups)):
-            for name in names:
-                for rec in self._records(kind, name):
-                    report.checked += 1
-                    reason = self._verify_one(rec)
-                    if reason:
-                        report.problems.append(
-                            Problem(kind, name, rec.shard_id, self._abs(rec.path), reason)
-                        )
+        with self.lock() if repair else nullcontext():
+            for kind, names in (("table", self.schema.tables), ("arrays", self.schema.groups)):
+                for name in names:
+                    records, unsound = self._scan(kind, name)
+                    for path, reason in unsound:
+                        stem = path.rsplit("/", 1)[-1].removesuffix(".json")
+                        report.problems.append(Problem(kind, name, stem, path, reason))
                         if repair:
-                            self.fs.delete_file(self._abs(record_path(kind, name, rec.shard_id)))
-                            report.uncommitted.append(f"{kind}:{name}/{rec.shard_id}")
-        report.orphans = self._orphans()
+                            self._quarantine(path, reason)
+                            report.uncommitted.append(f"{kind}:{name}/{stem}")
+                    for rec in records:
+                        report.checked += 1
+                        reason = self._verify_one(rec)
+                        if reason:
+                            report.problems.append(
+                                Problem(kind, name, rec.shard_id, self._abs(rec.path), reason)
+                            )
+                            if repair and self._set_aside(rec, reason):
+                                report.uncommitted.append(f"{kind}:{name}/{rec.shard_id}")
+            report.orphans = self._orphans()
+            if repair:
+                for path in report.orphans:
+                    if sfs.delete(self.fs, path):
+                        report.removed.append(path)
         return report
 
     def remove(self, name: str) -> bool:
@@ -466,34 +518,22 @@ class Run:
 
         For free-form files (stage markers, model folders); shards go through ``clear``.
         """
-        path = self._abs(self._user_path(name))
-        info = sfs.file_info(self.fs, [path])[0]
-        if sfs.is_dir(info):
-            self.fs.delete_dir(path)
-        elif sfs.is_file(info):
-            self.fs.delete_file(path)
-        else:
-            return False
-        return True
+        return sfs.delete(self.fs, self._abs(self._user_path(name)))
 
     def clear(self, name: str, kind: str | None = None) -> int:
         """Withdraw every committed shard of a table and/or array group (records first, so no
         instant has a record naming missing data); returns how many were withdrawn.
 
-        A stage redone on new inputs clears its old outputs instead of resuming over them.
+        Every record is checked before anything is deleted: an unsound one is a StoreError
+        naming it, and nothing is deleted. A stage redone on new inputs clears its old outputs
+        instead of resuming over them.
         """
-        n = 0
-        for k in self._kinds(name, kind):
-            for rec in self._records(k, name):
-                self.fs.delete_file(self._abs(record_path(k, name, rec.shard_id)))
-                data = self._abs(rec.path)
-                info = sfs.file_info(self.fs, [data])[0]
-                if sfs.is_dir(info):
-                    self.fs.delete_dir(data)
-                elif sfs.is_file(info):
-                    self.fs.delete_file(data)
-                n += 1
-        return n
+        records = [(k, rec) for k in self._kinds(name, kind) for rec in self._records(k, name)]
+        for k, rec in records:
+            sfs.delete(self.fs, self._abs(record_path(k, name, rec.shard_id)))
+            sfs.delete(self.fs, self._abs(rec.path))
+        self._table_cache.pop(name, None)
+        return len(records)
 
     def disk_usage(self) -> int:
         """Bytes of every file under the run root."""
@@ -534,7 +574,7 @@ class Run:
                 raise StoreError(f"bad run path {name!r}: shard files are written by write_rows")
         return name
 
-    def _table_spec(self, name: str):
+    def _table_spec(self, name: str) -> TableSpec:
         try:
             return self.schema.table(name)
         except SchemaError as e:
@@ -546,43 +586,194 @@ class Run:
         except SchemaError as e:
             raise StoreError(str(e)) from None
 
+    def _parse_record(self, path: str, kind: str, name: str, data: bytes) -> ShardRecord:
+        """A record read from ``path``, checked to be the one its place in the manifest says."""
+        rec = ShardRecord.from_json(data, path)
+        if (
+            rec.kind != kind
+            or rec.name != name
+            or path.rsplit("/", 1)[-1] != f"{rec.shard_id}.json"
+        ):
+            raise RecordError(
+                f"manifest record {path}: says {rec.kind} {rec.name}/{rec.shard_id}, which is "
+                "not the shard its place in the manifest names"
+            )
+        return rec
+
     def _record(self, kind: str, name: str, shard_id: str) -> ShardRecord | None:
+        """One shard's record, or None; StoreError if it is unsound."""
         path = self._abs(record_path(kind, name, shard_id))
         try:
-            return ShardRecord.from_json(sfs.read_file(self.fs, path), path)
+            data = sfs.read_file(self.fs, path)
         except FileNotFoundError:
             return None
-        except ValueError as e:
-            raise StoreError(str(e)) from None
+        return self._parse_record(path, kind, name, data)
 
-    def _records(self, kind: str, name: str) -> list[ShardRecord]:
-        entries = sfs.list_dir(self.fs, self._abs(record_dir(kind, name)))
-        out = []
-        for info in entries:
+    def _scan(self, kind: str, name: str) -> tuple[list[ShardRecord], list[tuple[str, str]]]:
+        """The sound records of a table or group (by shard id), and (path, reason) of each
+        unsound one. Records unchanged since the last scan are not read again."""
+        good, bad = [], []
+        for info in sfs.list_dir(self.fs, self._abs(record_dir(kind, name))):
             base = info.base_name
             if not sfs.is_file(info) or base.startswith(".") or not base.endswith(".json"):
                 continue
+            stamp = (info.mtime_ns, info.size)
+            cached = self._record_cache.get(info.path)
+            if cached is not None and cached[0] == stamp:
+                good.append(cached[1])
+                continue
             try:
-                rec = ShardRecord.from_json(sfs.read_file(self.fs, info.path), info.path)
+                rec = self._parse_record(info.path, kind, name, sfs.read_file(self.fs, info.path))
             except FileNotFoundError:  # removed by a concurrent rerun of that shard
                 continue
-            except ValueError as e:
-                raise StoreError(str(e)) from None
-            out.append(rec)
-        return sorted(out, key=lambda r: r.shard_id)
+            except RecordError as e:
+                bad.append((info.path, str(e)))
+                continue
+            self._record_cache[info.path] = (stamp, rec)
+            good.append(rec)
+        return sorted(good, key=lambda r: r.shard_id), bad
 
-    def _commit(self, rec: ShardRecord, tmp: str, final: str, *, is_dir: bool) -> None:
-        """Rename the written temp data into place and record it; see the module docstring."""
-        _crash_point("before_rename")
-        rec_path = self._abs(record_path(rec.kind, rec.name, rec.shard_id))
-        # A rerun first withdraws the old record, so no instant has a record naming other data.
-        if sfs.is_file(sfs.file_info(self.fs, [rec_path])[0]):
-            self.fs.delete_file(rec_path)
-        if is_dir and sfs.is_dir(sfs.file_info(self.fs, [final])[0]):
-            self.fs.delete_dir(final)  # a directory cannot be renamed over another
-        self.fs.move(tmp, final)
-        _crash_point("before_manifest")
-        sfs.write_atomic(self.fs, rec_path, rec.to_json())
+    def _records(self, kind: str, name: str) -> list[ShardRecord]:
+        """The records of a table or group; StoreError naming the first unsound one."""
+        good, bad = self._scan(kind, name)
+        if bad:
+            raise StoreError(f"{bad[0][1]}; `qgmg info {self.uri} --verify --repair` sets it aside")
+        return good
+
+    def _present(
+        self, kind: str, name: str
+    ) -> tuple[list[ShardRecord], list[tuple[ShardRecord, str]]]:
+        """Records whose data is present (a table file of its recorded size), and (record,
+        reason) of the others, from one listing of the data folder."""
+        records = self._records(kind, name)
+        entries = {i.base_name: i for i in sfs.list_dir(self.fs, self._abs(name))}
+        ok, bad = [], []
+        for rec in records:
+            info = entries.get(rec.path.rsplit("/", 1)[-1])
+            if info is None or not (sfs.is_file(info) if kind == "table" else sfs.is_dir(info)):
+                bad.append((rec, f"{self._abs(rec.path)}: missing"))
+            elif kind == "table" and info.size != rec.bytes:
+                bad.append(
+                    (
+                        rec,
+                        f"{self._abs(rec.path)}: {info.size} bytes, the manifest recorded "
+                        f"{rec.bytes}: the shard is truncated or was replaced outside the store",
+                    )
+                )
+            else:
+                ok.append(rec)
+        return ok, bad
+
+    def _visible(self, name: str) -> list[ShardRecord]:
+        """A table's readable shards; a shard whose data is missing or of the wrong size is
+        set aside and named in a StoreError, so no read silently leaves rows out."""
+        ok, bad = self._present("table", name)
+        if bad:
+            for rec, reason in bad:
+                self._set_aside(rec, reason)
+            raise StoreError(
+                f"table {name!r}: {len(bad)} bad shard(s) set aside ({bad[0][1]}); rerun the "
+                f"stage that writes {name!r} to redo them"
+            )
+        return ok
+
+    def _read_table_shard(self, spec: TableSpec, rec: ShardRecord) -> pa.Table:
+        """One Parquet shard, checked against its record and the declared schema."""
+        path = self._abs(rec.path)
+        try:
+            data = sfs.read_file(self.fs, path)
+        except FileNotFoundError:
+            raise self._bad_shard(rec, f"{path}: missing") from None
+        if "sha256:" + sfs.sha256_hex(data) != rec.checksum:
+            raise self._bad_shard(rec, f"{path}: checksum mismatch, the shard is corrupt")
+        declared = spec.arrow_schema()
+        try:
+            pf = pq.ParquetFile(pa.BufferReader(data), page_checksum_verification=True)
+            _check_file_schema(path, pf.schema_arrow, declared)
+            table = pf.read(columns=list(declared.names))
+        except (pa.ArrowInvalid, OSError) as e:
+            raise self._bad_shard(rec, f"{path}: not a readable Parquet file ({e})") from None
+        return table.cast(declared)
+
+    def _bad_shard(self, rec: ShardRecord, reason: str) -> StoreError:
+        """Set a shard that failed a read aside and say so (to be raised)."""
+        moved = self._set_aside(rec, reason)
+        what = "set aside; a rerun of the stage that writes it redoes it" if moved else "reread"
+        return StoreError(f"{reason} ({rec.kind} {rec.name}/{rec.shard_id} {what})")
+
+    def _set_aside(self, rec: ShardRecord, reason: str) -> bool:
+        """Move a bad shard's record to quarantine/ if it is still the current one (a rewrite
+        in between may have replaced it); True if it was moved."""
+        path = self._abs(record_path(rec.kind, rec.name, rec.shard_id))
+        try:
+            current = self._record(rec.kind, rec.name, rec.shard_id)
+        except StoreError:
+            current = rec  # the record went bad itself: set it aside all the same
+        if current is None or (current.commit, current.checksum) != (rec.commit, rec.checksum):
+            return False
+        self._quarantine(path, reason)
+        self._table_cache.pop(rec.name, None)
+        return True
+
+    def _quarantine(self, record: str, reason: str) -> None:
+        """Keep a record (and why) under quarantine/, then withdraw it from the manifest."""
+        rel = record[len(self.root) + 1 :]
+        try:
+            raw = sfs.read_file(self.fs, record).decode("utf-8", "replace")
+        except FileNotFoundError:
+            return
+        note = {"record": rel, "reason": reason, "time": _now(), "content": raw}
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%f")
+        sfs.write_atomic(self.fs, self._abs(f"{QUARANTINE}/{rel}.{stamp}.json"), _json_bytes(note))
+        sfs.delete(self.fs, record)
+
+    def _commit(
+        self,
+        kind: str,
+        name: str,
+        shard_id: str,
+        write: Any,
+        *,
+        rows: int,
+        checksum: str,
+        nbytes: int,
+        content: str,
+        files: dict[str, str] | None = None,
+    ) -> ShardRecord:
+        """Write a shard's data under a fresh key (``write(path)``), then put its record in
+        place; the data of the record it replaced is deleted only after that."""
+        commit = new_commit()
+        rel = data_path(kind, name, shard_id, commit)
+        final = self._abs(rel)
+        if sfs.is_local(self.fs):  # invisible to anyone listing the folder until whole
+            tmp = sfs.temp_name(final)
+            write(tmp)
+            _crash_point("before_rename")
+            self.fs.move(tmp, final)
+        else:  # object stores cannot rename a folder; the key is this write's own anyway
+            write(final)
+        _crash_point("before_record")
+        rec = ShardRecord(
+            kind=kind,
+            name=name,
+            shard_id=shard_id,
+            rows=rows,
+            path=rel,
+            checksum=checksum,
+            bytes=nbytes,
+            time=_now(),
+            files=files,
+            commit=commit,
+            content=content,
+        )
+        try:
+            old = self._record(kind, name, shard_id)
+        except StoreError:
+            old = None  # an unsound record names nothing we may delete; it is replaced
+        sfs.write_atomic(self.fs, self._abs(record_path(kind, name, shard_id)), rec.to_json())
+        if old is not None and old.path != rel:
+            sfs.delete(self.fs, self._abs(old.path))
+        return rec
 
     def _verify_one(self, rec: ShardRecord) -> str | None:
         base = self._abs(rec.path)
@@ -602,19 +793,23 @@ class Run:
         return None
 
     def _orphans(self) -> list[str]:
+        """Data entries in the table and group folders that no sound record names, and every
+        ``.tmp-*`` file or folder anywhere in the run (writers killed before renaming)."""
         names = set(self.schema.tables) | set(self.schema.groups)
         expected = set()
         for kind, group in (("table", self.schema.tables), ("arrays", self.schema.groups)):
             for name in group:
-                expected |= {self._abs(r.path) for r in self._records(kind, name)}
-        out = []
+                expected |= {self._abs(r.path) for r in self._scan(kind, name)[0]}
+        out = set()
         for name in sorted(names):
             for info in sfs.list_dir(self.fs, self._abs(name)):
                 base = info.base_name
-                is_data = base.endswith((".parquet", ".zarr")) or base.startswith(".tmp-")
-                if is_data and info.path not in expected:
-                    out.append(info.path)
-        return out
+                if base.endswith((".parquet", ".zarr")) and info.path not in expected:
+                    out.add(info.path)
+        for info in sfs.list_dir(self.fs, self.root, True):
+            if info.base_name.startswith(".tmp-"):
+                out.add(info.path)
+        return sorted(out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -637,13 +832,28 @@ def _json_bytes(obj: Any) -> bytes:
 
 def _store_config(config: dict[str, Any]) -> StoreConfig:
     """The run's store settings, checked like any config section (defaults if absent)."""
-    section = config.get("store", {})
-    if not isinstance(section, dict):
-        raise StoreError(f"config section 'store' must be an object, got {section!r}")
     try:
-        return C.override(C.Config(), {f"store.{k}": v for k, v in section.items()}).store
+        return C.section("store", config.get("store", {}))
     except C.ConfigError as e:
         raise StoreError(f"config section 'store' is invalid: {e}") from None
+
+
+def _table_content(spec: TableSpec, table: pa.Table) -> str:
+    """sha256 of a table shard's rows without its measured (wall-clock) columns."""
+    keep = [c.name for c in spec.columns if not c.measured]
+    rows = table.select(keep).to_pylist()
+    text = json.dumps(rows, sort_keys=True, separators=(",", ":"))
+    return "sha256:" + sfs.sha256_hex(text.encode())
+
+
+def _arrays_content(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 of an array shard's arrays: names, dtypes, shapes and values."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}\t{a.dtype.str}\t{a.shape}\n".encode())
+        h.update(a.tobytes())
+    return "sha256:" + h.hexdigest()
 
 
 def _check_same(uri: str, run: Run, config: dict[str, Any], seed: int) -> None:

@@ -73,6 +73,7 @@ class ColumnSpec:
     unit: str | None
     description: str
     checks: tuple[Check, ...]
+    measured: bool = False  # a wall-clock measurement: left out of the shard's content digest
 
 
 @dataclass(frozen=True)
@@ -249,11 +250,6 @@ def types_match(actual: pa.DataType, expected: pa.DataType) -> bool:
     return _normalise(actual).equals(_normalise(expected))
 
 
-def normalise_type(t: pa.DataType) -> pa.DataType:
-    """The type with every list item field renamed to ``item`` (Parquet and DuckDB rename them)."""
-    return _normalise(t)
-
-
 # --------------------------------------------------------------------------------------------
 # internals
 # --------------------------------------------------------------------------------------------
@@ -371,6 +367,7 @@ def _table_spec(spec: dict[str, Any], name: str, path: Path, aliases: dict) -> T
                 c.get("unit"),
                 c.get("description", ""),
                 tuple(checks),
+                bool(c.get("measured", False)),
             )
         )
     key = tuple(spec.get("key", ()))

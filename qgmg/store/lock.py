@@ -1,0 +1,195 @@
+"""One writer per run: the lock a driver holds while it writes a run.
+
+On this machine's disk (or a shared mount with POSIX locks, such as NFSv4) the lock is an
+exclusive ``flock`` on ``<run>/lock.json``, which also records its holder (host, pid, start time).
+The kernel releases it when the holder exits in any way, so a lock whose holder is gone is taken
+over at once and safely: there is no stale state to judge. On other file systems (object stores)
+the lock is the file itself, created only if absent and kept fresh by a heartbeat; a lock whose
+heartbeat is older than ``stale_s`` belongs to a driver that is gone and is taken over.
+
+A process may take the lock of a run it already holds (nested stages); it is released when the
+outermost holder lets go.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+from qgmg.store import fs as sfs
+from qgmg.store.errors import StoreError
+
+LOCK_FILE = "lock.json"
+
+
+class RunLockedError(StoreError):
+    """Another driver holds the run; the message names it."""
+
+
+@dataclass
+class _Held:
+    """A lock this process holds: how many times, and what releases it."""
+
+    count: int
+    release: Any
+    holder: dict[str, Any] = field(default_factory=dict)
+
+
+_HELD: dict[str, _Held] = {}
+_GUARD = threading.Lock()
+
+
+def holder_text(holder: dict[str, Any] | None) -> str:
+    """A lock holder as words: host, pid and start time."""
+    if not holder:
+        return "a driver that is starting (no holder recorded yet)"
+    return (
+        f"host {holder.get('host', '?')}, pid {holder.get('pid', '?')}, "
+        f"since {holder.get('started', '?')}"
+    )
+
+
+def _me() -> dict[str, Any]:
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "started": now,
+        "token": uuid.uuid4().hex,
+        "heartbeat": time.time(),
+    }
+
+
+def _parse(data: bytes) -> dict[str, Any] | None:
+    try:
+        obj = json.loads(data) if data.strip() else None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return {"host": "?", "pid": "?", "started": "? (unreadable lock file)"}
+    return obj if isinstance(obj, dict) else None
+
+
+class RunLock:
+    """The lock of one run; ``with RunLock(fs, root, uri): ...`` holds it for the block."""
+
+    def __init__(
+        self, fs: Any, root: str, uri: str, *, heartbeat_s: float = 10.0, stale_s: float = 60.0
+    ) -> None:
+        self.fs, self.root, self.uri = fs, root, uri
+        self.path = sfs.join(root, LOCK_FILE)
+        self.heartbeat_s, self.stale_s = heartbeat_s, stale_s
+        self.took_over: dict[str, Any] | None = None  # the gone holder this lock replaced
+
+    def __enter__(self) -> RunLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+    def holder(self) -> dict[str, Any] | None:
+        """Who holds the lock now as far as the lock file says (None: nobody recorded)."""
+        try:
+            return _parse(sfs.read_file(self.fs, self.path))
+        except FileNotFoundError:
+            return None
+
+    def acquire(self) -> None:
+        """Take the lock, or RunLockedError naming the live holder."""
+        with _GUARD:
+            held = _HELD.get(self.path)
+            if held is not None:
+                held.count += 1
+                return
+            if sfs.is_local(self.fs):
+                release, holder = self._acquire_local()
+            else:
+                release, holder = self._acquire_object()
+            _HELD[self.path] = _Held(1, release, holder)
+
+    def release(self) -> None:
+        """Let go of one hold; the last one frees the lock."""
+        with _GUARD:
+            held = _HELD.get(self.path)
+            if held is None:
+                return
+            held.count -= 1
+            if held.count == 0:
+                del _HELD[self.path]
+                held.release()
+
+    # ---------------------------------------------------------------- this machine's disk
+
+    def _acquire_local(self):
+        import fcntl
+
+        os.makedirs(self.root, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _parse(os.pread(fd, 1 << 16, 0))
+            os.close(fd)
+            raise RunLockedError(
+                f"{self.uri}: the run is held by another driver ({holder_text(holder)}); "
+                "wait for it to finish or stop it, then rerun"
+            ) from None
+        previous = _parse(os.pread(fd, 1 << 16, 0))
+        self.took_over = previous  # a holder recorded but not holding: it is gone
+        me = _me()
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(me, sort_keys=True) + "\n").encode(), 0)
+        os.fsync(fd)
+
+        def release() -> None:
+            os.ftruncate(fd, 0)  # nobody recorded: the next holder took over nothing
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+        return release, me
+
+    # ---------------------------------------------------------------- object stores
+
+    def _acquire_object(self):
+        me = _me()
+        data = (json.dumps(me, sort_keys=True) + "\n").encode()
+        if not sfs.create_exclusive(self.fs, self.path, data):
+            holder = self.holder()
+            beat = (holder or {}).get("heartbeat")
+            if isinstance(beat, (int, float)) and time.time() - beat < self.stale_s:
+                raise RunLockedError(
+                    f"{self.uri}: the run is held by another driver ({holder_text(holder)}, "
+                    f"last heartbeat {time.time() - beat:.0f} s ago); wait for it to finish or "
+                    "stop it, then rerun"
+                )
+            self.took_over = holder
+            sfs.delete(self.fs, self.path)
+            if not sfs.create_exclusive(self.fs, self.path, data):
+                raise RunLockedError(f"{self.uri}: another driver took the run's lock first")
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.heartbeat_s):
+                mine = self.holder()
+                if not mine or mine.get("token") != me["token"]:
+                    return  # taken over: this driver's writes are no longer the run's
+                me["heartbeat"] = time.time()
+                sfs.write_file(self.fs, self.path, (json.dumps(me, sort_keys=True) + "\n").encode())
+
+        thread = threading.Thread(target=beat, name="qgmg-run-lock", daemon=True)
+        thread.start()
+
+        def release() -> None:
+            stop.set()
+            thread.join(timeout=5)
+            mine = self.holder()
+            if mine and mine.get("token") == me["token"]:
+                sfs.delete(self.fs, self.path)
+
+        return release, me
