@@ -3,16 +3,21 @@
 interactions -> train_dynamics -> queries -> stage1 -> stage2 -> train_generator -> evaluate ->
 report. Fan-out stages plan their items deterministically from the config, skip what the store
 already committed and hand the rest to a pool of ``Worker`` actors; trainers run as one Ray task
-each. A finished stage leaves ``stages/<name>.json`` with a fresh token and the tokens of the
-stages it read, so a rerun skips a stage whose inputs are unchanged and whose outputs are intact,
-and redoes it (and, through the tokens, everything after it) otherwise.
+each. A stage that ends leaves ``stages/<name>.json``: how many items it planned and committed,
+the identity of its outputs (a digest of what they hold, not a token minted at each finish) and
+the identities of the stages it read. A rerun skips a stage that is complete, whose inputs are
+the ones it finished on and whose outputs still have that identity; it redoes the missing items of
+one whose outputs lost shards, and withdraws and redoes one whose inputs changed (and, through
+the identities, what follows). A shard healed by a deterministic rerun keeps its content, so the
+stages after it do not redo their work. A stage with failed items is not complete: the driver
+exits with ``StageFailed`` and a rerun retries exactly those items.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,8 +26,10 @@ import numpy as np
 
 from qgmg import config as C
 from qgmg import orchestrate as O
+from qgmg.errors import QgmgError
 from qgmg.evaluate import METHODS
 from qgmg.store import Run
+from qgmg.store import fs as sfs
 
 STAGES: tuple[str, ...] = (
     "interactions",
@@ -44,8 +51,9 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "evaluate": ("queries", "train_dynamics", "train_generator"),
     "report": ("evaluate",),
 }
-# What each stage writes: the shards it clears and the files it removes when redone on new inputs
-# (when merely interrupted, it resumes over what it already committed instead).
+# What each stage writes, the one description of it: the shards it commits and the files it
+# writes. Its identity is a digest of their content; when redone on new inputs it clears those
+# shards and removes those files (when merely interrupted, it resumes over what it committed).
 OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
     "interactions": {"shards": ("interactions",)},
     "train_dynamics": {"files": ("models/dynamics",)},
@@ -58,13 +66,21 @@ OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 
+# Stages that read their inputs' measured columns (the report shows planning times): they
+# depend on those tables' exact bytes, not only on their content.
+READS_MEASURED: frozenset[str] = frozenset({"report"})
+
+
+class StageFailed(QgmgError):
+    """A stage ended with items that failed (or a trainer that failed); a rerun retries them."""
+
+
 @dataclass
 class Context:
-    """What every stage needs: the config, the run, where Ray is, how to report."""
+    """What every stage needs: the config, the run, how many workers, how to report."""
 
     cfg: C.Config
     run: Run
-    address: str = O.LOCAL
     workers: int | None = None  # worker actors; default: the CPUs Ray has / cpus_per_worker
     log: Callable[[str], None] = print
     summaries: dict[str, dict] = field(default_factory=dict)
@@ -81,33 +97,67 @@ def open_run(cfg: C.Config, out: str) -> Run:
 
 
 def marker(run: Run, stage: str) -> dict | None:
-    """The completion record of ``stage``, or None if it never finished."""
+    """The record of ``stage``'s last end, or None if it never ended."""
     name = f"stages/{stage}.json"
     return run.read_json(name) if run.exists(name) else None
 
 
-def inputs_match(ctx: Context, stage: str, mark: dict) -> bool:
-    """True when every upstream stage's current token is the one ``stage`` last finished on."""
+def identity(run: Run, stage: str, *, exact: bool = False) -> str:
+    """A digest of what ``stage``'s outputs hold now: the content digests of its shards
+    (measured times left out, unless ``exact``) and the sha256 of every file it wrote."""
+    h = hashlib.sha256(stage.encode())
+    out = OUTPUTS[stage]
+    for name in out.get("shards", ()):
+        h.update(f"\nshards {name} {run.content_digest(name, exact=exact)}".encode())
+    for rel in out.get("files", ()):
+        h.update(f"\nfiles {rel}".encode())
+        for path in _files_under(run, rel):
+            h.update(f"\n{path} {sfs.sha256_hex(sfs.read_file(run.fs, path))}".encode())
+    return "sha256:" + h.hexdigest()
+
+
+def _files_under(run: Run, rel: str) -> list[str]:
+    """Every file at or under ``rel`` in the run, sorted (temp files of a writer left out)."""
+    path = run.path(rel, mkdir=False)
+    info = sfs.file_info(run.fs, [path])[0]
+    if sfs.is_file(info):
+        return [path]
+    if not sfs.is_dir(info):
+        return []
+    found = sfs.list_dir(run.fs, path, recursive=True)
+    return sorted(i.path for i in found if sfs.is_file(i) and ".tmp-" not in i.path)
+
+
+def _current_inputs(ctx: Context, stage: str) -> dict[str, str | None] | None:
+    """The identities of the upstream stages as they now stand, or None if one is unfinished."""
+    inputs = {}
     for up in UPSTREAM[stage]:
         up_mark = marker(ctx.run, up)
-        if up_mark is None or mark["inputs"].get(up) != up_mark["token"]:
-            return False
-    return True
+        if up_mark is None or not up_mark.get("complete"):
+            return None
+        inputs[up] = up_mark.get("exact" if stage in READS_MEASURED else "identity")
+    return inputs
+
+
+def inputs_match(ctx: Context, stage: str, mark: dict) -> bool:
+    """True when every upstream stage is complete and is what ``stage`` last ended on."""
+    return _current_inputs(ctx, stage) == mark.get("inputs")
 
 
 def is_fresh(ctx: Context, stage: str) -> bool:
-    """True when ``stage`` finished on the current outputs of its upstream stages and its own
-    outputs are still all there."""
+    """True when ``stage`` completed on the current outputs of its upstream stages and its own
+    outputs still hold what it left."""
     mark = marker(ctx.run, stage)
     return (
         mark is not None
+        and bool(mark.get("complete"))
         and inputs_match(ctx, stage, mark)
-        and _outputs_intact(ctx.run, stage, mark)
+        and identity(ctx.run, stage) == mark.get("identity")
     )
 
 
 def invalidate(ctx: Context, stage: str) -> None:
-    """Withdraw a stage's outputs (its inputs changed): shards cleared, model folders removed."""
+    """Withdraw a stage's outputs (its inputs changed): shards cleared, files removed."""
     out = OUTPUTS[stage]
     for name in out.get("shards", ()):
         ctx.run.clear(name)
@@ -115,34 +165,37 @@ def invalidate(ctx: Context, stage: str) -> None:
         ctx.run.remove(rel)
 
 
-def _outputs_intact(run: Run, stage: str, mark: dict) -> bool:
-    out = mark.get("outputs", {})
-    for name, n in out.get("tables", {}).items():
-        if len(run.committed(name)) < n:
-            return False
-    return all(run.exists(rel) for rel in out.get("files", []))
-
-
-def _finish(ctx: Context, stage: str, summary: dict, tables=None, files=None) -> dict:
-    inputs = {}
-    for up in UPSTREAM[stage]:
-        up_mark = marker(ctx.run, up)
-        inputs[up] = None if up_mark is None else up_mark["token"]
+def _finish(
+    ctx: Context, stage: str, summary: dict, *, planned: int = 1, failed: list | None = None
+) -> dict:
+    """Record how ``stage`` ended; a stage with failed items is recorded incomplete and its
+    driver stops with StageFailed naming them (a rerun retries exactly those)."""
+    failed = failed or []
     mark = {
         "stage": stage,
-        "token": uuid.uuid4().hex,
-        "inputs": inputs,
-        "outputs": {"tables": tables or {}, "files": files or []},
+        "identity": identity(ctx.run, stage),
+        "exact": identity(ctx.run, stage, exact=True),
+        "inputs": _current_inputs(ctx, stage),
+        "planned": planned,
+        "committed": planned - len(failed),
+        "failed": len(failed),
+        "complete": not failed,
         "summary": summary,
         "finished": time.time(),
     }
     ctx.run.write_json(f"stages/{stage}.json", mark)
     ctx.summaries[stage] = summary
+    if failed:
+        raise StageFailed(
+            f"{stage}: {len(failed)} of {planned} item(s) failed (first: {failed[0].item_id}: "
+            f"{failed[0].error}); see failures/{stage}.json, and rerun to retry them"
+        )
     return summary
 
 
 def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]], done: set[str]):
-    """Run the items not yet committed on a fresh pool of workers; record failures."""
+    """Run the items not yet committed on a fresh pool of workers; record failures (and clear
+    the record of earlier ones when every item is now committed)."""
     import ray
 
     cfg = ctx.cfg
@@ -186,14 +239,17 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
                 ray.kill(actor)
     progress.close()
     failed = [o for o in outcomes if not o.ok]
+    record = f"failures/{stage}.json"
     if failed:
         ctx.run.write_json(
-            f"failures/{stage}.json",
+            record,
             [{"item": o.item_id, "error": o.error, "attempts": o.attempts} for o in failed],
         )
-        ctx.log(f"[{stage}] {len(failed)} item(s) failed; see failures/{stage}.json")
+        ctx.log(f"[{stage}] {len(failed)} item(s) failed; see {record}")
         for o in failed[:3]:
             ctx.log(f"  {o.item_id}: {o.error}")
+    elif ctx.run.exists(record):
+        ctx.run.remove(record)  # every item is committed now: nothing is failing any more
     return outcomes, failed
 
 
@@ -231,15 +287,13 @@ def stage_interactions(ctx: Context) -> dict:
     _, failed = _fan_out(
         ctx, "interactions", "interactions", items, ctx.run.committed("interactions")
     )
-    if failed:
-        raise RuntimeError(f"interactions: {len(failed)} shard(s) failed; rerun to retry them")
     table = ctx.run.read_table("interactions", columns=["rows", "dropped_unstable"])
     summary = {
         "shards": len(items),
         "interactions": int(np.sum(table.column("rows").to_numpy())),
         "dropped": int(np.sum(table.column("dropped_unstable").to_numpy())),
     }
-    return _finish(ctx, "interactions", summary, tables={"interactions": len(items)})
+    return _finish(ctx, "interactions", summary, planned=len(items), failed=failed)
 
 
 def split_of(cfg: C.Config) -> dict[int, str]:
@@ -271,20 +325,22 @@ def stage_queries(ctx: Context) -> dict:
     """Planning queries (s1, sG, actions) from random pushes, train and test split."""
     items = query_plan(ctx.cfg)
     outcomes, failed = _fan_out(ctx, "queries", "queries", items, ctx.run.committed("queries"))
-    if failed:
-        raise RuntimeError(f"queries: {len(failed)} shard(s) failed; rerun to retry them")
     table = ctx.run.read_table("queries", columns=["split"])
     splits = table.column("split").to_pylist()
-    dropped = {k: sum(o.result[k] for o in outcomes) for k in ("unstable", "still", "no_start")}
+    done = [o for o in outcomes if o.ok]
+    dropped = {k: sum(o.result[k] for o in done) for k in ("unstable", "still", "no_start")}
     summary = {
         "queries": len(splits),
         "train": splits.count("train"),
         "test": splits.count("test"),
         "dropped_this_run": dropped,
     }
-    if summary["train"] == 0 or summary["test"] == 0:
-        raise RuntimeError(f"queries: need train and test queries, got {summary}")
-    return _finish(ctx, "queries", summary, tables={"queries": len(items)})
+    if not failed and (summary["train"] == 0 or summary["test"] == 0):
+        raise StageFailed(
+            f"queries: need train and test queries, got {summary}: every push of one split was "
+            "dropped; more trajectories (queries.n_trajectories) or gentler pushes would help"
+        )
+    return _finish(ctx, "queries", summary, planned=len(items), failed=failed)
 
 
 def _query_ids(run: Run, split: str) -> list[str]:
@@ -305,7 +361,7 @@ def stage_stage1(ctx: Context) -> dict:
         if t.num_rows
         else 0.0,
     }
-    return _finish(ctx, "stage1", summary, tables={"stage1": t.num_rows})
+    return _finish(ctx, "stage1", summary, planned=len(items), failed=failed)
 
 
 def stage_stage2(ctx: Context) -> dict:
@@ -326,7 +382,7 @@ def stage_stage2(ctx: Context) -> dict:
         "mean_full_segments": float(np.mean([sum(o) for o in stars])) if stars else 0.0,
         "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if stars else 0,
     }
-    return _finish(ctx, "stage2", summary, tables={"stage2": t2.num_rows})
+    return _finish(ctx, "stage2", summary, planned=len(items), failed=failed)
 
 
 def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int, device: str) -> dict:
@@ -347,23 +403,24 @@ def _run_trainer(ctx: Context, fn_name: str) -> dict:
     cpus = min(cfg.ray.trainer_cpus, max(1, int(ray.cluster_resources().get("CPU", 1))))
     task = ray.remote(_trainer_task).options(num_cpus=cpus, num_gpus=gpus, max_retries=1)
     ref = task.remote(fn_name, C.to_dict(cfg), ctx.run.uri, cpus, "cuda" if gpus else "cpu")
-    return ray.get(ref)
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as e:
+        if isinstance(e.cause, QgmgError):  # the run's data or config, not a bug: one line
+            raise StageFailed(f"{fn_name}: {e.cause}") from None
+        raise
 
 
 def stage_train_dynamics(ctx: Context) -> dict:
     """Train the GNN dynamics model on the stored interactions."""
-    from qgmg.workers import DYNAMICS_CKPT
-
     summary = _run_trainer(ctx, "train_dynamics")
-    return _finish(ctx, "train_dynamics", summary, files=[DYNAMICS_CKPT])
+    return _finish(ctx, "train_dynamics", summary)
 
 
 def stage_train_generator(ctx: Context) -> dict:
     """Train the diffusion model generator on queries joined with stage-2 omega*."""
-    from qgmg.workers import GENERATOR_CKPT
-
     summary = _run_trainer(ctx, "train_generator")
-    return _finish(ctx, "train_generator", summary, files=[GENERATOR_CKPT])
+    return _finish(ctx, "train_generator", summary)
 
 
 def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
@@ -418,7 +475,7 @@ def stage_evaluate(ctx: Context) -> dict:
     _, failed = _fan_out(ctx, "evaluate", "evaluate", items, ctx.run.committed("eval", "table"))
     rows = ctx.run.rows("eval")
     summary = {"episodes": rows, "failed": len(failed)}
-    return _finish(ctx, "evaluate", summary, tables={"eval": rows})
+    return _finish(ctx, "evaluate", summary, planned=len(items), failed=failed)
 
 
 def stage_report(ctx: Context) -> dict:
@@ -426,7 +483,7 @@ def stage_report(ctx: Context) -> dict:
     from qgmg.evaluate import write_report
 
     summary = write_report(ctx.run, ctx.cfg)
-    return _finish(ctx, "report", summary, files=["eval/report.md"])
+    return _finish(ctx, "report", summary)
 
 
 STAGE_FUNCS: dict[str, Callable[[Context], dict]] = {
@@ -443,29 +500,33 @@ STAGE_FUNCS: dict[str, Callable[[Context], dict]] = {
 
 def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = False) -> dict:
     """Run ``stages`` (default: all) in order, skipping fresh ones; returns per-stage summaries
-    with wall times."""
+    with wall times. Holds the run's lock throughout: a second driver is refused."""
     wanted = list(STAGES) if stages is None else stages
     unknown = [s for s in wanted if s not in STAGES]
     if unknown:
-        raise ValueError(f"unknown stage(s) {unknown}; expected some of {', '.join(STAGES)}")
+        raise StageFailed(f"unknown stage(s) {unknown}; expected some of {', '.join(STAGES)}")
     timings: dict[str, float] = {}
-    for stage in STAGES:
-        if stage not in wanted:
-            continue
-        mark = marker(ctx.run, stage)
-        if not force and is_fresh(ctx, stage):
-            ctx.log(f"[{stage}] up to date, skipped")
-            ctx.summaries[stage] = {"skipped": True}
-            continue
-        if mark is not None and (force or not inputs_match(ctx, stage, mark)):
-            ctx.log(f"[{stage}] inputs changed: withdrawing its old outputs")
-            invalidate(ctx, stage)
-        ctx.run.remove(f"stages/{stage}.json")  # nothing downstream may trust it until it ends
-        ctx.log(f"[{stage}] running")
-        t0 = time.perf_counter()
-        summary = STAGE_FUNCS[stage](ctx)
-        timings[stage] = round(time.perf_counter() - t0, 2)
-        ctx.log(f"[{stage}] done in {timings[stage]:.1f} s: {summary}")
+    with ctx.run.lock():
+        for stage in STAGES:
+            if stage not in wanted:
+                continue
+            mark = marker(ctx.run, stage)
+            if not force and is_fresh(ctx, stage):
+                ctx.log(f"[{stage}] up to date, skipped")
+                ctx.summaries[stage] = {"skipped": True}
+                continue
+            if mark is not None and (force or not inputs_match(ctx, stage, mark)):
+                ctx.log(f"[{stage}] inputs changed: withdrawing its old outputs")
+                invalidate(ctx, stage)
+            # Until it ends, the marker says what it runs on and that it is not complete: nothing
+            # downstream trusts it, and a rerun after a crash knows whether to resume or redo.
+            started = {"stage": stage, "inputs": _current_inputs(ctx, stage), "complete": False}
+            ctx.run.write_json(f"stages/{stage}.json", {**started, "started": time.time()})
+            ctx.log(f"[{stage}] running")
+            t0 = time.perf_counter()
+            summary = STAGE_FUNCS[stage](ctx)
+            timings[stage] = round(time.perf_counter() - t0, 2)
+            ctx.log(f"[{stage}] done in {timings[stage]:.1f} s: {summary}")
     return {"stages": ctx.summaries, "stages_s": timings}
 
 
@@ -506,7 +567,7 @@ def run_from_args(args: Any, stages: list[str] | None) -> int:
     address = args.address or O.default_address()
     O.init_ray(address, num_cpus=cfg.ray.num_cpus, object_store_gib=cfg.ray.object_store_gib)
     run = open_run(cfg, args.out)
-    ctx = Context(cfg=cfg, run=run, address=address, workers=args.workers)
+    ctx = Context(cfg=cfg, run=run, workers=args.workers)
     t0 = time.perf_counter()
     result = run_stages(ctx, stages, force=args.force)
     result["wall_s"] = round(time.perf_counter() - t0, 2)

@@ -33,9 +33,12 @@ def state_from(record: dict[str, Any], prefix: str) -> State:
 
 
 def query_shard(
-    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int
+    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int, like: State
 ) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
-    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test."""
+    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test.
+
+    Trajectories may yield no queries at all (every push unstable or still): then the shard is
+    empty, its arrays shaped like the state ``like`` with no samples."""
     t_max = max((len(q.actions) for q in queries), default=1)
     rows, actions = [], np.zeros((len(queries), t_max, 3), np.float32)
     for i, q in enumerate(queries):
@@ -58,9 +61,10 @@ def query_shard(
                 "array_index": i,
             }
         )
+    none = [like.select(slice(0, 0))]
     arrays = {
-        **state_arrays("s1", [q.s1 for q in queries]),
-        **state_arrays("sg", [q.sg for q in queries]),
+        **state_arrays("s1", [q.s1 for q in queries] or none),
+        **state_arrays("sg", [q.sg for q in queries] or none),
         "actions": actions,
         "action_len": np.array([len(q.actions) for q in queries], np.int32),
     }

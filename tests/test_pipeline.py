@@ -18,7 +18,7 @@ import pytest
 from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg import pipeline as P
-from qgmg.store import Run
+from qgmg.store import Run, StoreError
 
 ray = pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,11 @@ def _cfg() -> C.Config:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """A finished tiny run, with one worker death and one failing item injected on the way."""
+    """A finished tiny run, with one worker death and one failing item injected on the way.
+
+    The first run stops at stage 1, whose item raised; the cause is then removed and the rerun
+    retries that item alone and finishes the chain. ``first`` is how the first run left things.
+    """
     faults = tmp_path_factory.mktemp("faults")
     os.environ["QGMG_FAULT_DIR"] = str(faults)  # inherited by the local Ray's workers
     (faults / "die-q00000").write_text("1")  # the first queries shard kills its worker once
@@ -42,10 +46,20 @@ def built(tmp_path_factory):
     P.run_stages(ctx, ["interactions", "train_dynamics", "queries"])
     train = P._query_ids(ctx.run, "train")
     assert len(train) >= 3
-    (faults / f"raise-{train[0]}").write_text("1")  # stage 1 of this query always raises
+    (faults / f"raise-{train[0]}").write_text("1")  # stage 1 of this query raises until removed
     (faults / f"die-{train[1]}").write_text("1")  # stage 1 of this one kills its worker once
+    with pytest.raises(P.StageFailed) as failed:
+        P.run_stages(ctx)
+    first = SimpleNamespace(
+        error=str(failed.value),
+        failures=ctx.run.read_json("failures/stage1.json"),
+        stage1=P.marker(ctx.run, "stage1"),
+        stage2=P.marker(ctx.run, "stage2"),
+        times={r.shard_id: r.time for r in ctx.run.shards("stage1")},
+    )
+    (faults / f"raise-{train[0]}").unlink()  # the cause is removed
     result = P.run_stages(ctx)
-    yield ctx, out, train, result
+    yield SimpleNamespace(ctx=ctx, out=out, train=train, result=result, first=first)
     ray.shutdown()
     os.environ.pop("QGMG_FAULT_DIR", None)
 
@@ -55,7 +69,7 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    ctx, _out, train, _ = built
+    ctx, train = built.ctx, built.train
     run, cfg = ctx.run, ctx.cfg
     # The queries a fresh world samples for the same trajectories, each exactly once.
     world = World(make_tree(cfg.tree), cfg.sim, cfg.ray.trajectories_per_task)
@@ -63,10 +77,10 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     ids = run.read_table("queries").column("query_id").to_pylist()
     assert sorted(ids) == sorted(q.query_id for q in expected.queries)
     assert len(set(ids)) == len(ids)
-    # Stage 1 and 2: every training query once, except the one whose stage 1 raised.
+    # Stage 1 and 2: every training query once (the one whose stage 1 raised, after its retry).
     s1 = run.read_table("stage1").column("query_id").to_pylist()
     s2 = run.read_table("stage2").column("query_id").to_pylist()
-    assert sorted(s1) == sorted(train[1:]) and sorted(s2) == sorted(train[1:])
+    assert sorted(s1) == sorted(train) and sorted(s2) == sorted(train)
     # Interactions: the planned shards, and evaluation: every (test query, method) once.
     assert run.committed("interactions") == {sid for sid, _ in P.interaction_plan(cfg)}
     ev = run.read_table("eval", columns=["query_id", "method"]).to_pylist()
@@ -112,15 +126,42 @@ def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, r
         assert all(f"{q}--{p['method']}" == i for i, p in items if p["query_id"] == q)
 
 
-def test_a_failing_item_is_recorded_with_its_error(built):
-    ctx, _out, train, _ = built
-    failures = ctx.run.read_json("failures/stage1.json")
-    assert [f["item"] for f in failures] == [train[0]]
-    assert "injected failure" in failures[0]["error"]
+def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
+    first, train, run = built.first, built.train, built.ctx.run
+    # The first run: the item recorded with its error, the stage not complete, the run stopped.
+    assert [f["item"] for f in first.failures] == [train[0]]
+    assert "injected failure" in first.failures[0]["error"]
+    assert f"stage1: 1 of {len(train)} item(s) failed (first: {train[0]}" in first.error
+    assert "failures/stage1.json" in first.error
+    assert first.stage1["complete"] is False and first.stage1["failed"] == 1
+    assert first.stage1["planned"] == len(train) and first.stage1["committed"] == len(train) - 1
+    assert first.stage2 is None  # nothing after a stage with failed items ran
+    # The rerun retried that item alone (the others were not redone) and cleared the record.
+    after = {r.shard_id: r.time for r in run.shards("stage1")}
+    assert set(after) == set(train) and all(after[q] == t for q, t in first.times.items())
+    assert not run.exists("failures/stage1.json")
+    assert P.marker(run, "stage1")["complete"] is True
+    assert {"stage1", "stage2", "evaluate"} <= set(built.result["stages_s"])
+    assert "queries" not in built.result["stages_s"]
+
+
+def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follows(built):
+    ctx, run = built.ctx, built.ctx.run
+    rec = next(r for r in run.shards("stage1") if r.shard_id == built.train[-1])
+    path = run.path(rec.path, mkdir=False)
+    data = bytearray(open(path, "rb").read())
+    data[len(data) // 2] ^= 0x04
+    open(path, "wb").write(bytes(data))
+    with pytest.raises(StoreError, match="checksum mismatch.*set aside"):
+        run.read_table("stage1")  # what stage 2 reads: caught, set aside
+    result = P.run_stages(ctx)
+    # Stage 1 redid that one query; its content is what it was, so nothing after it reran.
+    assert set(result["stages_s"]) == {"stage1"}
+    assert run.committed("stage1") == set(built.train) and run.verify().problems == []
 
 
 def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
-    ctx, out, _train, result = built
+    ctx, out = built.ctx, built.out
     text = (out / "eval" / "report.md").read_text()
     rows = ctx.run.read_table("eval").to_pylist()
     for method in P.METHODS:
@@ -136,7 +177,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
 def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(built):
     from benchmarks.fresh_queries import main
 
-    ctx, out, _train, _ = built
+    ctx, out = built.ctx, built.out
     n = ctx.cfg.queries.n_trajectories
     with pytest.raises(SystemExit, match=f"expected --first >= {n}"):
         main(["--run", str(out), "--first", str(n - 1)])
@@ -156,7 +197,7 @@ def _manifest_times(out: Path) -> dict[str, float]:
 
 
 def test_rerunning_a_finished_pipeline_does_no_work(built):
-    ctx, out, _train, _ = built
+    ctx, out = built.ctx, built.out
     before = _manifest_times(out)
     result = P.run_stages(ctx)
     assert all(s == {"skipped": True} for s in result["stages"].values())
@@ -164,19 +205,44 @@ def test_rerunning_a_finished_pipeline_does_no_work(built):
     assert _manifest_times(out) == before
 
 
+def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built):
+    from qgmg.store.lock import RunLockedError
+
+    ctx, out = built.ctx, built.out
+    hold = "from qgmg.store import Run; import time; Run.open({!r}).lock().acquire(); "
+    hold += "print('held', flush=True); time.sleep(60)"
+    other = subprocess.Popen(
+        [sys.executable, "-c", hold.format(str(out))], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert other.stdout.readline().strip() == "held"
+        before = _manifest_times(out)
+        with pytest.raises(RunLockedError, match=f"pid {other.pid}"):
+            P.run_stages(ctx, force=True)
+        assert _manifest_times(out) == before
+    finally:
+        other.kill()
+        other.wait()
+
+
 def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built):
-    ctx, out, _train, _ = built
     import shutil
 
+    ctx, out = built.ctx, built.out
+    before = P.marker(ctx.run, "train_generator")["identity"]
     shutil.rmtree(out / "models" / "generator")
     result = P.run_stages(ctx)
-    assert set(result["stages_s"]) == {"train_generator", "evaluate", "report"}
     assert (out / "models" / "generator" / "best.pt").exists()
+    # What follows is redone exactly when the retrained model differs from the deleted one.
+    changed = P.marker(ctx.run, "train_generator")["identity"] != before
+    after = {"train_generator", "evaluate", "report"} if changed else {"train_generator"}
+    assert set(result["stages_s"]) == after
+    assert all(P.is_fresh(ctx, stage) for stage in P.STAGES)
 
 
 @pytest.mark.slow
 def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(built):
-    ctx, out, train, _ = built
+    out, train = built.out, built.train
     sets = [a for o in OVERRIDES for a in ("--set", o)]
     cmd = [sys.executable, str(ROOT / "jobs" / "stage2.py"), "--preset", "tiny", "--out", str(out)]
     env = {**os.environ, "QGMG_FAULT_DIR": ""}
@@ -195,5 +261,5 @@ def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(b
     rerun = subprocess.run([*cmd, *sets], env=env, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     after = {r.shard_id: r.time for r in run.shards("stage2")}
-    assert sorted(after) == sorted(train[1:])  # finished, each query once
+    assert sorted(after) == sorted(train)  # finished, each query once
     assert all(after[s] == t for s, t in done.items())  # committed shards were not redone

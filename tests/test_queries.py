@@ -179,3 +179,16 @@ def test_contact_baseline_keeps_the_segment_the_capsule_starts_beside(tree, cfg)
         assert omega.dtype == np.int8 and omega.tolist() == [int(j == k) for j in range(8)]
     with pytest.raises(ValueError, match=r"\(P, 3\) with P = "):
         contact_omega(tree, cfg, tree.rest[:-1], tree.rest[0])
+
+
+def test_a_trajectory_that_yields_no_queries_is_an_empty_shard(world2, cfg, tmp_path):
+    from qgmg import records
+    from qgmg.store import Run
+
+    run = Run.create(str(tmp_path / "run"), C.to_dict(cfg), seed=SEED)
+    rows, arrays = records.query_shard([], "q00007", {7: "train"}, 0, world2.get_state())
+    assert rows == [] and arrays["s1_pos"].shape == (0, world2.n_particles, 3)
+    run.write_arrays("queries", "q00007", arrays)
+    run.write_rows("queries", "q00007", rows)
+    assert run.committed("queries") == {"q00007"}  # done: a rerun does not retry it
+    assert run.read_table("queries").num_rows == 0

@@ -324,7 +324,7 @@ class Run:
             self._group_spec(name)
         else:
             raise StoreError(f"unknown kind {kind!r}; expected 'table' or 'arrays'")
-        return self._present(kind, name)[0]
+        return [rec for rec, _stamp in self._present(kind, name)[0]]
 
     def committed(self, name: str, kind: str | None = None) -> set[str]:
         """Shard ids committed for a table or array group (for resume).
@@ -342,13 +342,15 @@ class Run:
         """Rows committed in a table."""
         return sum(r.rows for r in self.shards(name, "table"))
 
-    def content_digest(self, name: str, kind: str | None = None) -> str:
+    def content_digest(self, name: str, kind: str | None = None, *, exact: bool = False) -> str:
         """One digest of what a table and/or array group holds: its shard ids and their content
-        (measured times left out), so a deterministic rewrite of a shard keeps it."""
+        (measured times left out, so a deterministic rewrite of a shard keeps it), or with
+        ``exact`` their bytes, times and all."""
         h = hashlib.sha256()
         for k in self._kinds(name, kind):
             for rec in self.shards(name, k):
-                h.update(f"{k}\t{name}\t{rec.shard_id}\t{rec.content_digest}\n".encode())
+                digest = rec.checksum if exact else rec.content_digest
+                h.update(f"{k}\t{name}\t{rec.shard_id}\t{digest}\n".encode())
         return "sha256:" + h.hexdigest()
 
     # ---------------------------------------------------------------- reading
@@ -361,12 +363,13 @@ class Run:
         the stage that writes it redoes it) and a StoreError names it.
         """
         spec = self._table_spec(name)
-        records = self._visible(name)
-        key = tuple((r.shard_id, r.commit, r.checksum) for r in records)
+        present = self._visible(name)
+        # Reread when a record or a file changed (a file rewritten behind the store's back too).
+        key = tuple((r.shard_id, r.commit, r.checksum, stamp) for r, stamp in present)
         cached = self._table_cache.get(name)
         if cached is None or cached[0] != key:
             schema = spec.arrow_schema()
-            parts = [self._read_table_shard(spec, rec) for rec in records]
+            parts = [self._read_table_shard(spec, rec) for rec, _stamp in present]
             table = pa.concat_tables(parts) if parts else schema.empty_table()
             self._table_cache[name] = cached = (key, table)
         return ds.dataset(cached[1])
@@ -642,9 +645,10 @@ class Run:
 
     def _present(
         self, kind: str, name: str
-    ) -> tuple[list[ShardRecord], list[tuple[ShardRecord, str]]]:
-        """Records whose data is present (a table file of its recorded size), and (record,
-        reason) of the others, from one listing of the data folder."""
+    ) -> tuple[list[tuple[ShardRecord, tuple]], list[tuple[ShardRecord, str]]]:
+        """(record, (mtime, size) of its data) of each shard whose data is present (a table
+        file of its recorded size), and (record, reason) of the others, from one listing of
+        the data folder."""
         records = self._records(kind, name)
         entries = {i.base_name: i for i in sfs.list_dir(self.fs, self._abs(name))}
         ok, bad = [], []
@@ -661,10 +665,10 @@ class Run:
                     )
                 )
             else:
-                ok.append(rec)
+                ok.append((rec, (info.mtime_ns, info.size)))
         return ok, bad
 
-    def _visible(self, name: str) -> list[ShardRecord]:
+    def _visible(self, name: str) -> list[tuple[ShardRecord, tuple]]:
         """A table's readable shards; a shard whose data is missing or of the wrong size is
         set aside and named in a StoreError, so no read silently leaves rows out."""
         ok, bad = self._present("table", name)
