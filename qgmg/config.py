@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -474,6 +475,10 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 PRESETS: tuple[str, ...] = tuple(_PRESET_OVERRIDES)
+# The fields of Config that are sections (objects of keys), not single values like seed.
+_SECTIONS = frozenset(
+    f.name for f in dataclasses.fields(Config) if f.default_factory is not dataclasses.MISSING
+)
 
 
 def preset(name: str, overrides: list[str] | dict[str, Any] | None = None) -> Config:
@@ -509,27 +514,50 @@ def dumps(cfg: Config) -> str:
     return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
 
 
-def from_dict(data: dict[str, Any]) -> Config:
-    """Rebuild and validate a config from ``to_dict`` output; unknown keys are errors."""
+def from_dict(data: dict[str, Any], base: str = "paper") -> Config:
+    """Rebuild and validate a config from ``to_dict`` output (or a hand-written part of one).
+
+    The values start from the preset the data names in ``preset`` (else from ``base``), and the
+    data's own values replace that preset's: a full ``to_dict`` output comes back exactly, and
+    ``{"preset": "tiny", "sim": {"substeps": 30}}`` is the tiny preset with 30 substeps.
+    ``custom`` starts from the paper's values. Unknown keys and misplaced values are errors.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected an object of config sections, got {type(data).__name__}")
     flat: dict[str, Any] = {}
     for key, value in data.items():
-        if isinstance(value, dict):
+        if key in _SECTIONS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}={value!r}: {key} is a section; expected an object")
             for sub, v in value.items():
                 flat[f"{key}.{sub}"] = v
+        elif isinstance(value, dict):
+            _lookup(Config(), key)  # an unknown key: its error lists the sections
+            raise ConfigError(f"{key}={value!r}: {key} is a single value, not an object")
         else:
             flat[key] = value
-    return _apply(Config(), flat)
+    name = flat.pop("preset", base)
+    return _apply(_base(name), {"preset": name, **flat})
 
 
-def load(path: str | Path) -> Config:
-    """Load a config JSON file written by ``save`` (or by hand)."""
+def load(path: str | Path, base: str = "paper") -> Config:
+    """Load a config JSON file written by ``save`` (or by hand; see ``from_dict``)."""
     try:
-        data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as e:
+        text = Path(path).read_bytes()
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder; expected a config JSON file") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read it ({e.strerror or e})") from None
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:  # json.loads decodes the bytes
         raise ConfigError(f"{path}: not valid JSON ({e})") from e
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a JSON object of config sections")
-    return from_dict(data)
+    try:
+        return from_dict(data, base)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def save(cfg: Config, path: str | Path) -> None:
@@ -537,11 +565,22 @@ def save(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(dumps(cfg) + "\n")
 
 
+def n_test_trajectories(q: QueriesConfig) -> int:
+    """Trajectories held out for evaluation: the last ``ceil(test_frac * n_trajectories)``."""
+    return math.ceil(q.test_frac * q.n_trajectories)
+
+
 def validate(cfg: Config) -> Config:
-    """Check every field's type and range; raise ConfigError naming the key, else return cfg."""
+    """Check every field's type and range and the fields that must agree; raise ConfigError
+    naming the keys, else return cfg."""
     for sec_name, sec, f in _fields(cfg):
         key = f"{sec_name}.{f.name}" if sec_name else f.name
         _check(key, f, getattr(sec, f.name))
+    _check_cross_fields(cfg)
+    return cfg
+
+
+def _check_cross_fields(cfg: Config) -> None:
     if cfg.queries.t_window_min > cfg.queries.t_window_max:
         raise ConfigError("queries.t_window_min must be <= queries.t_window_max")
     if cfg.queries.t_window_max > cfg.queries.trajectory_steps:
@@ -560,7 +599,28 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("stage2 needs k_max_min <= k_max0 <= k_max_max")
     if cfg.graph.n_full_vertices > cfg.tree.n_particles:
         raise ConfigError("graph.n_full_vertices must be <= tree.n_particles")
-    return cfg
+    n, n_test = q.n_trajectories, n_test_trajectories(q)
+    if not 1 <= n_test <= n - 1:  # as qgmg.pipeline.split_of holds them out
+        raise ConfigError(
+            f"queries.test_frac={q.test_frac} of queries.n_trajectories={n} holds out {n_test} "
+            "trajectories: the split needs at least one test and one training trajectory"
+        )
+    i = cfg.interactions
+    if i.start_gap_min > i.start_gap_max:
+        raise ConfigError("interactions.start_gap_min must be <= interactions.start_gap_max")
+    if i.push_speed_min > i.push_speed_max:
+        raise ConfigError("interactions.push_speed_min must be <= interactions.push_speed_max")
+    if cfg.plan.replan_every > cfg.plan.horizon:
+        raise ConfigError(
+            f"plan.replan_every={cfg.plan.replan_every} must be <= plan.horizon="
+            f"{cfg.plan.horizon}: MPC executes that many steps of each plan"
+        )
+    if cfg.sim.velocity_history != cfg.graph.velocity_history:
+        raise ConfigError(
+            f"sim.velocity_history={cfg.sim.velocity_history} and graph.velocity_history="
+            f"{cfg.graph.velocity_history} must agree: the graph's features are the state's "
+            "velocity history"
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,15 +645,21 @@ def _field_type(owner: Any, f: dataclasses.Field) -> type:
 
 def _lookup(cfg: Config, key: str) -> tuple[Any, dataclasses.Field]:
     parts = key.split(".")
-    sections = {f.name: f for f in dataclasses.fields(cfg)}
-    if (
-        len(parts) == 1
-        and parts[0] in sections
-        and not dataclasses.is_dataclass(getattr(cfg, parts[0]))
-    ):
-        return cfg, sections[parts[0]]
-    if len(parts) != 2 or parts[0] not in sections:
-        known = ", ".join(sorted(sections))
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    head = parts[0]
+    if head in fields and head not in _SECTIONS:  # a top-level value such as seed
+        if len(parts) == 1:
+            return cfg, fields[head]
+        raise ConfigError(
+            f"unknown config key {key!r}: {head} is a single value, not a section ({head}=VALUE)"
+        )
+    if head in _SECTIONS and len(parts) == 1:
+        first = dataclasses.fields(getattr(cfg, head))[0].name
+        raise ConfigError(
+            f"config key {key!r} is a section: set one of its keys, e.g. {head}.{first}=VALUE"
+        )
+    if len(parts) != 2 or head not in fields:
+        known = ", ".join(sorted(fields))
         raise ConfigError(f"unknown config key {key!r}; sections are: {known}")
     sec = getattr(cfg, parts[0])
     names = {f.name: f for f in dataclasses.fields(sec)}
@@ -633,11 +699,23 @@ def _check(key: str, f: dataclasses.Field, value: Any) -> None:
             raise ConfigError(f"{key}={value!r}: expected an integer in [{lo}, {hi}]")
     if isinstance(f.default, float) and not isinstance(value, (int, float)):
         raise ConfigError(f"{key}={value!r}: expected a number in [{lo}, {hi}]")
+    if isinstance(value, float) and math.isnan(value):  # NaN passes every comparison
+        raise ConfigError(f"{key}=nan is not a number: expected a number in [{lo}, {hi}]")
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         raise ConfigError(f"{key}={value!r} is out of range: allowed [{lo}, {hi}]")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key}={value!r}: expected one of {', '.join(choices)}")
     del typ
+
+
+def _base(name: Any) -> Config:
+    """The config a file's values start from: its named preset (``custom``: the paper's)."""
+    if name == "custom":
+        return Config(preset="custom")
+    if not isinstance(name, str) or name not in _PRESET_OVERRIDES:
+        choices = ", ".join((*PRESETS, "custom"))
+        raise ConfigError(f"preset={name!r}: expected one of {choices}")
+    return preset(name)
 
 
 def _apply(cfg: Config, pairs: dict[str, Any]) -> Config:
@@ -657,10 +735,19 @@ def _apply(cfg: Config, pairs: dict[str, Any]) -> Config:
     return validate(dataclasses.replace(cfg, **changes))
 
 
+DEFAULT_PRESET = "local"  # what a command runs without --preset: 2 CPU cores, minutes
+
+
 def add_arguments(parser: Any) -> None:
     """Add ``--preset``, ``--config`` and repeatable ``--set section.key=value`` to a parser."""
-    parser.add_argument("--preset", default="local", choices=PRESETS, help="config preset")
-    parser.add_argument("--config", default=None, help="a config JSON file (overrides --preset)")
+    parser.add_argument(
+        "--preset", default=None, choices=PRESETS, help=f"config preset (default: {DEFAULT_PRESET})"
+    )
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="a config JSON file: the preset it names (else --preset) with its values",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -672,6 +759,17 @@ def add_arguments(parser: Any) -> None:
 
 
 def from_arguments(args: Any) -> Config:
-    """The config named by parsed ``add_arguments`` options."""
-    cfg = load(args.config) if args.config else preset(args.preset)
+    """The config named by parsed ``add_arguments`` options: ``--config`` (from the preset it
+    names, else from ``--preset``; the two may not contradict), else ``--preset``, then
+    ``--set``."""
+    name = args.preset
+    if args.config:
+        cfg = load(args.config, base=name or DEFAULT_PRESET)
+        if name is not None and cfg.preset != name:
+            raise ConfigError(
+                f"--preset {name} contradicts --config {args.config}, which holds preset "
+                f"{cfg.preset!r}: give one of them"
+            )
+    else:
+        cfg = preset(name or DEFAULT_PRESET)
     return override(cfg, args.overrides) if args.overrides else cfg

@@ -28,10 +28,6 @@ def plan_push(
     tree: Any, sim: SimConfig, icfg: InteractionsConfig, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """A clear capsule start (3,) and the trajectory's actions (T, 3); None if no clear start."""
-    if icfg.start_gap_min > icfg.start_gap_max:
-        raise ValueError("interactions.start_gap_min must be <= interactions.start_gap_max")
-    if icfg.push_speed_min > icfg.push_speed_max:
-        raise ValueError("interactions.push_speed_min must be <= interactions.push_speed_max")
     rest = np.asarray(tree.rest, dtype=np.float64)
     free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
     if free.size == 0:
