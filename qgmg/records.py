@@ -33,9 +33,10 @@ def state_from(record: dict[str, Any], prefix: str) -> State:
 
 
 def query_shard(
-    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int
+    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int, delta: float
 ) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
-    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test."""
+    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test,
+    ``delta`` (``plan.delta``, m) is the displacement past which a particle counts as moved."""
     t_max = max((len(q.actions) for q in queries), default=1)
     rows, actions = [], np.zeros((len(queries), t_max, 3), np.float32)
     for i, q in enumerate(queries):
@@ -51,7 +52,7 @@ def query_shard(
                 "query_class": [int(k) for k in q.query_class],
                 "query_class_label": q.label,
                 "target": int(q.target),
-                "moved_fraction": float((disp > 0).mean()),
+                "moved_fraction": float((disp > delta).mean()),  # eq. 1's moved particles
                 "max_displacement": float(disp.max()),
                 "split": split[int(q.trajectory_id)],
                 "array_shard": shard_id,

@@ -124,7 +124,9 @@ class Worker:
         world = self.world(len(ids))
         sample = sample_queries(world, self.cfg, self.run.seed, ids)
         split = {int(t): payload["split"][str(t)] for t in ids}
-        rows, arrays = records.query_shard(sample.queries, sid, split, self.cfg.tree.seed)
+        rows, arrays = records.query_shard(
+            sample.queries, sid, split, self.cfg.tree.seed, self.cfg.plan.delta
+        )
         self.run.write_arrays("queries", sid, arrays)
         self.run.write_rows("queries", sid, rows)
         return {
