@@ -1,14 +1,24 @@
 # Ray cluster launcher config for qgmg dataset generation (AWS).
 #
 #   ray up cluster.yaml                      # start (or update) the cluster
-#   ray dashboard cluster.yaml               # forward the dashboard to localhost:8265
+#   ray dashboard cluster.yaml               # forward the dashboard to localhost:8265 over SSH
 #   RAY_ADDRESS=http://127.0.0.1:8265 ray job submit --working-dir . -- \
 #       python jobs/generate.py --preset paper --out s3://BUCKET/runs/paper-1
 #   ray down cluster.yaml
 #
 # Outputs must go to shared or object storage (s3://..., or the EFS mount below), never to a
 # node-local path: workers on different nodes write the shards of one run.
+#
+# Security (README, "Running on a cluster"): the job server runs any code it is sent, so it
+# listens on the head's loopback only and is reached through `ray dashboard`'s SSH tunnel; every
+# Ray connection needs the cluster's auth token, which `ray up` copies from this machine
+# (RAY_AUTH_TOKEN_PATH, else ~/.ray/auth_token); and the nodes sit in one security group of
+# yours that admits SSH from your address range and traffic between its members, nothing else.
 cluster_name: qgmg
+
+# Token authentication on every node (Ray's default, stated so it is not switched off by a
+# machine's RAY_AUTH_MODE).
+auth_mode: token
 
 # Worker nodes in addition to the head.
 max_workers: 32
@@ -24,6 +34,9 @@ provider:
 auth:
   ssh_user: ubuntu
 
+# Every node type names the same security group (created once, README "Running on a cluster"):
+# inbound SSH (tcp/22) from your CIDR, and all traffic from members of the group itself. Without
+# SecurityGroupIds the launcher makes its own group, which admits SSH from anywhere (0.0.0.0/0).
 available_node_types:
   # The head schedules and runs the driver only: CPU 0 keeps work on the workers.
   head:
@@ -31,6 +44,7 @@ available_node_types:
     node_config:
       InstanceType: m6i.xlarge
       ImageId: ami-0dd6adfad4ad37eec  # Deep Learning AMI (Ubuntu 22.04); pick your region's
+      SecurityGroupIds: &cluster_security_group [sg-REPLACE-WITH-YOUR-qgmg-cluster-GROUP]
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs:
@@ -43,6 +57,7 @@ available_node_types:
     node_config:
       InstanceType: c6i.8xlarge
       ImageId: ami-0dd6adfad4ad37eec
+      SecurityGroupIds: *cluster_security_group
       InstanceMarketOptions:
         MarketType: spot
   # GPU workers: GNN rollouts of stage 1 / stage 2 / evaluation at the paper's sizes, trainers.
@@ -53,6 +68,7 @@ available_node_types:
     node_config:
       InstanceType: g5.2xlarge
       ImageId: ami-0dd6adfad4ad37eec
+      SecurityGroupIds: *cluster_security_group
 
 head_node_type: head
 
@@ -83,9 +99,10 @@ setup_commands:
 head_setup_commands: []
 worker_setup_commands: []
 
+# The dashboard (and its job-submission API) on the head's loopback: `ray dashboard` tunnels to it.
 head_start_ray_commands:
   - ray stop
-  - ulimit -n 65536; ray start --head --port=6379 --object-manager-port=8076 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=0.0.0.0
+  - ulimit -n 65536; ray start --head --port=6379 --object-manager-port=8076 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=127.0.0.1
 
 worker_start_ray_commands:
   - ray stop

@@ -35,3 +35,36 @@ def test_a_broken_cluster_yaml_is_rejected(cluster):
     broken = dict(cluster, head_node_type="nope")
     with pytest.raises((ValueError, jsonschema.ValidationError)):
         validate_config(prepare_config(broken))
+
+
+def test_the_job_server_listens_on_the_heads_loopback_only(cluster):
+    """The dashboard runs whatever it is sent: it is reached through `ray dashboard`'s tunnel."""
+    (start,) = [c for c in cluster["head_start_ray_commands"] if "ray start --head" in c]
+    assert "--dashboard-host=127.0.0.1" in start
+    commands = cluster["head_start_ray_commands"] + cluster["worker_start_ray_commands"]
+    assert not any("0.0.0.0" in c for c in commands)
+
+
+def test_token_auth_is_on_and_nothing_switches_it_off(cluster):
+    assert cluster["auth_mode"] == "token"
+    every = [
+        *cluster["setup_commands"],
+        *cluster["head_start_ray_commands"],
+        *cluster["worker_start_ray_commands"],
+        *cluster["head_setup_commands"],
+        *cluster["worker_setup_commands"],
+    ]
+    assert not any("RAY_AUTH_MODE" in c for c in every)
+
+
+def test_every_node_type_names_one_explicit_security_group(cluster):
+    """With SecurityGroupIds on every node type the launcher creates no group of its own (its
+    default admits SSH from 0.0.0.0/0): the README's group admits SSH from one CIDR and traffic
+    between its members only."""
+    groups = {
+        name: node["node_config"].get("SecurityGroupIds")
+        for name, node in cluster["available_node_types"].items()
+    }
+    assert all(groups.values()), f"node types without SecurityGroupIds: {groups}"
+    assert len({tuple(g) for g in groups.values()}) == 1, groups
+    assert "security_group" not in cluster["provider"]  # its rules only add to the defaults
