@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from qgmg.errors import run_guarded
+
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES: tuple[str, ...] = (
     "qgmg.commands",
@@ -24,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="qgmg", description="Planning-query-guided model generation (qgmg)."
     )
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of every error, yours too"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:
@@ -32,14 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script; returns the process exit code."""
+    """Entry point of the console script; returns the process exit code.
+
+    A user-caused error (``qgmg.errors.user_message``) is one line on stderr and exit status 2;
+    any other exception is a bug and keeps its traceback. A bare ``ValueError`` counts as a bug:
+    user errors are ``QgmgError`` subclasses, and catching every ValueError would also swallow
+    the ones numpy or our own code raise on a genuine mistake.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"qgmg {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return run_guarded(lambda: args.func(args), f"qgmg {args.command}", args.debug)
 
 
 if __name__ == "__main__":

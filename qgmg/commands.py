@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from qgmg.errors import UsageError
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -63,7 +65,7 @@ def submit_command(job: str, job_args: list[str], address: str | None, wait: boo
     script = ROOT / "jobs" / f"{job}.py"
     if not script.exists():
         known = sorted(p.stem for p in (ROOT / "jobs").glob("*.py"))
-        raise ValueError(f"no job {job!r}; expected one of {', '.join(known)}")
+        raise UsageError(f"no job {job!r}; expected one of {', '.join(known)}")
     ray = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
     # The virtualenv, local runs and git history never travel with the job's code.
     env = json.dumps({"excludes": [".venv", "runs", ".git", "*.png"]})
@@ -76,7 +78,17 @@ def submit_command(job: str, job_args: list[str], address: str | None, wait: boo
 
 
 def _submit(args: argparse.Namespace) -> int:
+    from qgmg.orchestrate import RayConnectError, token_source
+
     cmd = submit_command(args.job, args.job_args, args.address, not args.no_wait)
+    # The job server wants the cluster's own token (Ray's token auth is on by default), which
+    # only the user can give; say how before Ray refuses the submission.
+    if token_source() is None:
+        raise RayConnectError(
+            "no Ray auth token on this machine: copy the cluster's token (`ray get-auth-token` "
+            "on its head) into a file and set RAY_AUTH_TOKEN_PATH to it (README, 'Ray auth "
+            "token'); for a cluster started with RAY_AUTH_MODE=disabled, set that here too"
+        )
     print("+", shlex.join(cmd), flush=True)
     return subprocess.call(cmd, env=os.environ.copy())
 

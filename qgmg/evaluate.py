@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from qgmg import config as C
+from qgmg.errors import QgmgError
 from qgmg.store import Run
 
 # The paper's four, then `contact`: a hand rule (only the segment the capsule starts nearest at
@@ -210,7 +211,7 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
 
     rows = run.read_table("eval").to_pylist()
     if not rows:
-        raise ValueError(f"{run.uri}: the eval table is empty; run the evaluate stage first")
+        raise QgmgError(f"{run.uri}: the eval table is empty; run the evaluate stage first")
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
     table = method_table(cost, time_)
     head = headline(cost, time_, cfg)

@@ -9,14 +9,20 @@ the store) and return small metadata, so nothing large crosses the object store.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import json
 import os
+import re
+import secrets
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
+
+from qgmg.errors import QgmgError
 
 LOCAL = "local"
 AUTO = "auto"
@@ -33,33 +39,137 @@ def init_ray(
     """Start or join Ray and return its resources.
 
     ``address``: ``"local"`` starts a private local cluster with ``num_cpus`` CPUs (the default,
-    for a laptop); ``"auto"`` joins the cluster this process runs in (inside ``ray job submit`` or
-    on a cluster node: plain ``ray.init()``); anything else is an explicit address
-    (``ray://host:10001`` or ``host:6379``). A process already connected keeps its connection.
+    for a laptop) that listens on 127.0.0.1 only and writes nothing to the home directory;
+    ``"auto"`` joins the cluster this process runs in (inside ``ray job submit`` or on a cluster
+    node: plain ``ray.init()``); anything else is an explicit address (``ray://host:10001`` or
+    ``host:6379``). A process already connected keeps its connection. A cluster that cannot be
+    reached, or refuses this process's auth token, is a ``RayConnectError``.
     """
     import ray
+    from ray.exceptions import AuthenticationError
 
     if ray.is_initialized():
         return ray.cluster_resources()
-    # Progress bars in workers (no terminal) print a line per update: space them out.
-    env = {"env_vars": {"OMP_NUM_THREADS": "1", "TI_LOG_LEVEL": "warn", "TQDM_MININTERVAL": "10"}}
+    # Progress bars in workers (no terminal) print a line per update: space them out. Taichi's
+    # import starts a thread that asks a server for its latest version and notes the answer in
+    # ~/.cache/taichi: no worker has any business calling out or writing there.
+    env = {
+        "env_vars": {
+            "OMP_NUM_THREADS": "1",
+            "TI_LOG_LEVEL": "warn",
+            "TI_SKIP_VERSION_CHECK": "ON",
+            "TQDM_MININTERVAL": "10",
+        }
+    }
     if runtime_env:
         env = {**runtime_env, "env_vars": {**env["env_vars"], **runtime_env.get("env_vars", {})}}
-    if address == LOCAL:
-        ray.init(
-            address="local",
-            num_cpus=num_cpus,
-            num_gpus=num_gpus,
-            object_store_memory=int(object_store_gib * 2**30),
-            include_dashboard=False,
-            runtime_env=env,
-            log_to_driver=True,
-        )
-    elif address in (AUTO, None, ""):
-        ray.init(runtime_env=env)
-    else:
-        ray.init(address=address, runtime_env=env)
+    where = "a local Ray" if address == LOCAL else f"the Ray cluster at {address or AUTO!r}"
+    try:
+        if address == LOCAL:
+            ensure_local_token()
+            with _loopback_node():
+                ray.init(
+                    address="local",
+                    num_cpus=num_cpus,
+                    num_gpus=num_gpus,
+                    object_store_memory=int(object_store_gib * 2**30),
+                    include_dashboard=False,
+                    runtime_env=env,
+                    log_to_driver=True,
+                )
+            _check_loopback()
+        elif address in (AUTO, None, ""):
+            ray.init(runtime_env=env)
+        else:
+            ray.init(address=address, runtime_env=env)
+    except AuthenticationError as e:
+        raise RayConnectError(
+            f"{where} refused this process's auth token ({_first_line(e)}); give it the "
+            f"cluster's token with RAY_AUTH_TOKEN_PATH=FILE (see README, 'Ray auth token')"
+        ) from e
+    except ConnectionError as e:
+        if address == LOCAL:  # a local start-up that fails is not the user's address at fault
+            raise
+        raise RayConnectError(f"cannot reach {where}: {_first_line(e)}") from e
     return ray.cluster_resources()
+
+
+class RayConnectError(QgmgError):
+    """Ray could not be started or joined for a reason the user can fix (address, token)."""
+
+
+# Where Ray looks for its token, in its order: the token itself, a file, ~/.ray/auth_token.
+TOKEN_ENV, TOKEN_PATH_ENV = "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"
+
+
+def ensure_local_token() -> None:
+    """Give a private local cluster an auth token without touching the home directory.
+
+    Ray's token authentication is on by default, and a bare local ``ray.init`` writes a fresh
+    token to ``~/.ray/auth_token``. Instead the token lives only in this process's environment,
+    which the Ray processes it starts inherit. It stays there for the life of the process: Ray
+    caches the token it loaded, so a second local cluster in this process must use the same one.
+    A token the user set (``RAY_AUTH_TOKEN`` or ``RAY_AUTH_TOKEN_PATH``), or auth switched off
+    (``RAY_AUTH_MODE=disabled``), is left as it is.
+    """
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+        return
+    if os.environ.get(TOKEN_ENV) or os.environ.get(TOKEN_PATH_ENV):
+        return
+    os.environ[TOKEN_ENV] = secrets.token_hex(32)  # 256 bits, like Ray's own generator
+    from ray._raylet import AuthenticationTokenLoader
+
+    AuthenticationTokenLoader.instance().reset_cache()  # drop a token loaded before this call
+
+
+def token_source() -> str | None:
+    """Where a Ray client here takes its auth token from, looked up in Ray's own order
+    (``"RAY_AUTH_MODE=disabled"`` when it needs none), or None when it has none."""
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+        return "RAY_AUTH_MODE=disabled"
+    if os.environ.get(TOKEN_ENV):
+        return TOKEN_ENV
+    if os.environ.get(TOKEN_PATH_ENV):
+        return f"{TOKEN_PATH_ENV}={os.environ[TOKEN_PATH_ENV]}"
+    default = os.path.join(os.path.expanduser("~"), ".ray", "auth_token")
+    return default if os.path.isfile(default) else None
+
+
+@contextmanager
+def _loopback_node() -> Iterator[None]:
+    """Start the local node on 127.0.0.1, so every server of it listens on loopback only.
+
+    Ray gives a local node the machine's address, and its GCS, raylet, object manager, workers
+    and agents then listen on every interface (0.0.0.0, ::). A node whose address is 127.0.0.1
+    binds them all to loopback. Ray picks that address only where multi-node clusters are off
+    (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, the Windows and macOS default), a setting it reads
+    once at import; an explicit ``_node_ip_address="127.0.0.1"`` is turned back into the
+    machine's address. So the setting is switched off around the start-up alone.
+    """
+    from ray._private import ray_constants
+
+    before = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = before
+
+
+def _check_loopback() -> None:
+    """Refuse a local node that Ray started on a reachable address (a Ray upgrade that changed
+    how it picks one): it would listen beyond this machine."""
+    import ray
+
+    ip = ray.util.get_node_ip_address()
+    if not ipaddress.ip_address(ip).is_loopback:
+        ray.shutdown()
+        raise RuntimeError(f"the local Ray node started on {ip}, not on loopback")
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
 
 
 def in_ray_job() -> bool:
@@ -211,6 +321,26 @@ class PoolSpec:
     max_restarts: int = 3
 
 
+class WorkerStartError(QgmgError):
+    """The worker actors could not be built (their constructor raised): nothing can run."""
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def creation_error(err: BaseException) -> str:
+    """The constructor's own error (``Type: message``) out of Ray's report of an actor that died
+    in its creation task, which carries it only as the text of the remote traceback."""
+    lines = _ANSI.sub("", str(err)).rstrip().splitlines()
+    frames = [i for i, ln in enumerate(lines) if ln.startswith("  File ")]
+    if not frames:
+        return lines[-1].strip() if lines else type(err).__name__
+    tail = lines[frames[-1] + 1 :]
+    while tail and (not tail[0].strip() or tail[0].startswith(" ")):  # the frame's code lines
+        tail = tail[1:]
+    return "\n".join(tail).strip() or lines[-1].strip()
+
+
 def make_pool(spec: PoolSpec) -> list[Any]:
     """Create ``spec.n_workers`` actors (restartable, so a dead worker comes back)."""
     import ray
@@ -238,7 +368,8 @@ def fan_out(
     next item queued while it works). A call whose actor died (crash, SIGKILL, ``os._exit``) or that
     ran past ``timeout_s`` is retried up to ``max_retries`` times on a live actor; a call whose code
     raised is recorded as failed with its message and never retried (it would raise again: results
-    are seeded by item id). Returns one Outcome per item.
+    are seeded by item id). Returns one Outcome per item. Workers whose constructor raised
+    fail the whole call with a ``WorkerStartError`` that names the constructor's error.
     """
     import ray
     from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError, RayTaskError
@@ -298,6 +429,12 @@ def fan_out(
                 else:
                     queue.append((item_id, payload))
             except (RayActorError, GetTimeoutError) as e:  # the worker died: retry elsewhere
+                if getattr(e, "actor_init_failed", False):
+                    # Its constructor raised: Ray never restarts such an actor, and every
+                    # actor of the pool runs the same constructor on the same arguments.
+                    raise WorkerStartError(
+                        f"the workers failed to start: {creation_error(e)}"
+                    ) from e
                 retry_or_fail(item_id, payload, f"worker died: {type(e).__name__}", t0)
             else:
                 finish(Outcome(item_id, True, result, None, n, now - t0))

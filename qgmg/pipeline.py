@@ -491,13 +491,17 @@ def add_job_arguments(parser: Any) -> None:
 def job_main(
     stages: list[str] | None, argv: list[str] | None = None, prog: str | None = None
 ) -> int:
-    """Parse job arguments, start Ray, run the given stages (None: all)."""
+    """Parse job arguments, start Ray, run the given stages (None: all); a user-caused error is
+    one line and exit status 2 (``qgmg.errors.run_guarded``)."""
     import argparse
+
+    from qgmg.errors import run_guarded
 
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     add_job_arguments(parser)
+    parser.add_argument("--debug", action="store_true", help="show the traceback of every error")
     args = parser.parse_args(argv)
-    return run_from_args(args, stages)
+    return run_guarded(lambda: run_from_args(args, stages), parser.prog, args.debug)
 
 
 def run_from_args(args: Any, stages: list[str] | None) -> int:

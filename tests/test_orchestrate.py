@@ -1,9 +1,11 @@
 """Fan-out over Ray actors: completion, retries on worker death, recorded errors, progress."""
 
 import io
+import ipaddress
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -11,6 +13,10 @@ from pathlib import Path
 import pytest
 
 from qgmg import orchestrate as O
+from qgmg.config import ConfigError
+from qgmg.errors import run_guarded
+
+ROOT = Path(__file__).resolve().parents[1]
 
 ray = pytest.importorskip("ray")
 # Workers cannot import this test module: ship its classes by value.
@@ -45,6 +51,21 @@ class Squarer:
         out = self.marker_dir / f"result-{x}.json"  # tasks persist their own results
         out.write_text(json.dumps({"x": x, "y": x * x}))
         return {"x": x, "path": str(out)}
+
+
+class BrokenWorker:
+    """A worker whose constructor raises, like one asked for CUDA on a CPU node."""
+
+    def __init__(self, marker_dir: str) -> None:
+        Path(marker_dir, f"built-{os.getpid()}").write_text("1")
+        raise ValueError("sim.arch=cuda, but this node has no CUDA device")
+
+    def run(self, payload: dict) -> dict:
+        return payload
+
+
+def _train_on_a_bad_config() -> None:
+    raise ConfigError("train.lr=2.0 is out of range: allowed [1e-07, 1.0]")
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +145,112 @@ def test_progress_without_a_terminal_prints_summaries_and_feeds_the_sink():
 def test_fan_out_needs_workers():
     with pytest.raises(ValueError, match="at least one worker"):
         O.fan_out([], "run", [("a", 1)])
+
+
+def test_a_worker_whose_constructor_raises_fails_the_call_with_that_error(ray_local, tmp_path):
+    pool = O.make_pool(
+        O.PoolSpec(BrokenWorker, args=(str(tmp_path),), n_workers=2, num_cpus=1, max_restarts=3)
+    )
+    items = [(f"i{x}", {"x": x}) for x in range(20)]
+    with pytest.raises(O.WorkerStartError) as err:
+        O.fan_out(pool, "run", items, max_retries=3)
+    assert "ValueError: sim.arch=cuda, but this node has no CUDA device" in str(err.value)
+    assert "Traceback" not in str(err.value) and "File " not in str(err.value)
+    # Ray never restarted a worker whose constructor raised: each was built once.
+    assert len(list(tmp_path.glob("built-*"))) <= 2
+
+
+def test_a_user_error_raised_in_a_ray_task_is_one_line(ray_local):
+    """A trainer runs as a Ray task: its ConfigError comes back wrapped in a RayTaskError that
+    also is-a ConfigError, whose text is the whole remote traceback."""
+    ref = ray.remote(_train_on_a_bad_config).remote()
+    stream = io.StringIO()
+    assert run_guarded(lambda: ray.get(ref), "train_dynamics", stream=stream) == 2
+    assert stream.getvalue() == (
+        "train_dynamics: error: train.lr=2.0 is out of range: allowed [1e-07, 1.0]\n"
+    )
+
+
+def _listening_sockets(pids: set[int]) -> list[tuple[int, str]]:
+    """(pid, address) of every listening TCP socket (IPv4 and IPv6) the given processes hold."""
+    inodes: dict[str, int] = {}
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if target.startswith("socket:["):
+                    inodes[target[8:-1]] = pid
+        except OSError:  # the process ended, or its fds are not ours to read
+            continue
+    found = []
+    for table, width in (("/proc/net/tcp", 4), ("/proc/net/tcp6", 16)):
+        if not os.path.exists(table):
+            continue
+        for line in Path(table).read_text().splitlines()[1:]:
+            cols = line.split()
+            local, state, inode = cols[1], cols[3], cols[9]
+            if state != "0A" or inode not in inodes:  # 0A: TCP_LISTEN
+                continue
+            raw = bytes.fromhex(local.split(":")[0])
+            # The kernel prints each 32-bit word of the address in host (little-endian) order.
+            addr = b"".join(raw[i : i + 4][::-1] for i in range(0, width, 4))
+            found.append((inodes[inode], str(ipaddress.ip_address(addr))))
+    return found
+
+
+def _descendants(root: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        out.add(pid)
+        todo.extend(children.get(pid, []))
+    return out
+
+
+def _is_loopback(text: str) -> bool:
+    addr = ipaddress.ip_address(text)
+    mapped = getattr(addr, "ipv4_mapped", None)  # ::ffff:127.0.0.1 on a dual-stack socket
+    return addr.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_local_ray_listens_on_loopback_only(ray_local, tmp_path):
+    """GCS, raylet, object manager, agents, the driver and every worker: nothing on 0.0.0.0/::."""
+    pool = _pool(tmp_path)
+    workers = set(ray.get([a.pid.remote() for a in pool]))
+    pids = _descendants(os.getpid())
+    assert workers <= pids  # the workers are this process's Ray's
+    sockets = _listening_sockets(pids)
+    assert {pid for pid, _ in sockets} & workers, sockets  # the workers' own servers were seen
+    assert len(sockets) >= 5, sockets
+    assert [s for s in sockets if not _is_loopback(s[1])] == []
+
+
+def test_local_ray_writes_nothing_to_the_home_directory(tmp_path):
+    """A fresh machine: no token anywhere, an empty HOME; Ray starts, runs a task, and leaves
+    HOME as it found it (a bare ray.init writes ~/.ray/auth_token)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env.update(HOME=str(home), PYTHONPATH=str(ROOT))
+    code = (
+        "import ray\n"
+        "from qgmg import orchestrate as O\n"
+        "O.init_ray('local', num_cpus=1, object_store_gib=0.1)\n"
+        "print('task', ray.get(ray.remote(lambda: 41 + 1).remote()))\n"
+        "ray.shutdown()\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "task 42" in proc.stdout
+    assert sorted(str(p.relative_to(home)) for p in home.rglob("*")) == []

@@ -6,6 +6,8 @@ import argparse
 import dataclasses
 from typing import Any
 
+from qgmg.errors import UsageError
+
 
 def register(sub: Any) -> None:
     """Add the planning subcommands to the ``qgmg`` parser."""
@@ -51,7 +53,7 @@ def parse_omega(text: str | None, k: int):
     if text is None:
         return np.ones(k, dtype=np.int8)
     if len(text) != k or any(ch not in "01" for ch in text):
-        raise ValueError(f"--omega must be {k} digits 0/1 (e.g. {'1' * k}), got {text!r}")
+        raise UsageError(f"--omega must be {k} digits 0/1 (e.g. {'1' * k}), got {text!r}")
     return check_omega(np.array([int(ch) for ch in text], dtype=np.int8), k)
 
 
@@ -71,7 +73,7 @@ def show_episode(args: argparse.Namespace) -> int:
     cfg = from_arguments(args)
     kind = args.dynamics or ("gnn" if args.model else "oracle")
     if kind == "gnn" and not args.model:
-        raise ValueError("--dynamics gnn needs --model CKPT (a trained dynamics checkpoint)")
+        raise UsageError("--dynamics gnn needs --model CKPT (a trained dynamics checkpoint)")
     model = None
     if args.model:
         from qgmg.models.checkpoint import load_checkpoint

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from qgmg.errors import UsageError
+
 DEFAULT_LIMIT = 50  # rows printed by `qgmg query` unless --limit says otherwise
 
 
@@ -49,7 +51,7 @@ def info_command(args: argparse.Namespace) -> int:
     print(info_text(run))
     if not args.verify:
         if args.repair:
-            raise ValueError("--repair needs --verify")
+            raise UsageError("--repair needs --verify")
         return 0
     report = run.verify(repair=args.repair)
     print(f"\nverify: {report.checked} shards checked, {len(report.problems)} bad")
@@ -109,11 +111,11 @@ def query_command(args: argparse.Namespace) -> int:
     from qgmg.store.show import format_table, write_output
 
     if (args.sql is None) == (args.table is None):
-        raise ValueError("give either SQL or --table (not both, not neither)")
+        raise UsageError("give either SQL or --table (not both, not neither)")
     if args.sql is not None and (args.where or args.columns):
-        raise ValueError("--where and --columns go with --table; put them in the SQL instead")
+        raise UsageError("--where and --columns go with --table; put them in the SQL instead")
     if args.limit < 0:
-        raise ValueError(f"--limit must be >= 0, got {args.limit}")
+        raise UsageError(f"--limit must be >= 0, got {args.limit}")
     run = Run.open(args.run)
     if args.sql is not None:
         table = sql_query(run, args.sql)
@@ -135,7 +137,7 @@ def sql_query(run: Any, sql: str):
     try:
         import duckdb
     except ImportError:
-        raise ValueError(
+        raise UsageError(
             "SQL queries need DuckDB: pip install 'qgmg[query]' "
             "(or use --table T --where EXPR --columns a,b, which does not)"
         ) from None
@@ -147,9 +149,9 @@ def sql_query(run: Any, sql: str):
         try:
             rel = con.sql(sql)
         except duckdb.Error as e:
-            raise ValueError(f"query failed: {e}\n(tables: {', '.join(run.tables())})") from None
+            raise UsageError(f"query failed: {e}\n(tables: {', '.join(run.tables())})") from None
         if rel is None:
-            raise ValueError("the SQL returned no result; qgmg query answers SELECT statements")
+            raise UsageError("the SQL returned no result; qgmg query answers SELECT statements")
         return rel.to_arrow_table()
     finally:
         con.close()

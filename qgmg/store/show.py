@@ -11,6 +11,8 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from qgmg.errors import UsageError
+
 _MAX_CELL = 60
 
 
@@ -47,7 +49,7 @@ def write_output(table: pa.Table, path: str | Path) -> None:
     elif suffix == ".csv":
         pacsv.write_csv(_flatten_nested(table), path)
     else:
-        raise ValueError(f"--out {path}: expected a .csv or .parquet file name")
+        raise UsageError(f"--out {path}: expected a .csv or .parquet file name")
 
 
 def _flatten_nested(table: pa.Table) -> pa.Table:
