@@ -1,8 +1,23 @@
-"""Shared fixtures: Taichi initialised once per test process, small configs."""
+"""Shared fixtures: Taichi initialised once per test process, small configs.
+
+The suite writes nothing to the home directory: Taichi's kernel cache and matplotlib's font
+cache (``~/.cache`` by default) go to ``.pytest_cache/home-caches`` in the checkout, kept between
+runs so kernels stay compiled, and Taichi's version check (a network call at import that notes
+its answer in ``~/.cache/taichi``) is off. Set before any test module imports Taichi; Ray
+workers and subprocesses inherit them.
+"""
+
+import os
+from pathlib import Path
 
 import pytest
 
 from qgmg import config as C
+
+_CACHES = Path(__file__).resolve().parents[1] / ".pytest_cache" / "home-caches"
+os.environ.setdefault("XDG_CACHE_HOME", str(_CACHES))
+os.environ.setdefault("MPLCONFIGDIR", str(_CACHES / "matplotlib"))
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
 @pytest.fixture(scope="session")
