@@ -33,9 +33,15 @@ def state_from(record: dict[str, Any], prefix: str) -> State:
 
 
 def query_shard(
-    queries: list[Query], shard_id: str, split: dict[int, str], tree_id: int, like: State
+    queries: list[Query],
+    shard_id: str,
+    split: dict[int, str],
+    tree_id: int,
+    delta: float,
+    like: State,
 ) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
-    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test.
+    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test,
+    ``delta`` (``plan.delta``, m) is the displacement past which a particle counts as moved.
 
     Trajectories may yield no queries at all (every push unstable or still): then the shard is
     empty, its arrays shaped like the state ``like`` with no samples."""
@@ -54,7 +60,7 @@ def query_shard(
                 "query_class": [int(k) for k in q.query_class],
                 "query_class_label": q.label,
                 "target": int(q.target),
-                "moved_fraction": float((disp > 0).mean()),
+                "moved_fraction": float((disp > delta).mean()),  # eq. 1's moved particles
                 "max_displacement": float(disp.max()),
                 "split": split[int(q.trajectory_id)],
                 "array_shard": shard_id,

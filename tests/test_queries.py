@@ -186,7 +186,9 @@ def test_a_trajectory_that_yields_no_queries_is_an_empty_shard(world2, cfg, tmp_
     from qgmg.store import Run
 
     run = Run.create(str(tmp_path / "run"), C.to_dict(cfg), seed=SEED)
-    rows, arrays = records.query_shard([], "q00007", {7: "train"}, 0, world2.get_state())
+    rows, arrays = records.query_shard(
+        [], "q00007", {7: "train"}, 0, cfg.plan.delta, world2.get_state()
+    )
     assert rows == [] and arrays["s1_pos"].shape == (0, world2.n_particles, 3)
     run.write_arrays("queries", "q00007", arrays)
     run.write_rows("queries", "q00007", rows)
