@@ -5,27 +5,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-
-def component_labels(n: int, senders: np.ndarray, receivers: np.ndarray) -> np.ndarray:
-    """Connected-component label (its root node) of each of ``n`` nodes (union-find)."""
-    parent = np.arange(n)
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for a, b in zip(senders.tolist(), receivers.tolist(), strict=True):
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[ra] = rb
-    return np.array([find(i) for i in range(n)], dtype=np.int64)
+from qgmg.union_find import connected_components
 
 
 def n_components(n: int, senders: np.ndarray, receivers: np.ndarray) -> int:
     """Number of connected components of an undirected graph on ``n`` nodes."""
     return len(np.unique(component_labels(n, senders, receivers))) if n else 0
+
+
+def component_labels(n: int, senders: np.ndarray, receivers: np.ndarray) -> np.ndarray:
+    """Connected-component label (its smallest node) of each of ``n`` nodes."""
+    return connected_components(n, np.stack([senders, receivers], 1))
 
 
 def _symmetric(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

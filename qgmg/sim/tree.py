@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from qgmg.config import TreeConfig
+from qgmg.union_find import connected_components
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,23 +377,6 @@ def _edges(pos: np.ndarray, slice_of: np.ndarray, slices: _Slices, h: float, cfg
     if extra:
         pairs = np.concatenate([pairs, np.array(extra, dtype=np.int64)])
     return np.unique(pairs, axis=0).astype(np.int32)
-
-
-def connected_components(n: int, edges: np.ndarray) -> np.ndarray:
-    """Component label of each of ``n`` nodes under undirected ``edges`` (union-find)."""
-    root = np.arange(n)
-
-    def find(i: int) -> int:
-        while root[i] != i:
-            root[i] = root[root[i]]
-            i = root[i]
-        return i
-
-    for i, j in np.asarray(edges):
-        ri, rj = find(int(i)), find(int(j))
-        if ri != rj:
-            root[max(ri, rj)] = min(ri, rj)
-    return np.array([find(i) for i in range(n)])
 
 
 # --------------------------------------------------------------------------------------------
