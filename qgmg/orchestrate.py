@@ -8,12 +8,9 @@ the store) and return small metadata, so nothing large crosses the object store.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 import sys
 import time
-import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -308,15 +305,3 @@ def fan_out(
                 ray.kill(pool[actor], no_restart=False)
                 retry_or_fail(item_id, payload, f"timed out after {timeout_s:g} s", t0)
     return outcomes
-
-
-def error_record(exc: BaseException) -> str:
-    """A one-paragraph message for an application error (type, message, last frame)."""
-    tb = traceback.extract_tb(exc.__traceback__)
-    where = f" at {tb[-1].filename}:{tb[-1].lineno}" if tb else ""
-    return f"{type(exc).__name__}: {exc}{where}"
-
-
-def outcomes_json(outcomes: list[Outcome]) -> str:
-    """Outcomes as JSON lines (for failure logs in a run folder)."""
-    return "\n".join(json.dumps(dataclasses.asdict(o), default=str) for o in outcomes)
