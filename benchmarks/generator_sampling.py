@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from qgmg import config as C
-from qgmg.models.generator import ModelGenerator, Normaliser, QueryLayout
+from qgmg.models.generator import ModelGenerator
+from qgmg.models.query_graph import QueryLayout, QueryScales
 from qgmg.sim.tree import make_tree
 
 
@@ -38,8 +39,8 @@ def main() -> None:
     s1 = tree.rest + rng.normal(0, 0.002, tree.rest.shape).astype(np.float32)
     sg = s1 + rng.normal(0, 0.01, tree.rest.shape).astype(np.float32)
     ee = {"ee1": s1[0] + 0.05, "eeg": sg[0] + 0.05}  # an effector beside the tree
-    norm = Normaliser.fit(layout, layout.query_positions(s1, sg, **ee))
-    gen = ModelGenerator.create(layout, norm, cfg, device=args.device, seed=0)
+    scales = QueryScales.fit(layout, layout.query_positions(s1, sg, **ee))
+    gen = ModelGenerator.create(layout, scales, cfg, device=args.device, seed=0, inference=True)
     g = cfg.generator
     print(
         f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
@@ -60,7 +61,7 @@ def main() -> None:
     s1q, sgq = np.repeat(s1[None], q, 0), np.repeat(sg[None], q, 0)
     eeq = {k: np.repeat(v[None], q, 0) for k, v in ee.items()}
     start = time.perf_counter()
-    gen.sample_queries(s1q, sgq, 1, seed=0, **eeq)
+    gen.sample_positions(layout.query_positions(s1q, sgq, **eeq), 1, seed=0)
     print(f"  {q} queries x n=1 in one flat batch: {(time.perf_counter() - start) * 1e3:8.1f} ms")
 
 

@@ -62,6 +62,11 @@ def _interleaved_min(fns, repeats: int) -> list[float]:
     return best
 
 
+def _one_rollout_per_omega(dyn, state, omegas: np.ndarray, actions: torch.Tensor) -> list:
+    """What ``rollout_omegas`` batches, done without batching: one ``rollout`` per omega."""
+    return [dyn.rollout(state, om, actions.unsqueeze(0)).positions[0, -1] for om in omegas]
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     """Run both benchmarks and print their figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -77,7 +82,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cfg = C.from_arguments(args)
 
     from qgmg.graph import make_resolution
-    from qgmg.optimize.stage1 import gnn_rollout_omegas, sequential_rollout_omegas, stage1
+    from qgmg.optimize.stage1 import stage1
     from qgmg.optimize.stage2 import stage2
     from qgmg.planning.episode import run_episode
     from qgmg.sim.runtime import init_taichi
@@ -102,13 +107,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     pop = cfg.stage1.popsize
     omegas = rng.integers(0, 2, size=(pop, k)).astype(np.int8)
     acts = torch.from_numpy(q0.actions)
-    gnn_rollout_omegas(dyn, q0.s1, omegas[:2], acts[:2])  # warm-up (allocator, topologies)
-    sequential_rollout_omegas(dyn, q0.s1, omegas[:2], acts[:2])
+    dyn.rollout_omegas(q0.s1, omegas[:2], acts[:2])  # warm-up (allocator, topologies)
+    _one_rollout_per_omega(dyn, q0.s1, omegas[:2], acts[:2])
     chunk = cfg.stage1.batch_graphs
     t_batched, t_seq = _interleaved_min(
         [
-            lambda: gnn_rollout_omegas(dyn, q0.s1, omegas, acts, chunk),
-            lambda: sequential_rollout_omegas(dyn, q0.s1, omegas, acts),
+            lambda: dyn.rollout_omegas(q0.s1, omegas, acts, chunk),
+            lambda: _one_rollout_per_omega(dyn, q0.s1, omegas, acts),
         ],
         args.repeats,
     )

@@ -24,9 +24,8 @@ def _setup(out: str, n_queries: int, preset: str):
 
     from qgmg import config as C
     from qgmg import pipeline as P
-    from qgmg.models.checkpoint import save_checkpoint
-    from qgmg.models.dynamics import DynamicsModel
-    from qgmg.workers import DYNAMICS_CKPT
+    from qgmg.models.checkpoint import DYNAMICS_CKPT
+    from qgmg.models.dynamics import DynamicsModel, save_dynamics
 
     trajectories = max(2, int(np.ceil(n_queries / 3)) + 1)
     cfg = C.preset(preset, {"queries.n_trajectories": trajectories, "stage2.max_iterations": 3})
@@ -35,7 +34,7 @@ def _setup(out: str, n_queries: int, preset: str):
     P.run_stages(ctx, ["queries"])
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, cfg.tree.n_segments)
-    save_checkpoint(run.path(DYNAMICS_CKPT), model, cfg)
+    save_dynamics(run.path(DYNAMICS_CKPT), model, cfg)
     ids = P._query_ids(run, "train")[:n_queries]
     return cfg, run, ids
 

@@ -107,11 +107,25 @@ def headline(cost: dict, time_: dict, cfg: C.Config) -> dict[str, Any]:
         cf = np.array([cost["full"][k] for k in q])
         cm = np.array([cost["minimal"][k] for k in q])
         ratio = float(cm.mean() / cf.mean()) if cf.mean() > 0 else math.inf
-        lo, _ = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
+        ci = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
         out["minimal_over_full_cost"] = ratio
-        out["minimal_minus_full_ci"] = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
-        out["resolution_matters"] = bool(ratio >= cfg.eval.matters_ratio and lo > 0)
+        out["minimal_minus_full_ci"] = ci
+        out["resolution_matters"] = bool(ratio >= cfg.eval.matters_ratio and ci[0] > 0)
     return out
+
+
+def mode_baseline(omega_star: np.ndarray) -> np.ndarray:
+    """The most frequent row of ω* (N, K) as (K,) int8; ties go to the fewest full segments, then
+    the lexicographically smallest ω (the cheaper model first, and always the same answer)."""
+    arr = np.asarray(omega_star)
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"omega_star must be a non-empty (N, K) array, got shape {arr.shape}")
+    if not np.isin(arr, (0, 1)).all():
+        raise ValueError("omega_star must hold only 0/1 values")
+    rows, counts = np.unique(arr.astype(np.int8), axis=0, return_counts=True)
+    # np.unique sorts rows lexicographically; lexsort keys: last is primary.
+    order = np.lexsort((np.arange(len(rows)), rows.sum(1), -counts))
+    return rows[order[0]].astype(np.int8)
 
 
 def class_frequencies(
@@ -129,9 +143,9 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
 
     ``labels`` are the classes of the training view's rows, in its order.
     """
+    from qgmg.models.checkpoint import GENERATOR_CKPT
     from qgmg.models.generator import ModelGenerator
     from qgmg.trainers import generator_data
-    from qgmg.workers import GENERATOR_CKPT
 
     path = Path(run.path(GENERATOR_CKPT, mkdir=False))
     if not path.exists():
@@ -143,14 +157,10 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
     omegas, labs = [], []
     for c0 in range(0, len(pick), 16):  # 16 queries' samples denoised as one flat batch
         chunk = pick[c0 : c0 + 16]
-        samples, _s = gen.sample_queries(
-            data.s1[chunk],
-            data.sg[chunk],
-            cfg.eval.class_samples,
-            ee1=data.ee1[chunk],
-            eeg=data.eeg[chunk],
-            seed=cfg.seed + c0,
+        positions = gen.layout.query_positions(
+            data.s1[chunk], data.sg[chunk], data.ee1[chunk], data.eeg[chunk]
         )
+        samples = gen.sample_positions(positions, cfg.eval.class_samples, seed=cfg.seed + c0)
         for i, smp in zip(chunk, samples, strict=True):
             omegas.extend(smp.tolist())
             labs.extend([labels[i]] * len(smp))

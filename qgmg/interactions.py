@@ -17,11 +17,8 @@ import numpy as np
 
 from qgmg.config import Config, InteractionsConfig, SimConfig
 from qgmg.graph import Resolution
+from qgmg.models.interaction_data import KEYS
 from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z, standoff, turn, unit
-
-# Layout version of the arrays below (saved with every model trained on them).
-SCHEMA_VERSION = 1
-KEYS = ("particles", "pos", "vel_hist0", "ee_pos", "ee_hist0", "actions", "omega")
 
 
 def plan_push(
@@ -134,29 +131,3 @@ def collect_interactions(
     out["n_unstable"] = np.array(n_unstable, dtype=np.int64)
     out["n_no_start"] = np.array(n_no_start, dtype=np.int64)
     return out
-
-
-def check_shard(arrays: dict[str, np.ndarray]) -> tuple[int, int]:
-    """Validate a shard's keys and shapes; returns (trajectories N, steps T)."""
-    missing = [k for k in KEYS if k not in arrays]
-    if missing:
-        raise ValueError(f"interaction shard is missing arrays {missing}; expected {list(KEYS)}")
-    pos = arrays["pos"]
-    if pos.ndim != 4 or pos.shape[3] != 3:
-        raise ValueError(f"shard pos must be (N, T+1, M, 3), got {pos.shape}")
-    n, t1, m, _ = pos.shape
-    t, h = t1 - 1, arrays["ee_hist0"].shape[1] if arrays["ee_hist0"].ndim == 3 else -1
-    expected = {
-        "particles": (m,),
-        "vel_hist0": (n, m, h, 3),
-        "ee_pos": (n, t1, 3),
-        "ee_hist0": (n, h, 3),
-        "actions": (n, t, 3),
-    }
-    for k, shape in expected.items():
-        if arrays[k].shape != shape:
-            raise ValueError(f"shard {k} has shape {arrays[k].shape}; expected {shape}")
-    om = arrays["omega"]
-    if om.ndim != 3 or om.shape[:2] != (n, t):
-        raise ValueError(f"shard omega must be (N, T, K) = ({n}, {t}, K), got {om.shape}")
-    return n, t

@@ -352,7 +352,7 @@ def _run_trainer(ctx: Context, fn_name: str) -> dict:
 
 def stage_train_dynamics(ctx: Context) -> dict:
     """Train the GNN dynamics model on the stored interactions."""
-    from qgmg.workers import DYNAMICS_CKPT
+    from qgmg.models.checkpoint import DYNAMICS_CKPT
 
     summary = _run_trainer(ctx, "train_dynamics")
     return _finish(ctx, "train_dynamics", summary, files=[DYNAMICS_CKPT])
@@ -360,7 +360,7 @@ def stage_train_dynamics(ctx: Context) -> dict:
 
 def stage_train_generator(ctx: Context) -> dict:
     """Train the diffusion model generator on queries joined with stage-2 omega*."""
-    from qgmg.workers import GENERATOR_CKPT
+    from qgmg.models.checkpoint import GENERATOR_CKPT
 
     summary = _run_trainer(ctx, "train_generator")
     return _finish(ctx, "train_generator", summary, files=[GENERATOR_CKPT])
@@ -369,7 +369,7 @@ def stage_train_generator(ctx: Context) -> dict:
 def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
     """The methods whose omega is the same for every query: ``full``, ``minimal`` and ``mode``
     (the most frequent training omega*; all ones before any stage-2 row exists)."""
-    from qgmg.models.generator import mode_baseline
+    from qgmg.evaluate import mode_baseline
 
     # Only training queries have stage-2 rows, so the view is the training data.
     stars = run.training_view().column("omega_star").to_pylist()

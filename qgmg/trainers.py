@@ -1,7 +1,8 @@
 """The two trainers over a stored run: dynamics (on interactions) and generator (on omega*).
 
-Each reads what it needs through the store, trains with the model's own library (checkpoints,
-resume, early stopping, pictures in ``models/<name>/``) and returns a JSON-able summary.
+Each reads what it needs through the store, trains with the one trainer skeleton
+(``qgmg.models.training``: checkpoints, resume, early stopping, pictures in ``models/<name>/``) on
+the device it is given, and returns the same JSON-able summary.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from qgmg import config as C
+from qgmg.models.training import TrainResult
 from qgmg.store import Run
 
 
@@ -21,9 +23,24 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
             out[k] = _jsonable(v)
         elif isinstance(v, (np.floating, np.integer)):
             out[k] = v.item()
-        elif isinstance(v, (int, float, str, bool)) or v is None:
+        elif isinstance(v, (int, float, str, bool, list)) or v is None:
             out[k] = v
     return out
+
+
+def summary(res: TrainResult, device: str, **inputs: int) -> dict[str, Any]:
+    """A trainer's JSON-able summary: what it read (``inputs``), how training went, its figures."""
+    return {
+        **inputs,
+        "epochs": res.epochs,
+        "best_epoch": res.best_epoch,
+        "best_val": float(res.best_val),
+        "stopped_early": bool(res.stopped_early),
+        "resumed": bool(res.resumed),
+        "seconds": float(res.seconds),
+        "metrics": _jsonable(res.metrics),
+        "device": device,
+    }
 
 
 def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
@@ -38,16 +55,9 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
     def shards():
         return (run.read_arrays("interactions", sid) for sid in shard_ids)
 
-    res = train(shards, make_tree(cfg.tree), cfg, run.path("models/dynamics"), progress=True)
-    return {
-        "shards": len(shard_ids),
-        "epochs": res.epochs,
-        "best_epoch": res.best_epoch,
-        "best_val_loss": float(res.best_val_loss),
-        "stopped_early": bool(res.stopped_early),
-        "metrics": _jsonable(res.metrics),
-        "device": device,
-    }
+    out = run.path("models/dynamics")
+    res = train(shards, make_tree(cfg.tree), cfg, out, device=device, progress=True)
+    return summary(res, device, shards=len(shard_ids))
 
 
 def generator_data(run: Run):
@@ -88,16 +98,6 @@ def train_generator(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, A
     from qgmg.sim.tree import make_tree
 
     data = generator_data(run)
-    res = train(
-        data, make_tree(cfg.tree), cfg, run.path("models/generator"), device=device, progress=True
-    )
-    return {
-        "examples": int(len(data.omega_star)),
-        "n_train": res.n_train,
-        "n_val": res.n_val,
-        "best_epoch": res.best_epoch,
-        "best_val": float(res.best_val),
-        "stopped_early": bool(res.stopped_early),
-        "seconds": float(res.seconds),
-        "device": device,
-    }
+    out = run.path("models/generator")
+    res = train(data, make_tree(cfg.tree), cfg, out, device=device, progress=True)
+    return summary(res, device, examples=len(data))

@@ -17,10 +17,8 @@ import numpy as np
 
 from qgmg import config as C
 from qgmg import records, seeds
-
-DYNAMICS_CKPT = "models/dynamics/best.pt"
-GENERATOR_CKPT = "models/generator/best.pt"
-FAULT_ENV = "QGMG_FAULT_DIR"  # tests: a folder of one-shot fault markers (see _maybe_fail)
+from qgmg.faults import item_fault
+from qgmg.models.checkpoint import DYNAMICS_CKPT, GENERATOR_CKPT
 
 
 class Worker:
@@ -66,11 +64,10 @@ class Worker:
 
     def dynamics(self):
         """The trained GNN behind the planner's Dynamics interface."""
-        from qgmg.models.checkpoint import load_checkpoint
-        from qgmg.models.dynamics import GNNDynamics
+        from qgmg.models.dynamics import GNNDynamics, load_dynamics
 
         def load(path: Path):
-            model, _cfg, _meta = load_checkpoint(path)
+            model, _cfg, _meta = load_dynamics(path)
             return GNNDynamics(model, self.resolution, self.cfg.sim, self.tree, device=self.device)
 
         return self._load("dynamics", DYNAMICS_CKPT, load)
@@ -95,7 +92,7 @@ class Worker:
 
         t0 = time.perf_counter()
         sid = payload["shard_id"]
-        _maybe_fail(sid)
+        item_fault(sid)
         world = self.world(payload["batch"])
         rng = seeds.rng(self.run.seed, "interactions", sid)
         arrays = collect_interactions(world, self.resolution, self.cfg, rng, payload["n"])
@@ -119,7 +116,7 @@ class Worker:
         from qgmg.queries import sample_queries
 
         sid = payload["shard_id"]
-        _maybe_fail(sid)
+        item_fault(sid)
         ids = payload["trajectory_ids"]
         world = self.world(len(ids))
         sample = sample_queries(world, self.cfg, self.run.seed, ids)
@@ -140,7 +137,7 @@ class Worker:
         from qgmg.optimize.stage1 import stage1
 
         qid = payload["query_id"]
-        _maybe_fail(qid)
+        item_fault(qid)
         query = records.query_from(self.run.load_query(qid))
         res = stage1(query, self.dynamics(), self.cfg, seeds.derive(self.run.seed, "stage1", qid))
         self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
@@ -152,7 +149,7 @@ class Worker:
         from qgmg.planning.episode import run_episode
 
         qid = payload["query_id"]
-        _maybe_fail(qid)
+        item_fault(qid)
         query = records.query_from(self.run.load_query(qid))
         prior = np.asarray(payload["omega_prior"], np.int8)
         world, dyn = self.world(1), self.dynamics()
@@ -211,7 +208,7 @@ class Worker:
         """One evaluation episode: a held-out query planned with one method's omega."""
         qid, method = payload["query_id"], payload["method"]
         sid = f"{qid}--{method}"
-        _maybe_fail(sid)
+        item_fault(sid)
         query = records.query_from(self.run.load_query(qid))
         omega, ep = self.episode(query, method, payload["omega"])
         self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
@@ -247,20 +244,3 @@ class Worker:
                     for m in (method, *also)
                 ]
         return rows
-
-
-def _maybe_fail(item_id: str) -> None:
-    """Fault injection for tests: die (``os._exit``) or raise once for a marked item.
-
-    A file ``<QGMG_FAULT_DIR>/die-<item>`` makes the first attempt at that item kill its worker
-    process; ``raise-<item>`` makes every attempt raise. Unset in normal runs: a no-op.
-    """
-    root = os.environ.get(FAULT_ENV)
-    if not root:
-        return
-    die, fail = Path(root) / f"die-{item_id}", Path(root) / f"raise-{item_id}"
-    if die.exists():
-        die.unlink()
-        os._exit(17)
-    if fail.exists():
-        raise RuntimeError(f"injected failure for {item_id}")

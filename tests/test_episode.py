@@ -167,8 +167,7 @@ def test_gnn_closed_loop_runs_end_to_end(setup):
 
 
 def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
-    from qgmg.models.checkpoint import save_checkpoint
-    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.dynamics import DynamicsModel, save_dynamics
     from qgmg.planning import commands
 
     parser = argparse.ArgumentParser()
@@ -183,7 +182,7 @@ def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
 
     cfg = C.preset("tiny")  # an untrained checkpoint is enough to drive the --model path
     k = cfg.tree.n_segments
-    ckpt = save_checkpoint(tmp_path / "m.pt", DynamicsModel(cfg.model, cfg.graph, k), cfg)
+    ckpt = save_dynamics(tmp_path / "m.pt", DynamicsModel(cfg.model, cfg.graph, k), cfg)
     out.unlink()
     args = parser.parse_args([*argv, "--model", str(ckpt), "--omega", "0" * k])
     assert args.func(args) == 0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from qgmg import config as C
-from qgmg.evaluate import bootstrap_ci, headline, paired, shared_episodes
+from qgmg.evaluate import bootstrap_ci, headline, mode_baseline, paired, shared_episodes
 
 
 def _rows(costs: dict[str, list[float]], times: dict[str, list[float]]) -> list[dict]:
@@ -60,3 +60,19 @@ def test_shared_episodes_names_methods_whose_rows_all_point_at_a_twin():
     assert shared_episodes(rows) == {"mode": "minimal"}
     rows[4]["traj_shard"] = "q2--mode"  # one query ran mode's own episode: not shared
     assert shared_episodes(rows) == {}
+
+
+def test_mode_baseline_picks_most_frequent_with_deterministic_ties():
+    om = np.array([[1, 0, 1], [0, 1, 0], [1, 0, 1], [0, 0, 1]])
+    assert mode_baseline(om).tolist() == [1, 0, 1]
+    assert mode_baseline(om).dtype == np.int8
+    # Tie between [1,1,0] and [0,0,1] (two each): the one with fewer full segments wins,
+    # then the lexicographically smaller one; row order does not matter.
+    tie = np.array([[1, 1, 0], [0, 0, 1], [1, 1, 0], [0, 0, 1]])
+    assert mode_baseline(tie).tolist() == [0, 0, 1]
+    assert mode_baseline(tie[::-1]).tolist() == [0, 0, 1]
+    assert mode_baseline(np.array([[0, 1], [1, 0]])).tolist() == [0, 1]
+    with pytest.raises(ValueError, match=r"\(N, K\)"):
+        mode_baseline(np.zeros(3))
+    with pytest.raises(ValueError, match="0/1"):
+        mode_baseline(np.array([[2, 0]]))

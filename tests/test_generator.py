@@ -11,22 +11,23 @@ import torch
 from torch import nn
 
 from qgmg import config as C
+from qgmg.evaluate import mode_baseline
 from qgmg.graph import GraphBuilder, make_resolution
-from qgmg.models.generator import (
-    EDGE_BACKWARD,
-    EDGE_FORWARD,
-    EDGE_WITHIN,
-    BatchBuilder,
-    EpsilonTheta,
-    ModelGenerator,
-    Normaliser,
-    QueryLayout,
+from qgmg.models.diffusion import (
     cosine_schedule,
-    mode_baseline,
     posterior_step,
     q_sample,
     timestep_embedding,
     to_signed,
+)
+from qgmg.models.generator import EpsilonTheta, ModelGenerator
+from qgmg.models.query_graph import (
+    EDGE_BACKWARD,
+    EDGE_FORWARD,
+    EDGE_WITHIN,
+    BatchBuilder,
+    QueryLayout,
+    QueryScales,
 )
 from qgmg.models.train_generator import GeneratorData, split_indices, train_generator
 from qgmg.sim.tree import make_tree
@@ -172,8 +173,8 @@ def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
     cfg = C.preset("tiny", {"generator.diffusion_steps": 100})
     omega = np.array([1, 0, 0, 1, 1, 0, 1, 0], np.int8)
     s1, sg, ee1, eeg = _queries(tree, 1, 3, [[3]])
-    norm = Normaliser.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
-    gen = ModelGenerator.create(layout, norm, cfg)
+    scales = QueryScales.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
+    gen = ModelGenerator.create(layout, scales, cfg)
     gen.net = _Oracle(to_signed(omega), gen.schedule)
     samples, seconds = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0)
     assert samples.dtype == np.int8 and samples.shape == (16, 8)
@@ -187,22 +188,6 @@ def test_timestep_embedding_is_distinct_per_step():
     assert float(d.min()) > 1e-3
     with pytest.raises(ValueError, match="even"):
         timestep_embedding(torch.arange(3), 7)
-
-
-def test_mode_baseline_picks_most_frequent_with_deterministic_ties():
-    om = np.array([[1, 0, 1], [0, 1, 0], [1, 0, 1], [0, 0, 1]])
-    assert mode_baseline(om).tolist() == [1, 0, 1]
-    assert mode_baseline(om).dtype == np.int8
-    # Tie between [1,1,0] and [0,0,1] (two each): the one with fewer full segments wins,
-    # then the lexicographically smaller one; row order does not matter.
-    tie = np.array([[1, 1, 0], [0, 0, 1], [1, 1, 0], [0, 0, 1]])
-    assert mode_baseline(tie).tolist() == [0, 0, 1]
-    assert mode_baseline(tie[::-1]).tolist() == [0, 0, 1]
-    assert mode_baseline(np.array([[0, 1], [1, 0]])).tolist() == [0, 1]
-    with pytest.raises(ValueError, match=r"\(N, K\)"):
-        mode_baseline(np.zeros(3))
-    with pytest.raises(ValueError, match="0/1"):
-        mode_baseline(np.array([[2, 0]]))
 
 
 # ---- z_{1-G} and ε_θ -----------------------------------------------------------------------
@@ -245,13 +230,13 @@ def test_query_layout_is_buildgraph_full_resolution_plus_twin_and_effector_edges
 
 def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
     pos = layout.query_positions(*_queries(tree, 2, 3, [[2], [5]]))
-    norm = Normaliser.fit(layout, pos)
-    nodes = BatchBuilder(layout, norm).build(pos).static_nodes.reshape(2, layout.n_nodes, -1)
+    scales = QueryScales.fit(layout, pos)
+    nodes = BatchBuilder(layout, scales).build(pos).static_nodes.reshape(2, layout.n_nodes, -1)
     off, near = nodes[..., -4:-1].numpy(), nodes[..., -1].numpy()
     v = layout.n_vertices
     for state, ee_row in ((0, 2 * v), (1, 2 * v + 1)):
         rows = slice(state * v, (state + 1) * v)
-        want = (pos[:, ee_row, None] - pos[:, rows]) / norm.pos_scale
+        want = (pos[:, ee_row, None] - pos[:, rows]) / scales.pos_scale
         np.testing.assert_allclose(off[:, rows], want, rtol=1e-5, atol=1e-6)
         # Proximity falls with distance: the nearest vertex has the largest.
         d = np.linalg.norm(pos[:, rows] - pos[:, ee_row, None], axis=-1)
@@ -263,7 +248,7 @@ def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
 def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
     cfg = C.preset("tiny")
     pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
-    gen = ModelGenerator.create(layout, Normaliser.fit(layout, pos), cfg, seed=0)
+    gen = ModelGenerator.create(layout, QueryScales.fit(layout, pos), cfg, seed=0)
     x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
     t = torch.tensor([1, 7, 20])
     with torch.no_grad():
@@ -305,8 +290,9 @@ def trained(tree, tmp_path_factory):
 def test_generator_learns_which_segments_move(tree, trained):
     cfg, data, out, result = trained
     test = _multiclass(tree, 40, seed=1234)
-    samples, seconds = result.generator.sample_queries(
-        test.s1, test.sg, 1, ee1=test.ee1, eeg=test.eeg, seed=0
+    gen = result.model
+    samples = gen.sample_positions(
+        gen.layout.query_positions(test.s1, test.sg, test.ee1, test.eeg), 1, seed=0
     )
     exact = (samples[:, 0] == test.omega_star).all(1).mean()
     mode = mode_baseline(data.omega_star)
@@ -314,10 +300,10 @@ def test_generator_learns_which_segments_move(tree, trained):
     assert exact >= 0.9, f"generator exact-match {exact:.3f} on held-out queries"
     assert mode_exact <= exact - 0.5, f"mode baseline {mode_exact:.3f} vs generator {exact:.3f}"
     h = result.history
-    assert h[result.best_epoch - 1]["val"] < 0.5 * h[0]["val"]
-    assert result.n_val == 20 and result.n_train == 180
+    assert h[result.best_epoch - 1]["val_loss"] < 0.5 * h[0]["val_loss"]
+    assert result.metrics == {"n_val": 20, "n_train": 180}
     assert (out / "best.pt").exists() and (out / "last.pt").exists()
-    assert (out / "generator_loss.png").stat().st_size > 1000
+    assert result.loss_png == out / "loss.png" and result.loss_png.stat().st_size > 1000
 
 
 def test_generator_reads_where_the_effector_starts(tree, tmp_path):
@@ -332,8 +318,9 @@ def test_generator_reads_where_the_effector_starts(tree, tmp_path):
     om[np.arange(n + m), segs] = 1
     data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om[:n], segs[:n])
     result = train_generator(data, tree, cfg, tmp_path, progress=False)
-    samples, _ = result.generator.sample_queries(
-        s1[n:], sg[n:], 1, ee1=ee1[n:], eeg=eeg[n:], seed=0
+    gen = result.model
+    samples = gen.sample_positions(
+        gen.layout.query_positions(s1[n:], sg[n:], ee1[n:], eeg[n:]), 1, 0
     )
     exact = (samples[:, 0] == om[n:]).all(1).mean()
     assert exact >= 0.8, f"exact-match {exact:.3f} from the effector's position alone"
@@ -342,15 +329,16 @@ def test_generator_reads_where_the_effector_starts(tree, tmp_path):
 def test_checkpoint_round_trip(tree, trained):
     cfg, data, out, result = trained
     loaded = ModelGenerator.load(out / "best.pt")
-    assert loaded.cfg == cfg and loaded.norm == result.generator.norm
-    assert np.array_equal(loaded.layout.mesh_senders, result.generator.layout.mesh_senders)
-    for k, v in result.generator.net.state_dict().items():
+    assert loaded.cfg == cfg and loaded.scales == result.model.scales
+    assert np.array_equal(loaded.layout.mesh_senders, result.model.layout.mesh_senders)
+    for k, v in result.model.net.state_dict().items():
         torch.testing.assert_close(loaded.net.state_dict()[k], v, atol=0, rtol=0)
     a, _ = loaded.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
-    b, _ = result.generator.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    b, _ = result.model.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
     assert np.array_equal(a, b)
     blob = torch.load(out / "best.pt", weights_only=True)
-    assert blob["format_version"] == 3 and blob["data_schema_version"] == 1
+    assert blob["format_version"] == 4 and blob["data_schema_version"] == 1
+    assert blob["meta"]["epoch"] == result.best_epoch and "resume" not in blob
     assert C.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
     torch.save(blob, out / "future.pt")
@@ -367,12 +355,14 @@ def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained
     other = GeneratorData(data.s1, data.sg, data.ee1, data.eeg, 1 - data.omega_star, data.labels)
     with pytest.raises(ValueError, match="other examples"):
         train_generator(other, tree, cfg, out, progress=False)
-    # A checkpoint from before the effector node features cannot be resumed by this code.
+    with pytest.raises(ValueError, match="seed 0, not 5"):
+        train_generator(data, tree, C.override(cfg, {"seed": 5}), out, progress=False)
+    # A checkpoint of an older layout cannot be resumed by this code.
     old = tmp_path_factory.mktemp("old-generator")
     blob = torch.load(out / "last.pt", weights_only=True)
-    blob["format_version"] = 2
+    blob["format_version"] = 3
     torch.save(blob, old / "last.pt")
-    with pytest.raises(ValueError, match="format_version 2; this code writes 3"):
+    with pytest.raises(ValueError, match="format_version 3; this code writes 4"):
         train_generator(data, tree, cfg, old, progress=False)
 
 
@@ -386,8 +376,8 @@ def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
     resumed = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
     assert resumed.resumed and len(resumed.history) == 3
     for h_a, h_b in zip(straight.history, resumed.history, strict=True):
-        assert h_a["train"] == pytest.approx(h_b["train"], rel=1e-6)
-        assert h_a["val"] == pytest.approx(h_b["val"], rel=1e-6)
+        assert h_a["train_loss"] == pytest.approx(h_b["train_loss"], rel=1e-6)
+        assert h_a["val_loss"] == pytest.approx(h_b["val_loss"], rel=1e-6)
     again = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
     assert len(again.history) == 3  # nothing left to do: no new epoch
 
@@ -403,7 +393,7 @@ def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
     om = np.stack([a if i % 2 == 0 else b for i in range(n)])
     data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om)
     result = train_generator(data, tree, cfg, tmp_path, progress=False)
-    samples, _ = result.generator.sample(s1[n], sg[n], 100, ee1=ee1[n], eeg=eeg[n], seed=0)
+    samples, _ = result.model.sample(s1[n], sg[n], 100, ee1=ee1[n], eeg=eeg[n], seed=0)
     frac_a = (samples == a).all(1).mean()
     frac_b = (samples == b).all(1).mean()
     assert 0.3 <= frac_a <= 0.7 and 0.3 <= frac_b <= 0.7, (frac_a, frac_b)
@@ -415,7 +405,7 @@ def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
 
 def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
     _, data, _, result = trained
-    gen = result.generator
+    gen = result.model
     p = tree.n_particles
     ee = _ee(data, 0)
     with pytest.raises(ValueError, match=f"P = {p}"):
@@ -425,7 +415,7 @@ def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
     with pytest.raises(ValueError, match="one query"):
         gen.sample(data.s1[:2], data.sg[:2], 2, **_ee(data, slice(0, 2)))
     with pytest.raises(ValueError, match="same number of queries"):
-        gen.sample_queries(data.s1[:2], data.sg[:3], 2, **_ee(data, slice(0, 2)))
+        gen.layout.query_positions(data.s1[:2], data.sg[:3], data.ee1[:2], data.eeg[:2])
     with pytest.raises(ValueError, match="n must be"):
         gen.sample(data.s1[0], data.sg[0], 0, **ee)
     bad = data.s1[0].copy()

@@ -112,15 +112,30 @@ def test_flops_grow_linearly_with_graph_size():
     assert f2 == 2 * f1 and f1 > 0
 
 
-def test_fused_inference_path_matches_training_path():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fused_inference_path_matches_the_plain_path(dtype):
+    from qgmg.models import gnn
+
+    if not gnn.fused_linear_available():
+        pytest.skip("this torch build has no oneDNN fused linear")
     rng = np.random.default_rng(4)
-    net = _net(global_in=2)
+    plain = _net(global_in=2).to(dtype)
+    fused = _net(global_in=2).to(dtype)
+    assert fused.use_fused_kernels() and not plain.use_fused_kernels(False)
     nodes, edges, s, r = _random_graph(rng, 40, 120, 5, 4)
     glob, ng = torch.randn(1, 2), torch.zeros(40, dtype=torch.long)
-    train_out = net(nodes, edges, s, r, glob, ng)  # grad enabled: plain ops
+    args = (nodes.to(dtype), edges.to(dtype), s, r, glob.to(dtype), ng)
+    train_out = plain(*args)  # grad enabled: the plain path trains
     with torch.inference_mode():
-        fast = net(nodes, edges, s, r, glob, ng)  # fused oneDNN linear+ReLU where available
-    torch.testing.assert_close(fast, train_out.detach(), atol=1e-5, rtol=1e-5)
+        fast = fused(*args)
+        slow = plain(*args)
+    tol = 1e-5 if dtype == torch.float32 else 3e-2
+    torch.testing.assert_close(fast.float(), slow.float(), atol=tol, rtol=tol)
+    torch.testing.assert_close(slow, train_out.detach(), atol=0, rtol=0)
+    # the choice is made once, on the modules: every hidden layer took it
+    mlps = [m for m in fused.modules() if isinstance(m, gnn.MLP)]
+    assert mlps and all(m.linear is gnn.fused_linear for m in mlps)
+    assert all(m.linear is gnn.plain_linear for m in plain.modules() if isinstance(m, gnn.MLP))
 
 
 def test_global_update_reaches_across_the_graph_in_one_step():
@@ -274,8 +289,13 @@ def test_rollout_rejects_bad_input(tiny):
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
-    from qgmg.models import checkpoint as ck
-    from qgmg.models.dynamics import GNNDynamics, RunningStats
+    from qgmg.models.dynamics import (
+        DYNAMICS_FORMAT,
+        GNNDynamics,
+        RunningStats,
+        load_dynamics,
+        save_dynamics,
+    )
 
     cfg, tree, res = tiny
     model = _dyn_model(cfg, tree, seed=5)
@@ -286,8 +306,8 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
         rs.add(rng.normal(0.1, 0.5, (50, norm.mean.numel())))
         stats.append(rs)
     model.set_stats(*stats)
-    path = ck.save_checkpoint(tmp_path / "m.pt", model, cfg, meta={"epoch": 3})
-    loaded, cfg2, meta = ck.load_checkpoint(path)
+    path = save_dynamics(tmp_path / "m.pt", model, cfg, meta={"epoch": 3})
+    loaded, cfg2, meta = load_dynamics(path)
     assert cfg2 == cfg and meta == {"epoch": 3}
     torch.testing.assert_close(loaded.target_norm.std, model.target_norm.std, atol=0, rtol=0)
     state = _state(tree, cfg, _near_branch(tree, cfg))
@@ -298,12 +318,45 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
     assert torch.equal(a.positions, b.positions)
     # the file holds only tensors and plain data: it loads with weights_only
     blob = torch.load(path, weights_only=True)
-    assert blob["data_schema_version"] == ck.DATA_SCHEMA_VERSION
+    assert blob["data_schema_version"] == DYNAMICS_FORMAT.data_schema
+    assert blob["format_version"] == DYNAMICS_FORMAT.version == 2
+    assert blob["model"] == {"n_segments": 8} and "resume" not in blob
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
-        ck.load_checkpoint(tmp_path / "bad.pt")
+        load_dynamics(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="config sections"):
-        ck.save_checkpoint(tmp_path / "x.pt", model, _override(cfg, "model.latent=8"))
+        save_dynamics(tmp_path / "x.pt", model, _override(cfg, "model.latent=8"))
+    future = dict(blob, format_version=99)
+    torch.save(future, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="format_version 99; this code reads 2"):
+        load_dynamics(tmp_path / "future.pt")
+
+
+def test_a_version_1_dynamics_checkpoint_still_loads(tiny, tmp_path):
+    # Version 1 (before the shared checkpoint layout) kept K at the top level and meta as JSON;
+    # its weights are the same, so runs trained before still plan.
+    import json
+
+    from qgmg import config as C
+    from qgmg.models.dynamics import load_dynamics
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree, seed=6)
+    v1 = {
+        "format": "qgmg.dynamics",
+        "format_version": 1,
+        "data_schema_version": 1,
+        "config": C.dumps(cfg),
+        "n_segments": 8,
+        "state_dict": model.state_dict(),
+        "meta": json.dumps({"epoch": 4, "val_loss": 0.5}),
+        "extra": {},
+    }
+    torch.save(v1, tmp_path / "v1.pt")
+    loaded, cfg2, meta = load_dynamics(tmp_path / "v1.pt")
+    assert cfg2 == cfg and meta == {"epoch": 4, "val_loss": 0.5}
+    for k, v in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)
 
 
 def _override(cfg, item):
@@ -312,8 +365,8 @@ def _override(cfg, item):
     return C.override(cfg, [item])
 
 
-def test_running_stats_and_normalizer():
-    from qgmg.models.dynamics import Normalizer, RunningStats
+def test_running_stats_and_standardiser():
+    from qgmg.models.dynamics import RunningStats, Standardiser
 
     rng = np.random.default_rng(0)
     x = rng.normal([1.0, -2.0], [0.5, 3.0], (4000, 2))
@@ -323,7 +376,7 @@ def test_running_stats_and_normalizer():
     mean, std = rs.result()
     np.testing.assert_allclose(mean, x.mean(0), rtol=1e-9)
     np.testing.assert_allclose(std, x.std(0), rtol=1e-9)
-    norm = Normalizer(2, eps=1e-6)
+    norm = Standardiser(2, eps=1e-6)
     norm.set(mean, np.array([0.0, std[1]]))  # a constant feature: std floored, finite
     y = norm(torch.tensor(x[:5], dtype=torch.float32))
     assert torch.isfinite(y).all()

@@ -136,25 +136,43 @@ def tiny_gnn(cfg, tree, resolution, **kw):
     return GNNDynamics(model, resolution, cfg.sim, tree, device="cpu", **kw)
 
 
-def test_batched_multi_omega_rollout_equals_single_rollouts(setup):
+def _oracle(cfg, tree, resolution, samples=1):
+    from qgmg.planning.dynamics import OracleDynamics
+
+    return OracleDynamics(tree, cfg.sim, resolution, samples=samples)
+
+
+@pytest.mark.parametrize("kind", ["gnn", "oracle"])
+def test_multi_omega_rollout_equals_one_rollout_per_omega(setup, kind):
+    # Both dynamics implement the interface's rollout_omegas: the GNN batched (graphs of
+    # different sizes in one flat batch, optionally chunked), the oracle plainly (one physics
+    # rollout, each omega picking its vertices). Either must equal one rollout per omega.
     import torch
 
-    from qgmg.optimize.stage1 import gnn_rollout_omegas
-
     cfg, tree, resolution, query = setup
-    dyn = tiny_gnn(cfg, tree, resolution, bf16=False)
+    if kind == "gnn":
+        dyn, exact = tiny_gnn(cfg, tree, resolution, bf16=False), False
+    else:
+        dyn, exact = _oracle(cfg, tree, resolution, samples=3), True
     omegas = np.random.default_rng(0).integers(0, 2, size=(7, tree.n_segments)).astype(np.int8)
     actions = torch.from_numpy(query.actions)
-    whole = gnn_rollout_omegas(dyn, query.s1, omegas, actions)
-    chunked = gnn_rollout_omegas(dyn, query.s1, omegas, actions, batch_graphs=3)
+    whole = dyn.rollout_omegas(query.s1, omegas, actions)
+    chunked = dyn.rollout_omegas(query.s1, omegas, actions, batch_graphs=3)
     assert len(whole) == len(chunked) == len(omegas)
     for om, a, b in zip(omegas, whole, chunked, strict=True):
-        ro = dyn.rollout(query.s1, om, actions.unsqueeze(0))
+        ro = dyn.rollout(query.s1, om, actions.expand(getattr(dyn, "samples", 1), -1, -1))
         assert a.shape == (resolution.n_vertices(om), 3)
-        torch.testing.assert_close(a, ro.positions[0, -1], rtol=0, atol=1e-5)
-        torch.testing.assert_close(b, ro.positions[0, -1], rtol=0, atol=1e-5)
+        tol = 0 if exact else 1e-5
+        torch.testing.assert_close(a, ro.positions[0, -1], rtol=0, atol=tol)
+        torch.testing.assert_close(b, ro.positions[0, -1], rtol=0, atol=tol)
     with pytest.raises(ValueError, match="B=1"):
-        gnn_rollout_omegas(dyn, query.s1.repeat(2), omegas, actions)
+        dyn.rollout_omegas(query.s1.repeat(2), omegas, actions)
+    with pytest.raises(ValueError, match=r"actions \(H, 3\)"):
+        dyn.rollout_omegas(query.s1, omegas, actions.unsqueeze(0))
+    with pytest.raises(ValueError, match="K=8"):
+        dyn.rollout_omegas(query.s1, omegas[:, :5], actions)
+    with pytest.raises(ValueError, match="batch_graphs"):
+        dyn.rollout_omegas(query.s1, omegas, actions, batch_graphs=-1)
 
 
 def test_oracle_is_exact_only_at_full_resolution(setup):
@@ -162,11 +180,9 @@ def test_oracle_is_exact_only_at_full_resolution(setup):
     # is then exact, while a collapsed segment moves rigidly and misses the bending: coarse scores
     # worse, which the sum over each graph's own (fewer) vertices would have hidden.
     from qgmg.optimize.stage1 import make_dynamics_cost
-    from qgmg.planning.dynamics import OracleDynamics
 
     cfg, tree, resolution, query = setup
-    oracle = OracleDynamics(tree, cfg.sim, resolution, samples=1)
-    cost = make_dynamics_cost(query, oracle, resolution, cfg.plan.delta)
+    cost = make_dynamics_cost(query, _oracle(cfg, tree, resolution), cfg.plan.delta)
     k = tree.n_segments
     omegas = np.array([[1] * k, [0] * k], dtype=np.int8)
     full, minimal = cost(omegas)
@@ -176,10 +192,9 @@ def test_oracle_is_exact_only_at_full_resolution(setup):
 
 def test_l1_weight_trades_accuracy_for_fewer_full_segments(setup):
     from qgmg.optimize.stage1 import stage1
-    from qgmg.planning.dynamics import OracleDynamics
 
     cfg, tree, resolution, query = setup
-    oracle = OracleDynamics(tree, cfg.sim, resolution, samples=1)
+    oracle = _oracle(cfg, tree, resolution)
     free = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10, w_dyn=0.0))
     costly = dataclasses.replace(cfg, stage1=paper_cfg(max_generations=10, w_dyn=10.0))
     accurate = stage1(query, oracle, free, seed=0)

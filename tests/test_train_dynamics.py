@@ -8,8 +8,9 @@ import torch
 
 from qgmg import config as C
 from qgmg.graph import make_resolution
-from qgmg.interactions import check_shard, collect_interactions, plan_push, random_omegas
-from qgmg.models.train_dynamics import InteractionSet, _Trainer, random_walk_noise, train_dynamics
+from qgmg.interactions import collect_interactions, plan_push, random_omegas
+from qgmg.models.interaction_data import InteractionSet, check_shard
+from qgmg.models.train_dynamics import DynamicsTask, random_walk_noise, train_dynamics
 
 # The learning test's data and model: the tiny tree, 16-step pushes, a 32-wide 2-step network.
 LEARN = [
@@ -102,7 +103,7 @@ def test_training_rows_equal_buildgraph_of_the_true_state(world):
         w.step(acts[:, t])
         states.append(w.get_state())
     data = InteractionSet.from_shards([shard], tree.n_particles, 5, cfg.sim.dt)
-    tr = _Trainer(data, tree, cfg)
+    tr = DynamicsTask(data, tree, cfg)
     env = [i for i in range(4) if np.allclose(np.clip(acts[i], -0.02, 0.02), data.actions[0])][0]
     for t in (0, 5, 15):
         om = data.omega[0, t]
@@ -137,7 +138,8 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
     first = train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
     assert first.epochs == 2 and len(first.history) == 2
     assert first.best_path.exists() and first.last_path.exists()
-    for png in (first.loss_png, first.rollout_png):
+    assert first.best_epoch in (1, 2) and first.history[0]["epoch"] == 1
+    for png in (first.loss_png, first.pictures["rollout"]):
         assert png.exists() and png.stat().st_size > 10_000
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert len(metrics["error_model"]) == 4 and metrics["one_step_error_constant_velocity"] > 0
@@ -150,10 +152,76 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
         quick, ["train.max_epochs=10", "train.patience=2", "train.min_improvement=0.5"]
     )
     third = train_dynamics([small_shard], tree, stop, tmp_path / "stop", progress=False)
-    assert third.stopped_early and third.epochs == 3 and third.best_epoch == 0
+    assert third.stopped_early and third.epochs == 3 and third.best_epoch == 1
     bad = dict(small_shard, particles=small_shard["particles"][::-1].copy())
     with pytest.raises(ValueError, match="different particles"):
         train_dynamics([small_shard, bad], tree, quick, tmp_path / "bad", progress=False)
+
+
+def test_resume_refuses_another_config_or_other_data(world, small_shard, tmp_path):
+    cfg, tree, res, w = world
+    quick = C.override(
+        cfg, ["train.max_epochs=1", "train.batch_graphs=32", "train.rollout_steps=2"]
+    )
+    train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
+    before = (tmp_path / "last.pt").read_bytes()
+    # Another network, loss or seed would continue someone else's run: refused, naming the key.
+    for item, match in (
+        ("model.latent=16", "model.latent=32, not 16"),
+        ("train.loss=l2", "train.loss='norm', not 'l2'"),
+        ("graph.knn_k=5", "graph.knn_k=4, not 5"),
+        ("seed=3", "seed 0, not 3"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            train_dynamics([small_shard], tree, C.override(quick, [item]), tmp_path, progress=False)
+    other = dict(small_shard, actions=small_shard["actions"] * 0.5)
+    with pytest.raises(ValueError, match="other examples"):
+        train_dynamics([other], tree, quick, tmp_path, progress=False)
+    assert (tmp_path / "last.pt").read_bytes() == before  # nothing was touched
+    # How long to train (and how inference runs) may change on a resume.
+    longer = C.override(quick, ["train.max_epochs=2", "train.patience=9", "model.bf16=false"])
+    again = train_dynamics([small_shard], tree, longer, tmp_path, progress=False)
+    assert again.resumed and again.epochs == 2
+
+
+def test_loss_picture_plots_the_history_it_was_given(tmp_path):
+    from qgmg.models.training import loss_figure, plot_losses
+
+    history = [
+        {"epoch": 1, "train_loss": 0.9, "val_loss": 0.8, "seconds": 1.0},
+        {"epoch": 2, "train_loss": 0.5, "val_loss": 0.3, "seconds": 1.0},
+        {"epoch": 3, "train_loss": 0.4, "val_loss": 0.35, "seconds": 1.0},
+    ]
+    fig = loss_figure(history, "my loss", "dynamics")
+    ax = fig.axes[0]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    np.testing.assert_array_equal(lines["train"].get_xdata(), [1, 2, 3])
+    np.testing.assert_array_equal(lines["train"].get_ydata(), [0.9, 0.5, 0.4])
+    np.testing.assert_array_equal(lines["validation (held out)"].get_ydata(), [0.8, 0.3, 0.35])
+    assert lines["best (epoch 2)"].get_xdata()[0] == 2  # the best validation epoch is marked
+    assert ax.get_ylabel() == "my loss" and ax.get_yscale() == "log"
+    # Nothing held out: only the training curve, no best-epoch marker.
+    no_val = [dict(h, val_loss=float("nan")) for h in history]
+    labels = [ln.get_label() for ln in loss_figure(no_val, "l", "t").axes[0].get_lines()]
+    assert labels == ["train"]
+    out = plot_losses(history, tmp_path / "loss.png", "my loss", "dynamics")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_training_on_cuda_matches_cpu(world, small_shard, tmp_path):
+    cfg, tree, res, w = world
+    quick = C.override(
+        cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=2"]
+    )
+    cpu = train_dynamics([small_shard], tree, quick, tmp_path / "cpu", progress=False)
+    gpu = train_dynamics(
+        [small_shard], tree, quick, tmp_path / "gpu", device="cuda", progress=False
+    )
+    assert next(gpu.model.parameters()).device.type == "cuda"
+    for a, b in zip(cpu.history, gpu.history, strict=True):
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-3)
+        assert b["val_loss"] == pytest.approx(a["val_loss"], rel=1e-3)
 
 
 @pytest.mark.slow

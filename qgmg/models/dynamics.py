@@ -3,18 +3,22 @@
 Units are per control step: velocity = displacement per step, acceleration = change of that per
 step. One step is semi-implicit Euler, ``v' = v + a, x' = x + v'``; the effector vertex moves by the
 (clipped) action exactly and pinned vertices stay. ``GNNDynamics`` is the planner's Dynamics: one
-graph per (state, ω), replicated to S graphs in flat batches, one forward per horizon step.
+graph per (state, ω), replicated to S graphs in flat batches, one forward per horizon step; and for
+stage 1 the graphs of N omegas, of different sizes, stacked into one flat batch.
 """
 
 from __future__ import annotations
 
 import copy
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from qgmg import config as C
 from qgmg.config import GraphConfig, ModelConfig, SimConfig
 from qgmg.graph import (
     EDGE_FEATURES,
@@ -28,11 +32,29 @@ from qgmg.graph import (
     node_feature_size,
     rest_graph,
 )
+from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
+from qgmg.models.dynamics_interface import Rollout, check_actions, check_omega_rollout
 from qgmg.models.gnn import EncodeProcessDecode
+from qgmg.models.interaction_data import LAYOUT_VERSION
 
 
-class Normalizer(nn.Module):
-    """Feature-wise ``(x - mean) / std`` with stats kept as buffers (saved in the state dict)."""
+def _upgrade_v1(blob: dict[str, Any]) -> dict[str, Any]:
+    """Version 1 kept K at the top level and meta as JSON; the weights are the same."""
+    keep = ("format", "data_schema_version", "config", "state_dict")
+    return {
+        **{k: blob[k] for k in keep},
+        "format_version": DYNAMICS_FORMAT.version,
+        "model": {"n_segments": int(blob["n_segments"])},
+        "meta": json.loads(blob.get("meta") or "{}"),
+    }
+
+
+DYNAMICS_FORMAT = Format("qgmg.dynamics", 2, LAYOUT_VERSION, upgrade={1: _upgrade_v1})
+
+
+class Standardiser(nn.Module):
+    """Feature-wise standardisation ``(x - mean) / std``, the stats kept as buffers (so they are
+    saved in the state dict); the dynamics model has one per input kind and one for its target."""
 
     def __init__(self, size: int, eps: float) -> None:
         super().__init__()
@@ -90,11 +112,11 @@ class DynamicsModel(nn.Module):
         self.n_segments = int(n_segments)
         node_in = node_feature_size(self.n_segments, graph_cfg.velocity_history)
         eps = model_cfg.norm_eps
-        self.node_norm = Normalizer(node_in, eps)
-        self.edge_norm = Normalizer(EDGE_FEATURES, eps)
-        self.target_norm = Normalizer(3, eps)
+        self.node_norm = Standardiser(node_in, eps)
+        self.edge_norm = Standardiser(EDGE_FEATURES, eps)
+        self.target_norm = Standardiser(3, eps)
         glob_in = global_feature_size(graph_cfg.velocity_history)
-        self.global_norm = Normalizer(glob_in, eps)
+        self.global_norm = Standardiser(glob_in, eps)
         self.net = EncodeProcessDecode.from_config(model_cfg, node_in, EDGE_FEATURES, 3, glob_in)
 
     def _net(self, nodes, edges, senders, receivers, globals_, node_graph) -> torch.Tensor:
@@ -141,14 +163,16 @@ class DynamicsModel(nn.Module):
         )
         return both[:n] - both[n:]
 
-    def to_bf16(self) -> DynamicsModel:
-        """A copy for inference whose network runs in bfloat16 (normalisers stay float32).
+    def inference_copy(self, bf16: bool) -> DynamicsModel:
+        """A copy for inference (eval mode), its network in bfloat16 if asked (the standardisers
+        stay float32).
 
         Casting the weights once beats autocast, which re-casts every weight on every call and
         cannot use the fused linear+ReLU kernels (they need matching input and weight dtypes).
         """
         twin = copy.deepcopy(self)
-        twin.net.to(torch.bfloat16)
+        if bf16:
+            twin.net.to(torch.bfloat16)
         return twin.eval()
 
     def set_stats(
@@ -161,6 +185,34 @@ class DynamicsModel(nn.Module):
         # Targets are scaled, not centred: zero acceleration must stay zero (see forward).
         mean, std = target.result()
         self.target_norm.set(np.zeros(3), np.sqrt(mean * mean + std * std))
+
+
+def save_dynamics(
+    path: str | Path,
+    model: DynamicsModel,
+    cfg: C.Config,
+    meta: dict[str, Any] | None = None,
+    resume: dict[str, Any] | None = None,
+) -> Path:
+    """Write a dynamics checkpoint (``qgmg.models.checkpoint``); ``cfg`` is the full config."""
+    if cfg.model != model.model_cfg or cfg.graph != model.graph_cfg:
+        raise ValueError("cfg.model / cfg.graph differ from the model's own config sections")
+    payload = {"n_segments": model.n_segments}
+    return save_checkpoint(path, DYNAMICS_FORMAT, cfg, model.state_dict(), payload, meta, resume)
+
+
+def dynamics_from_checkpoint(blob: dict[str, Any]) -> DynamicsModel:
+    """The model (eval mode, CPU) held by a checkpoint dict from ``read_checkpoint``."""
+    cfg = checkpoint_config(blob)
+    model = DynamicsModel(cfg.model, cfg.graph, int(blob["model"]["n_segments"]))
+    model.load_state_dict(blob["state_dict"])
+    return model.eval()
+
+
+def load_dynamics(path: str | Path) -> tuple[DynamicsModel, C.Config, dict[str, Any]]:
+    """(model in eval mode, its full config, meta) from a checkpoint written by save_dynamics."""
+    blob = read_checkpoint(path, DYNAMICS_FORMAT)
+    return dynamics_from_checkpoint(blob), checkpoint_config(blob), blob["meta"]
 
 
 def integrate(
@@ -192,7 +244,7 @@ def step(
 
 
 class GNNDynamics:
-    """The learned dynamics behind the planner's Dynamics interface (``rollout``)."""
+    """The learned dynamics behind the Dynamics interface (``rollout``, ``rollout_omegas``)."""
 
     def __init__(
         self,
@@ -208,7 +260,9 @@ class GNNDynamics:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
         self.bf16 = model.model_cfg.bf16 if bf16 is None else bool(bf16)
-        self.model = (model.to_bf16() if self.bf16 else model).to(self.device).eval()
+        # An inference copy, its kernels chosen once: fused oneDNN linear layers on the CPU.
+        self.model = model.inference_copy(self.bf16).to(self.device)
+        self.fused = self.model.net.use_fused_kernels(self.device.type == "cpu")
         self.builder = GraphBuilder(tree, resolution, model.graph_cfg, sim_cfg)
         self.resolution = resolution
         self.chunk = int(model.model_cfg.chunk_graphs if chunk_graphs is None else chunk_graphs)
@@ -245,8 +299,6 @@ class GNNDynamics:
         Actions are clipped per axis to ``sim.max_action`` as the world clips them. The graph of
         (state, ω) is built once and replicated; per horizon step there is one forward per chunk.
         """
-        from qgmg.planning.dynamics import Rollout, check_actions
-
         om = check_omega(omega, self.builder.n_segments)
         check_actions(actions)
         if len(state) != 1:
@@ -271,3 +323,30 @@ class GNNDynamics:
                     pos, vel = step(self.model, batch, pos, vel, act, self.geometry, rest)
                     out[c0 : c0 + n, t] = pos.index_select(0, batch.objects).view(n, v, 3)
         return Rollout(positions=out.cpu(), particles=topo.particles.copy())
+
+    def rollout_omegas(
+        self, state: Any, omegas: np.ndarray, actions: torch.Tensor, batch_graphs: int = 0
+    ) -> list[torch.Tensor]:
+        """Final predicted vertices (V_n, 3) of one action sequence (H, 3) at N resolutions.
+
+        ``rollout`` replicates one omega over S action sequences; stage 1 needs the opposite (one
+        sequence, many omegas), so the graphs of all omegas, of different sizes, are stacked into
+        flat batches of ``batch_graphs`` graphs (0: all in one): one forward per horizon step.
+        """
+        om = check_omega_rollout(
+            state, omegas, actions, self.builder.n_segments, batch_graphs, "GNNDynamics"
+        )
+        acts = actions.to(self.device, torch.float32).clamp(-self.max_action, self.max_action)
+        size = batch_graphs or max(len(om), 1)
+        finals: list[torch.Tensor] = []
+        with torch.inference_mode():
+            for c0 in range(0, len(om), size):
+                chunk = om[c0 : c0 + size]
+                batch = self.builder.batch(list(chunk)).to(self.device)
+                pos, vel = self.builder.state_rows(batch, state)
+                pos, vel = pos.to(self.device), vel.to(self.device)
+                for t in range(acts.shape[0]):
+                    a = acts[t].expand(len(chunk), 3)
+                    pos, vel = step(self.model, batch, pos, vel, a, self.geometry)
+                finals.extend(p.float().cpu() for p in batch.split(pos))
+        return finals

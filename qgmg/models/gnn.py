@@ -5,9 +5,17 @@ A flat batch of graphs is given as node features (V, Fn), edge features (E, Fe),
 reaches nodes and edges through ``node_graph`` (V,). The same core serves the dynamics model
 (out_dim = 3 accelerations) and the diffusion generator (out_dim = 1, the timestep embedding as
 the global).
+
+Hidden layers run ``plain_linear`` (``nn.Linear`` then ReLU), which trains. A network built for
+CPU inference can switch them, once, to ``fused_linear``: oneDNN's linear+bias+ReLU in one call
+(``EncodeProcessDecode.use_fused_kernels``); it has no backward, so only inference copies use it.
 """
 
 from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -15,37 +23,35 @@ from torch import nn
 
 from qgmg.config import ModelConfig
 
+Linear = Callable[[torch.Tensor, nn.Linear, bool], torch.Tensor]
+"""A hidden layer's kernel: (input, layer, ReLU after it?) -> output."""
 
-def _fused_linear_relu_available() -> bool:
-    """Whether oneDNN's fused linear+bias+ReLU is in this torch build (CPU inference only)."""
+
+def plain_linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
+    """lin(x), ReLU'd if asked: the path that trains and runs anywhere."""
+    y = lin(x)
+    return torch.relu_(y) if relu else y
+
+
+def fused_linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
+    """The same as ``plain_linear`` in one oneDNN call (CPU, inference only, bias required).
+
+    The fused call adds the bias (and applies ReLU) inside the matmul instead of a separate bias
+    copy and activation pass over the output: in bf16 linear+ReLU runs about 2x faster.
+    """
+    act = "relu" if relu else "none"
+    return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, act, [], "")
+
+
+@functools.cache
+def fused_linear_available() -> bool:
+    """Whether this torch build has oneDNN's fused linear (probed on first use, then cached)."""
     try:
         x = torch.ones(2, 2)
         torch.ops.mkldnn._linear_pointwise(x, torch.eye(2), torch.zeros(2), "relu", [], "")
         return True
     except (AttributeError, RuntimeError):
         return False
-
-
-_FUSED = _fused_linear_relu_available()
-
-
-def linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
-    """lin(x), ReLU'd if asked; in CPU inference one fused oneDNN call.
-
-    The fused call adds the bias (and applies ReLU) inside the matmul instead of a separate bias
-    copy and activation pass over the output: in bf16 linear+ReLU runs about 2x faster.
-    """
-    if (
-        _FUSED
-        and not torch.is_grad_enabled()
-        and x.device.type == "cpu"
-        and x.dtype == lin.weight.dtype
-        and lin.bias is not None
-    ):
-        act = "relu" if relu else "none"
-        return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, act, [], "")
-    y = lin(x)
-    return torch.relu_(y) if relu else y
 
 
 class MLP(nn.Module):
@@ -80,6 +86,7 @@ class MLP(nn.Module):
         dims = [width] * (layers - 1) + [out_dim]
         self.hidden = nn.ModuleList([nn.Linear(dims[i], dims[i + 1]) for i in range(layers - 1)])
         self.norm = nn.LayerNorm(out_dim) if layer_norm else None
+        self.linear: Linear = plain_linear  # the hidden layers' kernel
 
     def forward(
         self,
@@ -113,8 +120,8 @@ class MLP(nn.Module):
         if self.hidden:
             y = torch.relu_(y)
             for lin in self.hidden[:-1]:
-                y = linear(y, lin, relu=True)
-            y = linear(y, self.hidden[-1], relu=False)
+                y = self.linear(y, lin, True)
+            y = self.linear(y, self.hidden[-1], False)
         return self.norm(y) if self.norm is not None else y
 
 
@@ -134,6 +141,26 @@ def gather_bag(indices: list[torch.Tensor], sizes: list[int]) -> tuple[torch.Ten
     return flat, offsets
 
 
+@dataclass
+class Wiring:
+    """The index tensors of one flat batch that every processor step shares (built once).
+
+    Without globals ``node_graph``, ``edge_graph`` and ``inv_count`` are None and the steps see
+    no global parts.
+    """
+
+    senders: torch.Tensor  # (E,)
+    receivers: torch.Tensor  # (E,)
+    bag: tuple[torch.Tensor, torch.Tensor]  # gather plan of the edge MLP's gathered parts
+    node_graph: torch.Tensor | None = None  # (V,) graph of each node
+    edge_graph: torch.Tensor | None = None  # (E,) graph of each edge (its receiver's)
+    inv_count: torch.Tensor | None = None  # (G, 1) 1 / nodes of each graph (global update)
+
+    def globals_for(self, g: torch.Tensor | None, index: torch.Tensor | None) -> list:
+        """The global part of an MLP input, [(g, index)], or none without globals."""
+        return [] if g is None else [(g, index)]
+
+
 class _ProcessorStep(nn.Module):
     """One message-passing step with its own weights; residual edge, node (and global) updates.
 
@@ -151,28 +178,15 @@ class _ProcessorStep(nn.Module):
         self.glob = MLP([latent, latent], latent, latent, layers, True) if global_update else None
 
     def forward(
-        self,
-        h: torch.Tensor,
-        e: torch.Tensor,
-        senders: torch.Tensor,
-        receivers: torch.Tensor,
-        g: torch.Tensor | None,
-        node_graph: torch.Tensor | None,
-        edge_graph: torch.Tensor | None,
-        inv_count: torch.Tensor | None,
-        bag: tuple[torch.Tensor, torch.Tensor],
+        self, h: torch.Tensor, e: torch.Tensor, g: torch.Tensor | None, w: Wiring
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        eparts = [(e, None), (h, senders), (h, receivers)]
-        if g is not None:
-            eparts.append((g, edge_graph))
-        e = e + self.edge(*eparts, bag=bag)
-        agg = torch.zeros_like(h).index_add_(0, receivers, e)
-        nparts = [(h, None), (agg, None)]
-        if g is not None:
-            nparts.append((g, node_graph))
-        h = h + self.node(*nparts)
-        if self.glob is not None:
-            mean = torch.zeros_like(g).index_add_(0, node_graph, h) * inv_count
+        """(node, edge, global) latents after this step."""
+        g_edge = w.globals_for(g, w.edge_graph)
+        e = e + self.edge((e, None), (h, w.senders), (h, w.receivers), *g_edge, bag=w.bag)
+        agg = torch.zeros_like(h).index_add_(0, w.receivers, e)
+        h = h + self.node(h, agg, *w.globals_for(g, w.node_graph))
+        if self.glob is not None:  # only built with globals
+            mean = torch.zeros_like(g).index_add_(0, w.node_graph, h) * w.inv_count
             g = g + self.glob(g, mean)
         return h, e, g
 
@@ -264,26 +278,38 @@ class EncodeProcessDecode(nn.Module):
             raise ValueError(f"edges must be (E, {d['edge_in']}), got {tuple(edges.shape)}")
         if senders.shape != (edges.shape[0],) or receivers.shape != (edges.shape[0],):
             raise ValueError("senders and receivers must be (E,) like the edge rows")
-        g = edge_graph = inv_count = None
-        if self.global_enc is not None:
+        v = nodes.shape[0]
+        g = None
+        if self.global_enc is None:
+            w = Wiring(senders, receivers, gather_bag([senders, receivers], [v, v]))
+        else:
             if globals_ is None or node_graph is None:
                 raise ValueError("this core has global inputs: pass globals_ and node_graph")
             if globals_.ndim != 2 or globals_.shape[1] != d["global_in"]:
                 raise ValueError(f"globals_ must be (G, {d['global_in']})")
             g = self.global_enc(globals_)
             edge_graph = node_graph.index_select(0, receivers)
+            # The edge MLPs' gather plan is the same for every step: built once.
+            bag = gather_bag([senders, receivers, edge_graph], [v, v, len(globals_)])
+            w = Wiring(senders, receivers, bag, node_graph, edge_graph)
             if d["global_update"]:
                 count = torch.bincount(node_graph, minlength=len(globals_)).clamp_min(1)
-                inv_count = (1.0 / count.to(g.dtype)).unsqueeze(1)
-        # The edge MLPs' gather plan is the same for every step: built once.
-        gather = [senders, receivers] + ([edge_graph] if g is not None else [])
-        sizes = [nodes.shape[0], nodes.shape[0]] + ([len(globals_)] if g is not None else [])
-        bag = gather_bag(gather, sizes)
+                w.inv_count = (1.0 / count.to(g.dtype)).unsqueeze(1)
         h = self.node_enc(nodes)
         e = self.edge_enc(edges)
         for step in self.steps:
-            h, e, g = step(h, e, senders, receivers, g, node_graph, edge_graph, inv_count, bag)
+            h, e, g = step(h, e, g, w)
         return self.decoder(h)
+
+    def use_fused_kernels(self, on: bool = True) -> bool:
+        """Choose the hidden layers' kernel once: oneDNN's fused linear where ``on`` and this
+        torch build has it (CPU inference only: no backward), else the plain one. Returns
+        whether the fused kernel is now in use."""
+        fused = bool(on) and fused_linear_available()
+        for m in self.modules():
+            if isinstance(m, MLP):
+                m.linear = fused_linear if fused else plain_linear
+        return fused
 
     def flops(self, n_nodes: int, n_edges: int, n_graphs: int = 1) -> int:
         """Multiply-add FLOPs (2 per MAC) of the matmuls of one forward, for throughput figures."""

@@ -3,19 +3,17 @@
 Paper, "Query-Guided Model Generator / Training": t ~ U{1..T}, ε ~ N(0, I), x_0 = 2ω* - 1, loss
 ||ε - ε_θ(√ᾱ_t x_0 + √(1-ᾱ_t) ε, s_1, s_G, t)||², batches of 64, 10% held out, stop once the
 validation loss rises (here: ``patience`` epochs without a new best). The validation loss uses the
-same seeded (t, ε) draws every epoch, so epochs are compared on equal terms.
-
-``out_dir`` receives ``last.pt`` (weights + optimiser + RNG + history, every epoch), ``best.pt``
-(the best validation weights) and ``generator_loss.png``; a rerun resumes from ``last.pt``.
+same seeded (t, ε) draws every epoch, so epochs are compared on equal terms. The loop itself
+(checkpoints, resume, early stop, ``loss.png``) is ``qgmg.models.training``.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import time
 import zlib
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,19 +21,13 @@ import numpy as np
 import torch
 
 from qgmg import config as C
-from qgmg.models.generator import (
-    FORMAT_VERSION,
-    ModelGenerator,
-    Normaliser,
-    QueryLayout,
-    Schedule,
-    q_sample,
-    to_signed,
-)
+from qgmg.models.diffusion import Schedule, q_sample, to_signed
+from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
+from qgmg.models.query_graph import QueryLayout, QueryScales
+from qgmg.models.training import LoopSpec, TrainResult, fit, resolve_device
 
-LAST, BEST, PLOT = "last.pt", "best.pt", "generator_loss.png"
-# Config fields that may change between a run and its resume (they do not shape the model).
-_RESUMABLE = ("max_epochs", "patience")
+# Config keys a resume may change (they do not shape the model or its training draws).
+RESUMABLE = ("generator.max_epochs", "generator.patience", "generator.plot_every")
 
 
 @dataclass
@@ -86,25 +78,6 @@ class GeneratorData:
         return zlib.crc32(om.tobytes(), zlib.crc32(head))
 
 
-@dataclass
-class TrainResult:
-    """What a training run produced (paths inside ``out_dir``) and how it went."""
-
-    generator: ModelGenerator  # the best-validation weights, loaded
-    best_path: Path
-    last_path: Path
-    plot_path: Path
-    history: list[dict[str, float]]  # per epoch: epoch, train, val, seconds
-    best_epoch: int
-    best_val: float
-    stopped_early: bool
-    resumed: bool
-    n_train: int
-    n_val: int
-    seconds: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
 def split_indices(
     n: int, val_frac: float, seed: int, labels: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -144,39 +117,6 @@ def diffusion_loss(
     return torch.mean((net(x_t, t, batch) - noise) ** 2)
 
 
-def plot_losses(history: list[dict[str, float]], path: Path) -> None:
-    """Training and validation loss per epoch as a PNG (no pyplot state, safe in workers)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6, 4), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    ep = [h["epoch"] for h in history]
-    ax.plot(ep, [h["train"] for h in history], label="train")
-    val = [h["val"] for h in history]
-    if any(math.isfinite(v) for v in val):
-        ax.plot(ep, val, label="validation")
-        best = int(np.nanargmin(np.where(np.isfinite(val), val, np.nan)))
-        ax.axvline(ep[best], color="grey", ls=":", lw=1, label=f"best (epoch {int(ep[best])})")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("||ε - ε_θ||² (per element)")
-    ax.set_yscale("log")
-    ax.set_title("diffusion model generator")
-    ax.legend()
-    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.12, top=0.92)  # tight_layout is slow
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
-    tmp.replace(path)
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """``auto`` -> CUDA when present, else CPU; anything else as given."""
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 def _layout(tree_or_layout: Any, cfg: C.Config) -> QueryLayout:
     if isinstance(tree_or_layout, QueryLayout):
         return tree_or_layout
@@ -188,61 +128,128 @@ def _layout(tree_or_layout: Any, cfg: C.Config) -> QueryLayout:
     )
 
 
-def _check_resume(ckpt: dict[str, Any], cfg: C.Config, layout: QueryLayout, fp: int) -> None:
-    if ckpt.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"out_dir holds a generator checkpoint of format_version "
-            f"{ckpt.get('format_version')!r}; this code writes {FORMAT_VERSION}: "
-            "use a fresh out_dir"
+class GeneratorTask:
+    """The generator's side of ``training.fit``: split, input scales, noised batches, loss."""
+
+    name = "generator"
+    fmt = GENERATOR_FORMAT
+    loss_label = "||ε - ε_θ||² (per element)"
+
+    def __init__(
+        self, data: GeneratorData, layout: QueryLayout, cfg: C.Config, device: torch.device
+    ) -> None:
+        gcfg = cfg.generator
+        self.cfg, self.layout, self.device = cfg, layout, device
+        self.positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # once
+        self.x0 = to_signed(np.asarray(data.omega_star, dtype=np.int8))
+        self._fingerprint = data.fingerprint()
+        train_idx, val_idx = split_indices(len(data), gcfg.val_frac, cfg.seed, data.labels)
+        scales = QueryScales.fit(layout, self.positions[train_idx])
+        self.gen = ModelGenerator.create(layout, scales, cfg, device, seed=cfg.seed)
+        self.rng = torch.Generator().manual_seed(cfg.seed)
+        self._use_split(train_idx, val_idx)
+
+    def _use_split(self, train_idx: np.ndarray, val_idx: np.ndarray) -> None:
+        """Fix the split and the validation draws (the same every epoch and after a resume)."""
+        self.train_idx, self.val_idx = train_idx, val_idx
+        reps = self.cfg.generator.val_repeats
+        vgen = torch.Generator().manual_seed(self.cfg.seed + 1)
+        n_rows = len(val_idx) * reps
+        self.val_draws = (
+            torch.randint(1, self.gen.schedule.steps + 1, (n_rows,), generator=vgen),
+            torch.randn(n_rows, self.layout.n_segments, generator=vgen),
         )
-    old = C.from_dict(json.loads(ckpt["config"]))
-    for f in C.GeneratorConfig.__dataclass_fields__:
-        if f in _RESUMABLE:
-            continue
-        a, b = getattr(old.generator, f), getattr(cfg.generator, f)
-        if a != b:
-            raise ValueError(
-                f"out_dir holds a generator run with generator.{f}={a!r}, not {b!r}; "
-                "use a fresh out_dir to train with another config"
+
+    @property
+    def module(self) -> torch.nn.Module:
+        """ε_θ, the network trained."""
+        return self.gen.net
+
+    def start(self) -> None:
+        """Nothing to prepare: the input scales are fitted on the training split up front."""
+
+    def n_batches(self) -> int:
+        """Batches of ``generator.batch`` training examples per epoch."""
+        return math.ceil(len(self.train_idx) / self.cfg.generator.batch)
+
+    def lr_at(self, epoch: int) -> float:
+        """A constant ``generator.lr``."""
+        return self.cfg.generator.lr
+
+    def train_batches(self, epoch: int) -> Iterator[tuple[torch.Tensor, int]]:
+        """The epoch's shuffled batches, each with fresh (t, ε) draws from the run's generator."""
+        dev, k, bs = self.device, self.layout.n_segments, self.cfg.generator.batch
+        order = torch.randperm(len(self.train_idx), generator=self.rng).numpy()
+        for a in range(0, len(order), bs):
+            rows = self.train_idx[order[a : a + bs]]
+            batch = self.gen.batches.build(self.positions[rows])
+            t = torch.randint(1, self.gen.schedule.steps + 1, (len(rows),), generator=self.rng)
+            eps = torch.randn(len(rows), k, generator=self.rng)
+            x0 = self.x0[rows].to(dev)
+            loss = diffusion_loss(
+                self.gen.net, self.gen.schedule, batch, x0, t.to(dev), eps.to(dev)
             )
-    if old.seed != cfg.seed:
-        raise ValueError(f"out_dir holds a run with seed {old.seed}, not {cfg.seed}")
-    stored = QueryLayout.from_dict(ckpt["layout"])
-    same = all(
-        np.array_equal(getattr(stored, a), getattr(layout, a))
-        for a in ("particles", "segment", "mesh_senders", "mesh_receivers")
-    )
-    if not same or stored.n_particles != layout.n_particles:
-        raise ValueError("out_dir holds a generator run for another tree or graph resolution")
-    if ckpt["trainer"]["data_fingerprint"] != fp:
-        raise ValueError("out_dir holds a generator run trained on other examples")
+            yield loss, len(rows)
 
+    @torch.no_grad()
+    def validate(self) -> float:
+        """Mean loss over the held-out queries, each with ``val_repeats`` fixed (t, ε) draws."""
+        if len(self.val_idx) == 0:
+            return math.nan
+        gen, repeats = self.gen, self.cfg.generator.val_repeats
+        t_all, eps_all = self.val_draws
+        total, count = 0.0, 0
+        per = max(1, self.cfg.generator.batch // repeats)  # queries per forward (each repeated)
+        for a in range(0, len(self.val_idx), per):
+            idx = self.val_idx[a : a + per]
+            rows = slice(a * repeats, (a + len(idx)) * repeats)
+            batch = gen.batches.build(self.positions[idx], repeats=repeats)
+            x = self.x0[idx].to(self.device).repeat_interleave(repeats, 0)
+            t = t_all[rows].to(self.device)
+            eps = eps_all[rows].to(self.device)
+            loss = diffusion_loss(gen.net, gen.schedule, batch, x, t, eps)
+            total += float(loss) * x.numel()
+            count += x.numel()
+        return total / count
 
-@torch.no_grad()
-def _validation_loss(
-    gen: ModelGenerator,
-    positions: np.ndarray,
-    x0: torch.Tensor,
-    draws: tuple[torch.Tensor, torch.Tensor],
-    batch_size: int,
-    repeats: int,
-) -> float:
-    """Mean loss over the held-out queries, each with ``repeats`` fixed (t, ε) draws."""
-    gen.net.eval()
-    t_all, eps_all = draws
-    total, count = 0.0, 0
-    per = max(1, batch_size // repeats)  # queries per forward (each repeated)
-    for a in range(0, len(positions), per):
-        pos = positions[a : a + per]
-        rows = slice(a * repeats, (a + len(pos)) * repeats)
-        batch = gen.batches.build(pos, repeats=repeats)
-        x = x0[a : a + len(pos)].repeat_interleave(repeats, 0)
-        t = t_all[rows].to(gen.device)
-        eps = eps_all[rows].to(gen.device)
-        loss = diffusion_loss(gen.net, gen.schedule, batch, x, t, eps)
-        total += float(loss) * x.numel()
-        count += x.numel()
-    return total / count
+    def fingerprint(self) -> int:
+        """The examples' checksum (ω* and the shapes)."""
+        return self._fingerprint
+
+    def save(self, path: Path, meta: dict[str, Any], resume: dict[str, Any] | None) -> None:
+        """A generator checkpoint of the current weights."""
+        self.gen.save(path, meta, resume)
+
+    def state(self) -> dict[str, Any]:
+        """The random generator of the batches' draws and the split."""
+        return {
+            "rng": self.rng.get_state(),
+            "train_idx": torch.from_numpy(self.train_idx),
+            "val_idx": torch.from_numpy(self.val_idx),
+        }
+
+    def restore(self, blob: dict[str, Any]) -> None:
+        """The stored weights, input scales, split and draws: authoritative for a resume."""
+        stored = QueryLayout.from_dict(blob["model"]["layout"])
+        same = all(
+            np.array_equal(getattr(stored, a), getattr(self.layout, a))
+            for a in ("particles", "segment", "mesh_senders", "mesh_receivers")
+        )
+        if not same or stored.n_particles != self.layout.n_particles:
+            raise ValueError("out_dir holds a generator run for another tree or graph resolution")
+        self.gen = ModelGenerator.from_checkpoint(blob, self.device)
+        self.gen.cfg = self.cfg  # a resume may change the RESUMABLE keys
+        st = blob["resume"]["task"]
+        self.rng.set_state(st["rng"])
+        self._use_split(st["train_idx"].numpy(), st["val_idx"].numpy())
+
+    def load_best(self, path: Path) -> ModelGenerator:
+        """The best checkpoint's generator, on the device."""
+        return ModelGenerator.load(path, self.device)
+
+    def finish(self, best: Any, out_dir: Path) -> tuple[dict[str, Any], dict[str, Path]]:
+        """The split's sizes (no pictures beyond the loss curve)."""
+        return {"n_train": len(self.train_idx), "n_val": len(self.val_idx)}, {}
 
 
 def train_generator(
@@ -258,142 +265,17 @@ def train_generator(
 
     ``tree_or_layout`` is the Tree the examples come from (or its ``QueryLayout``).
     """
-    from tqdm.auto import tqdm
-
-    start = time.perf_counter()
-    gcfg = cfg.generator
-    dev = resolve_device(device)
     layout = _layout(tree_or_layout, cfg)
     data.check(layout.n_particles, layout.n_segments)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    last_path, best_path, plot_path = out / LAST, out / BEST, out / PLOT
-
-    positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # built once
-    x0_all = to_signed(np.asarray(data.omega_star, dtype=np.int8))
-    fp = data.fingerprint()
-    train_idx, val_idx = split_indices(len(data), gcfg.val_frac, cfg.seed, data.labels)
-    norm = Normaliser.fit(layout, positions[train_idx])
-    gen = ModelGenerator.create(layout, norm, cfg, dev, seed=cfg.seed)
-    opt = torch.optim.Adam(gen.net.parameters(), lr=gcfg.lr)
-    rng = torch.Generator().manual_seed(cfg.seed)
-    history: list[dict[str, float]] = []
-    best_val, best_epoch, stopped, resumed = math.inf, 0, False, False
-
-    if last_path.exists():
-        try:
-            ckpt = torch.load(last_path, map_location="cpu", weights_only=True)
-        except Exception as e:  # truncated or foreign: refuse rather than silently restart
-            raise ValueError(f"{last_path}: not a readable generator checkpoint ({e})") from e
-        _check_resume(ckpt, cfg, layout, fp)
-        tr = ckpt["trainer"]
-        # The stored normaliser and split are authoritative for a resumed run.
-        gen = ModelGenerator.from_checkpoint(ckpt, dev)
-        gen.cfg = cfg  # allow a new max_epochs / patience
-        opt = torch.optim.Adam(gen.net.parameters(), lr=gcfg.lr)
-        opt.load_state_dict(ckpt["optimizer"])
-        rng.set_state(tr["rng"])
-        history = [dict(h) for h in tr["history"]]
-        best_val, best_epoch, stopped = (
-            float(tr["best_val"]),
-            int(tr["best_epoch"]),
-            bool(tr["stopped"]),
-        )
-        train_idx, val_idx = tr["train_idx"].numpy(), tr["val_idx"].numpy()
-        resumed = True
-
-    # Validation draws: fixed per run (same seed every epoch and after a resume).
-    reps = gcfg.val_repeats
-    vgen = torch.Generator().manual_seed(cfg.seed + 1)
-    n_rows = len(val_idx) * reps
-    val_draws = (
-        torch.randint(1, gen.schedule.steps + 1, (n_rows,), generator=vgen),
-        torch.randn(n_rows, layout.n_segments, generator=vgen),
+    task = GeneratorTask(data, layout, cfg, resolve_device(device))
+    g = cfg.generator
+    spec = LoopSpec(
+        max_epochs=g.max_epochs,
+        patience=g.patience,
+        lr=g.lr,
+        grad_clip=g.grad_clip,
+        plot_every=g.plot_every,
+        guarded=("generator",),
+        resumable=RESUMABLE,
     )
-    val_pos, val_x0 = positions[val_idx], x0_all[val_idx].to(dev)
-    tr_pos = positions[train_idx]
-    tr_x0 = x0_all[train_idx].to(dev)
-
-    def save_last(epoch: int) -> None:
-        extra = {
-            "optimizer": opt.state_dict(),
-            "trainer": {
-                "epoch": epoch,
-                "history": history,
-                "best_val": best_val,
-                "best_epoch": best_epoch,
-                "stopped": stopped,
-                "rng": rng.get_state(),
-                "train_idx": torch.from_numpy(train_idx),
-                "val_idx": torch.from_numpy(val_idx),
-                "data_fingerprint": fp,
-            },
-        }
-        gen.save(last_path, extra)
-
-    first = len(history) + 1
-    epochs = range(first, gcfg.max_epochs + 1) if not stopped else range(0)
-    bar = tqdm(epochs, desc="generator", unit="epoch", disable=not progress, dynamic_ncols=True)
-    for epoch in bar:
-        t0 = time.perf_counter()
-        gen.net.train()
-        order = torch.randperm(len(train_idx), generator=rng).numpy()
-        total, count = 0.0, 0
-        for a in range(0, len(order), gcfg.batch):
-            rows = order[a : a + gcfg.batch]
-            batch = gen.batches.build(tr_pos[rows])
-            x0 = tr_x0[rows]
-            t = torch.randint(1, gen.schedule.steps + 1, (len(rows),), generator=rng)
-            eps = torch.randn(len(rows), layout.n_segments, generator=rng)
-            loss = diffusion_loss(gen.net, gen.schedule, batch, x0, t.to(dev), eps.to(dev))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if gcfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(gen.net.parameters(), gcfg.grad_clip)
-            opt.step()
-            total += loss.item() * len(rows)
-            count += len(rows)
-        train_loss = total / count
-        if len(val_idx):
-            val_loss = _validation_loss(gen, val_pos, val_x0, val_draws, gcfg.batch, reps)
-        else:
-            val_loss = math.nan
-        score = val_loss if len(val_idx) else train_loss  # no held-out set: track training loss
-        history.append(
-            {
-                "epoch": float(epoch),
-                "train": train_loss,
-                "val": val_loss,
-                "seconds": time.perf_counter() - t0,
-            }
-        )
-        if score < best_val:
-            best_val, best_epoch = score, epoch
-            gen.save(best_path, {"trainer": {"epoch": epoch, "val": score}})
-        stopped = epoch - best_epoch >= gcfg.patience
-        save_last(epoch)
-        if epoch % gcfg.plot_every == 0 or stopped or epoch == gcfg.max_epochs:
-            plot_losses(history, plot_path)
-        bar.set_postfix(
-            train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=f"{best_val:.4f}", refresh=False
-        )
-        if stopped:
-            break
-    bar.close()
-    if not plot_path.exists():
-        plot_losses(history, plot_path)
-    best = ModelGenerator.load(best_path, dev)
-    return TrainResult(
-        generator=best,
-        best_path=best_path,
-        last_path=last_path,
-        plot_path=plot_path,
-        history=history,
-        best_epoch=best_epoch,
-        best_val=best_val,
-        stopped_early=stopped,
-        resumed=resumed,
-        n_train=len(train_idx),
-        n_val=len(val_idx),
-        seconds=time.perf_counter() - start,
-    )
+    return fit(task, spec, out_dir, progress=progress)

@@ -29,11 +29,8 @@ from qgmg.config import Stage1Config
 
 if TYPE_CHECKING:
     from qgmg.config import Config
-    from qgmg.graph import Resolution
-    from qgmg.models.dynamics import GNNDynamics
-    from qgmg.planning.dynamics import Dynamics
+    from qgmg.models.dynamics_interface import Dynamics
     from qgmg.queries import Query
-    from qgmg.sim.state import State
 
 BatchedCost = Callable[[np.ndarray], np.ndarray]
 """Maps distinct binary resolutions (N, K) int8 to their dynamics costs (N,) (one batched call)."""
@@ -162,79 +159,8 @@ def _rank_nonfinite_last(f: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def gnn_rollout_omegas(
-    dynamics: GNNDynamics,
-    state: State,
-    omegas: np.ndarray,
-    actions: torch.Tensor,
-    batch_graphs: int = 0,
-) -> list[torch.Tensor]:
-    """Final predicted vertices (V_n, 3) of one action sequence (H, 3) at N resolutions.
-
-    ``GNNDynamics.rollout`` replicates one omega over S action sequences; stage 1 needs the
-    opposite (one sequence, many omegas), so the graphs of all omegas, of different sizes, are
-    stacked into flat batches of ``batch_graphs`` graphs (0: all in one) with the graph package's
-    ``GraphBuilder.batch`` and stepped with the model's ``step``: one forward per horizon step.
-    """
-    from qgmg.models.dynamics import step
-
-    omegas = np.asarray(omegas)
-    if omegas.ndim != 2 or actions.ndim != 2 or actions.shape[1] != 3:
-        raise ValueError(
-            f"gnn_rollout_omegas: expected omegas (N, K) and actions (H, 3), got "
-            f"{omegas.shape} and {tuple(actions.shape)}"
-        )
-    if len(state) != 1:
-        raise ValueError(f"gnn_rollout_omegas: expected a B=1 state, got B={len(state)}")
-    builder = dynamics.builder
-    acts = actions.to(dynamics.device, torch.float32).clamp(
-        -dynamics.max_action, dynamics.max_action
-    )
-    if batch_graphs < 0:
-        raise ValueError(f"gnn_rollout_omegas: batch_graphs must be >= 0, got {batch_graphs}")
-    size = batch_graphs or max(len(omegas), 1)
-    finals: list[torch.Tensor] = []
-    with torch.inference_mode():
-        for c0 in range(0, len(omegas), size):
-            chunk = omegas[c0 : c0 + size]
-            batch = builder.batch(list(chunk)).to(dynamics.device)
-            pos, vel = builder.state_rows(batch, state)
-            pos, vel = pos.to(dynamics.device), vel.to(dynamics.device)
-            for t in range(acts.shape[0]):
-                a = acts[t].expand(len(chunk), 3)
-                pos, vel = step(dynamics.model, batch, pos, vel, a, dynamics.geometry)
-            finals.extend(p.float().cpu() for p in batch.split(pos))
-    return finals
-
-
-def sequential_rollout_omegas(
-    dynamics: Dynamics, state: State, omegas: np.ndarray, actions: torch.Tensor
-) -> list[torch.Tensor]:
-    """The same as ``gnn_rollout_omegas`` for any Dynamics: one ``rollout`` call per omega."""
-    out = []
-    for om in np.asarray(omegas):
-        ro = dynamics.rollout(state, om, actions.unsqueeze(0))
-        out.append(ro.positions[0, -1])
-    return out
-
-
-def rollout_omegas(
-    dynamics: Dynamics,
-    state: State,
-    omegas: np.ndarray,
-    actions: torch.Tensor,
-    batch_graphs: int = 0,
-) -> list[torch.Tensor]:
-    """Final vertices per omega: batched for a GNNDynamics, one rollout each otherwise."""
-    from qgmg.models.dynamics import GNNDynamics
-
-    if isinstance(dynamics, GNNDynamics):
-        return gnn_rollout_omegas(dynamics, state, omegas, actions, batch_graphs)
-    return sequential_rollout_omegas(dynamics, state, omegas, actions)
-
-
 def make_dynamics_cost(
-    query: Query, dynamics: Dynamics, resolution: Resolution, delta: float, batch_graphs: int = 0
+    query: Query, dynamics: Dynamics, delta: float, batch_graphs: int = 0
 ) -> BatchedCost:
     """The batched stage-1 cost of one query: c_plan(prediction at omega, lifted; goal at 1^K).
 
@@ -248,6 +174,7 @@ def make_dynamics_cost(
     """
     from qgmg.planning.cost import c_plan, moved_mask, vertex_goal_mask
 
+    resolution = dynamics.resolution
     s1 = np.asarray(query.s1.pos[0], dtype=np.float32)
     moved = moved_mask(s1, query.sg.pos[0], delta)
     full = resolution.vertices(np.ones(resolution.n_segments, np.int8))
@@ -256,7 +183,7 @@ def make_dynamics_cost(
     actions = torch.as_tensor(np.asarray(query.actions, dtype=np.float32))
 
     def cost(omegas: np.ndarray) -> np.ndarray:
-        finals = rollout_omegas(dynamics, query.s1, omegas, actions, batch_graphs)
+        finals = dynamics.rollout_omegas(query.s1, omegas, actions, batch_graphs)
         out = np.empty(len(omegas))
         for i, (om, final) in enumerate(zip(omegas, finals, strict=True)):
             lifted = torch.from_numpy(resolution.lift(om, np.asarray(final), s1))
@@ -267,13 +194,6 @@ def make_dynamics_cost(
 
 
 def stage1(query: Query, dynamics: Dynamics, cfg: Config, seed: int) -> Stage1Result:
-    """Stage 1 for one query: CMA-ES over omega with the dynamics' batched rollout cost.
-
-    ``dynamics`` is a GNNDynamics (batched over the population) or any Dynamics with a
-    ``resolution`` attribute (e.g. the oracle, rolled one omega at a time).
-    """
-    resolution = getattr(dynamics, "resolution", None)
-    if resolution is None:
-        raise ValueError("stage1: the dynamics must expose its graph Resolution as .resolution")
-    cost = make_dynamics_cost(query, dynamics, resolution, cfg.plan.delta, cfg.stage1.batch_graphs)
-    return cmaes_omega(cost, resolution.n_segments, cfg.stage1, seed)
+    """Stage 1 for one query: CMA-ES over omega, each generation one ``rollout_omegas`` call."""
+    cost = make_dynamics_cost(query, dynamics, cfg.plan.delta, cfg.stage1.batch_graphs)
+    return cmaes_omega(cost, dynamics.resolution.n_segments, cfg.stage1, seed)

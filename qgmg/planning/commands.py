@@ -74,9 +74,9 @@ def show_episode(args: argparse.Namespace) -> int:
         raise ValueError("--dynamics gnn needs --model CKPT (a trained dynamics checkpoint)")
     model = None
     if args.model:
-        from qgmg.models.checkpoint import load_checkpoint
+        from qgmg.models.dynamics import load_dynamics
 
-        model, ckpt_cfg, _ = load_checkpoint(args.model)
+        model, ckpt_cfg, _ = load_dynamics(args.model)
         cfg = dataclasses.replace(
             cfg, tree=ckpt_cfg.tree, sim=ckpt_cfg.sim, graph=ckpt_cfg.graph, model=ckpt_cfg.model
         )

@@ -1,51 +1,25 @@
-"""The one dynamics interface the planner uses, and an oracle backed by the Taichi world.
+"""The oracle dynamics: the true physics (a Taichi world) behind the one dynamics interface.
 
-A dynamics takes a true state, a resolution omega and S action sequences, builds its own graph
-(that work is part of planning time) and returns the predicted positions of the graph's vertex
-particles after every action. The GNN implements it in ``qgmg.models.dynamics``; the oracle here
-steps S copies of the true physics, so MPPI and MPC can be tested apart from model quality.
+The interface (``Dynamics``, ``Rollout``) lives in ``qgmg.models.dynamics_interface``, below both
+this oracle and the GNN; the oracle steps copies of the true physics, so MPPI, MPC and stage 1 can
+be tested apart from model quality.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+from qgmg.graph import check_omega
+from qgmg.models.dynamics_interface import Rollout, check_actions, check_omega_rollout
 
 if TYPE_CHECKING:
     from qgmg.config import SimConfig
     from qgmg.graph import Resolution
     from qgmg.sim.state import State
     from qgmg.sim.tree import Tree
-
-
-@dataclass
-class Rollout:
-    """Predicted vertex positions of S action sequences."""
-
-    positions: torch.Tensor  # (S, H, V, 3) float32, after each of the H actions
-    particles: np.ndarray  # (V,) int64 particle index of each vertex
-
-
-class Dynamics(Protocol):
-    """Anything MPPI can plan with: one batched rollout of S action sequences."""
-
-    def rollout(self, state: State, omega: np.ndarray, actions: torch.Tensor) -> Rollout:
-        """Roll (S, H, 3) displacement sequences from the B=1 ``state`` at resolution ``omega``."""
-        ...
-
-
-def check_actions(actions: torch.Tensor, samples: int | None = None) -> None:
-    """Raise ValueError unless ``actions`` is a finite (S, H, 3) tensor (S = samples if given)."""
-    if not isinstance(actions, torch.Tensor) or actions.ndim != 3 or actions.shape[2] != 3:
-        shape = tuple(getattr(actions, "shape", ()))
-        raise ValueError(f"actions: expected a (S, H, 3) tensor, got {shape}")
-    if samples is not None and actions.shape[0] != samples:
-        raise ValueError(f"actions: expected {samples} sequences, got {actions.shape[0]}")
-    if not bool(torch.isfinite(actions).all()):
-        raise ValueError("actions: contains NaN or inf")
 
 
 class OracleDynamics:
@@ -68,8 +42,6 @@ class OracleDynamics:
 
     def rollout(self, state: State, omega: np.ndarray, actions: torch.Tensor) -> Rollout:
         """Step the S sequences in the world from ``state``; true vertex positions (S, H, V, 3)."""
-        from qgmg.graph import check_omega
-
         omega = check_omega(omega, self.tree.n_segments)
         check_actions(actions, self.samples)
         if len(state) != 1:
@@ -84,3 +56,25 @@ class OracleDynamics:
             out[:, t] = self.world.get_state().pos[:, particles]
             out[unstable, t] = np.nan
         return Rollout(positions=torch.from_numpy(out), particles=particles)
+
+    def rollout_omegas(
+        self, state: State, omegas: np.ndarray, actions: torch.Tensor, batch_graphs: int = 0
+    ) -> list[torch.Tensor]:
+        """True final vertex positions after one (H, 3) sequence, picked for each omega (N, K).
+
+        The physics does not depend on omega, so the sequence is stepped once (in every env of
+        the world, which has ``samples`` of them) and each omega picks its vertices from the
+        result; ``batch_graphs`` has nothing to bound here.
+        """
+        om = check_omega_rollout(
+            state, omegas, actions, self.tree.n_segments, batch_graphs, "OracleDynamics"
+        )
+        acts = actions.detach().cpu().numpy().astype(np.float32)
+        self.world.set_state(state.repeat(self.samples))
+        unstable = np.zeros(self.samples, dtype=bool)
+        for a in acts:
+            unstable = self.world.step(np.ascontiguousarray(np.tile(a, (self.samples, 1))))
+        final = self.world.get_state().pos[0].astype(np.float32)
+        if unstable[0]:
+            final = np.full_like(final, np.nan)
+        return [torch.from_numpy(final[self.resolution.vertices(o)]) for o in om]

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from qgmg.models.dynamics_interface import Dynamics
 from qgmg.planning.cost import moved_mask, task_cost, trajectory_cost, vertex_goal_mask
-from qgmg.planning.dynamics import Dynamics
 from qgmg.planning.mppi import MPPI, MPPIOptions
 
 if TYPE_CHECKING:
