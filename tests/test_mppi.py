@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -121,3 +122,136 @@ def test_options_from_config_and_validation():
     mppi = MPPI(OPTS)
     with pytest.raises(ValueError, match="expected \\(32,\\)"):
         mppi.refine(lambda a: torch.zeros(3), 1)
+
+
+# --------------------------------------------------------------------------------------------
+# One update pinned to an independently computed weighted mean; reset / shift edge cases; a
+# double integrator (momentum) that a planner without real weighting or warm starts overshoots.
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("scale", "lam"), [("none", 0.2), ("range", 0.05)])
+def test_one_update_is_the_softmax_weighted_mean_of_its_samples(scale, lam):
+    std = 0.01
+    opts = MPPIOptions(
+        horizon=4,
+        samples=2048,
+        noise_var=std**2,
+        temperature=lam,
+        max_action=1.0,  # far beyond the noise: no sample is clipped
+        iters_first=1,
+        iters_after=1,
+        cost_scale=scale,
+    )
+    mppi = MPPI(opts, seed=11)
+    start = torch.tensor([[0.01, -0.02, 0.0]] * 4) * torch.arange(1, 5)[:, None]
+    mppi.plan = start.clone()
+    target = torch.tensor([0.02, 0.01, -0.01])
+    seen = []
+
+    def evaluate(actions: torch.Tensor) -> torch.Tensor:
+        seen.append(actions.clone())
+        # ~ a few lambda of spread between samples: the weights are neither uniform nor one-hot
+        return ((actions - target) ** 2).sum((1, 2)) / (2 * std**2) * 0.05
+
+    new = mppi.refine(evaluate, 1)
+    (actions,) = seen
+    a = actions.double().numpy()
+    c = evaluate(actions).double().numpy()
+    # The noise: sample 0 is the plan itself, the rest N(0, noise_var) per element around it.
+    noise = a[1:] - start.double().numpy()
+    assert np.array_equal(a[0], start.numpy())
+    assert abs(noise.std() / std - 1) < 0.02 and abs(noise.mean()) < 3 * std / np.sqrt(noise.size)
+    # The update: softmax(-(c - min c) / (lambda * s)) with s = 1 or the costs' spread.
+    s = 1.0 if scale == "none" else c.max() - c.min()
+    w = np.exp(-(c - c.min()) / (lam * s))
+    w /= w.sum()
+    ess = 1 / (w**2).sum()  # effective sample size: a real average, not one sample or all
+    assert 5 < ess < 0.2 * len(w), ess
+    want = np.einsum("s,sha->ha", w, a)
+    np.testing.assert_allclose(new.double().numpy(), want, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(mppi.last_weights.double().numpy(), w, rtol=1e-4, atol=1e-9)
+    assert mppi.iterations == 1
+
+
+def test_reset_zeroes_the_plan_and_cold_starts_and_reseeds():
+    mppi = MPPI(OPTS, seed=5)
+    evaluate, calls = _point_mass_cost(torch.zeros(3), OPTS.horizon)
+    mppi.command(evaluate)
+    mppi.command(evaluate)
+    assert bool(mppi.plan.abs().sum() > 0) and mppi.iterations == 5 + 3
+    mppi.reset()
+    assert torch.equal(mppi.plan, torch.zeros(OPTS.horizon, 3)) and mppi.iterations == 0
+    calls.clear()
+    mppi.command(evaluate)
+    assert len(calls) == OPTS.iters_first  # cold again: the first plan's iterations
+    # reset(seed) draws what a fresh planner of that seed draws
+    mppi.reset(seed=9)
+    fresh = MPPI(OPTS, seed=9)
+    assert torch.equal(mppi.sample(), fresh.sample())
+
+
+def test_shift_edge_cases():
+    for fill in ("zero", "repeat"):
+        mppi = MPPI(dataclasses.replace(OPTS, warm_fill=fill), seed=0)
+        plan = torch.arange(1, 9, dtype=torch.float32)[:, None].repeat(1, 3)
+        mppi.plan = plan.clone()
+        mppi.shift(0)
+        assert torch.equal(mppi.plan, plan)  # nothing executed: nothing moves
+        mppi.shift(7)  # one planned action left, then the fill
+        want_tail = 0.0 if fill == "zero" else 8.0
+        assert mppi.plan[:, 0].tolist() == [8.0] + [want_tail] * 7
+        for n in (OPTS.horizon, OPTS.horizon + 3):  # the whole plan executed: nothing left
+            mppi.plan = plan.clone()
+            mppi.shift(n)
+            assert torch.equal(mppi.plan, torch.zeros(OPTS.horizon, 3)), (fill, n)
+        with pytest.raises(ValueError, match="n must be >= 0"):
+            mppi.shift(-1)
+
+
+def test_double_integrator_comes_to_rest_at_the_goal():
+    # x' = x + v', v' = v + a: the action is an acceleration, so a plan must brake well before
+    # the goal (it travels at ~18 mm per step on the way). Closed loop, replanning every 2 steps
+    # with warm starts; over seeds 0-7 the final error is 1.4-2.7 mm and the speed at the end
+    # 2-10% of the peak.
+    opts = MPPIOptions(
+        horizon=12,
+        samples=128,
+        noise_var=1e-6,
+        temperature=0.02,
+        max_action=0.004,
+        iters_first=8,
+        iters_after=3,
+        cost_scale="range",
+    )
+    goal = torch.tensor([0.1, -0.06, 0.04])
+    w = discount_weights(opts.horizon, 0.95)
+
+    def run(seed: int):
+        mppi = MPPI(opts, seed=seed)
+        x, v = torch.zeros(3), torch.zeros(3)
+        dist, speed = [], []
+        for _ in range(0, 60, 2):
+
+            def evaluate(actions, x=x, v=v):
+                vs = v + torch.cumsum(actions, dim=1)
+                xs = x + torch.cumsum(vs, dim=1)
+                err = (xs - goal).square().sum(-1) + 4.0 * vs.square().sum(-1)
+                return (w * err).sum(-1)
+
+            plan = mppi.command(evaluate)
+            assert float(plan.abs().max()) <= opts.max_action + 1e-7
+            for a in plan[:2]:
+                v = v + a
+                x = x + v
+                dist.append(float((x - goal).norm()))
+                speed.append(float(v.norm()))
+            mppi.shift(2)
+        return x, dist, speed
+
+    x, dist, speed = run(0)
+    assert max(speed) > 0.01  # it had momentum to kill
+    assert dist[-1] < 0.006  # at the goal (12 cm away at the start)
+    assert max(dist[30:]) < 0.008  # and it stayed there: no overshoot swings
+    assert speed[-1] < 0.15 * max(speed)  # at rest, not passing through
+    assert torch.equal(x, run(0)[0])

@@ -206,7 +206,7 @@ class EncodeProcessDecode(nn.Module):
         global_update: bool = False,
     ) -> None:
         super().__init__()
-        for name, v, lo in (
+        sizes = (
             ("node_in", node_in, 1),
             ("edge_in", edge_in, 1),
             ("out_dim", out_dim, 1),
@@ -214,21 +214,14 @@ class EncodeProcessDecode(nn.Module):
             ("mp_steps", mp_steps, 1),
             ("mlp_layers", mlp_layers, 1),
             ("global_in", global_in, 0),
-        ):
+        )
+        for name, v, lo in sizes:
             if int(v) != v or v < lo:
                 raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
         if global_update and not global_in:
             raise ValueError("global_update needs global inputs: global_in must be >= 1")
-        self.dims = dict(
-            node_in=node_in,
-            edge_in=edge_in,
-            out_dim=out_dim,
-            latent=latent,
-            mp_steps=mp_steps,
-            mlp_layers=mlp_layers,
-            global_in=global_in,
-            global_update=int(bool(global_update)),
-        )
+        self.dims = {name: v for name, v, _ in sizes}
+        self.dims["global_update"] = int(bool(global_update))
         self.node_enc = MLP([node_in], latent, latent, mlp_layers, layer_norm=True)
         self.edge_enc = MLP([edge_in], latent, latent, mlp_layers, layer_norm=True)
         self.global_enc = (

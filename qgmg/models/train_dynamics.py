@@ -234,16 +234,8 @@ def train_dynamics(
             f"shards hold K={data.omega.shape[2]} omegas, the tree K={tree.n_segments}"
         )
     task = DynamicsTask(data, tree, cfg, resolve_device(device))
-    tc = cfg.train
-    spec = LoopSpec(
-        max_epochs=tc.max_epochs,
-        patience=tc.patience,
-        lr=tc.lr,
-        grad_clip=tc.grad_clip,
-        min_improvement=tc.min_improvement,
-        guarded=("tree", "sim", "graph", "model", "train"),
-        resumable=RESUMABLE,
-    )
+    guarded = ("tree", "sim", "graph", "model", "train")
+    spec = LoopSpec.from_section(cfg.train, guarded, RESUMABLE)
     return fit(task, spec, out_dir, progress=progress)
 
 

@@ -268,14 +268,5 @@ def train_generator(
     layout = _layout(tree_or_layout, cfg)
     data.check(layout.n_particles, layout.n_segments)
     task = GeneratorTask(data, layout, cfg, resolve_device(device))
-    g = cfg.generator
-    spec = LoopSpec(
-        max_epochs=g.max_epochs,
-        patience=g.patience,
-        lr=g.lr,
-        grad_clip=g.grad_clip,
-        plot_every=g.plot_every,
-        guarded=("generator",),
-        resumable=RESUMABLE,
-    )
+    spec = LoopSpec.from_section(cfg.generator, ("generator",), RESUMABLE)
     return fit(task, spec, out_dir, progress=progress)

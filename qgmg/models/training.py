@@ -49,6 +49,24 @@ class LoopSpec:
     guarded: tuple[str, ...] = ()  # config sections a resume must match, e.g. ("model", "train")
     resumable: tuple[str, ...] = ()  # "section.field" keys within them a resume may change
 
+    @classmethod
+    def from_section(
+        cls, section: Any, guarded: tuple[str, ...], resumable: tuple[str, ...]
+    ) -> LoopSpec:
+        """The loop's numbers from a model's config section (``train`` or ``generator``): its
+        max_epochs, patience, lr, grad_clip and, where it has them, min_improvement and
+        plot_every."""
+        return cls(
+            max_epochs=section.max_epochs,
+            patience=section.patience,
+            lr=section.lr,
+            grad_clip=section.grad_clip,
+            min_improvement=getattr(section, "min_improvement", 0.0),
+            plot_every=getattr(section, "plot_every", 0),
+            guarded=guarded,
+            resumable=resumable,
+        )
+
 
 class Task(Protocol):
     """One model's side of training (see the module docstring for the loop's side)."""
