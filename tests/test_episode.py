@@ -166,6 +166,45 @@ def test_gnn_closed_loop_runs_end_to_end(setup):
         assert r.n_replans == 2 and r.planning_s > 0
 
 
+def test_episode_picture_draws_the_episode_it_was_given(setup, tmp_path):
+    from qgmg.graph import capsule_axis
+    from qgmg.planning.cost import moved_mask
+    from qgmg.planning.episode import run_episode
+    from qgmg.planning.push_query import sample_push_query
+    from qgmg.planning.viz import draw_episode, episode_figure
+
+    cfg, tree, _, world, oracle = setup
+    plan = C.override(cfg, ["plan.episode_steps=6"]).plan
+    q = sample_push_query(world, plan, seed=3)
+    r = run_episode(world, oracle, q.s1, q.goal, _full(tree), plan, seed=0)
+    goal = q.goal.pos[0]
+    moved = moved_mask(q.s1.pos[0], goal, plan.delta)
+    capsule = (capsule_axis(cfg.sim), cfg.sim.capsule_half_length, cfg.sim.capsule_radius)
+    fig = episode_figure(r, goal, moved, replan_every=plan.replan_every, capsule=capsule)
+    front, side, cost = fig.axes[:3]
+    for ax, h in ((front, 0), (side, 1)):
+        lines = {ln.get_label(): ln for ln in ax.get_lines()}
+        path = lines["end-effector path"]
+        np.testing.assert_array_equal(path.get_xdata(), r.ee_path[:, h])
+        np.testing.assert_array_equal(path.get_ydata(), r.ee_path[:, 2])
+        points = {c.get_label(): c.get_offsets() for c in ax.collections}
+        np.testing.assert_allclose(points["goal $s_G$"], goal[moved][:, [h, 2]])
+        np.testing.assert_allclose(points["reached $s_T$"], r.positions[-1][moved][:, [h, 2]])
+        np.testing.assert_allclose(
+            points["start $s_1$ (moved points)"], q.s1.pos[0][moved][:, [h, 2]]
+        )
+    lines = {ln.get_label(): ln for ln in cost.get_lines()}
+    np.testing.assert_allclose(lines["MPC, eq. 2"].get_ydata(), r.cost_per_step * 100)
+    np.testing.assert_array_equal(lines["MPC, eq. 2"].get_xdata(), np.arange(7))
+    np.testing.assert_allclose(lines["doing nothing"].get_ydata(), [r.nothing_cost * 100] * 2)
+    replans = [ln for ln in cost.get_lines() if ln.get_label().startswith("_")]
+    assert [ln.get_xdata()[0] for ln in replans] == list(range(0, 6, plan.replan_every))
+    out = draw_episode(r, goal, moved, tmp_path / "e.png", replan_every=plan.replan_every)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="goal_pos must be"):
+        episode_figure(r, goal[:-1], moved[:-1], replan_every=plan.replan_every)
+
+
 def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
     from qgmg.models.dynamics import DynamicsModel, save_dynamics
     from qgmg.planning import commands

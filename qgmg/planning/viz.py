@@ -70,22 +70,19 @@ def _view(ax, result, goal_pos, moved, h: int, capsule) -> None:
     ax.grid(alpha=0.3)
 
 
-def draw_episode(
+def episode_figure(
     result: EpisodeResult,
     goal_pos: np.ndarray,
     moved: np.ndarray,
-    out: str | Path,
     *,
     replan_every: int,
     capsule: tuple[np.ndarray, float, float] | None = None,
     title: str = "",
-) -> Path:
-    """Write a PNG: front (x-z) and side (y-z) views zoomed on the moved particles, with the
-    capsule (axis (3,), half length, radius) at start (dotted) and end, and the cost over time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+):
+    """The episode picture as a matplotlib Figure (no pyplot state): front (x-z) and side (y-z)
+    views zoomed on the moved particles, with the capsule (axis (3,), half length, radius) at
+    start (dotted) and end, and the task cost over time with the replans marked."""
+    from matplotlib.figure import Figure
 
     goal_pos = np.asarray(goal_pos)
     moved = np.asarray(moved, dtype=bool)
@@ -94,7 +91,8 @@ def draw_episode(
             f"draw_episode: goal_pos must be {result.positions.shape[1:]} and moved "
             f"({result.positions.shape[1]},), got {goal_pos.shape} and {moved.shape}"
         )
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5.6), gridspec_kw={"width_ratios": [1, 1, 1.1]})
+    fig = Figure(figsize=(16, 5.6))
+    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1, 1, 1.1]})
     for ax, h, name in ((axes[0], 0, "front view (x-z)"), (axes[1], 1, "side view (y-z)")):
         _view(ax, result, goal_pos, moved, h, capsule)
         ax.set_title(f"{name}, {int(moved.sum())} moved particles")
@@ -119,8 +117,27 @@ def draw_episode(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return fig
+
+
+def draw_episode(
+    result: EpisodeResult,
+    goal_pos: np.ndarray,
+    moved: np.ndarray,
+    out: str | Path,
+    *,
+    replan_every: int,
+    capsule: tuple[np.ndarray, float, float] | None = None,
+    title: str = "",
+) -> Path:
+    """Write ``episode_figure`` as a PNG at ``out``; returns the path."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = episode_figure(
+        result, goal_pos, moved, replan_every=replan_every, capsule=capsule, title=title
+    )
+    FigureCanvasAgg(fig)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
     return out
