@@ -102,6 +102,39 @@ def test_knn_grows_k_until_connected():
     assert {(6, 5), (5, 6), (6, 9)} <= set(zip(s.tolist(), r.tolist(), strict=True))
 
 
+def test_union_find_labels_components_by_their_smallest_node():
+    from qgmg.union_find import connected_components
+
+    rng = np.random.default_rng(0)
+    for n, e in ((1, 0), (12, 6), (50, 40), (200, 150)):
+        edges = rng.integers(0, n, size=(e, 2))
+        labels = connected_components(n, edges)
+        # reference: grow each component from its smallest node by breadth-first search
+        adj = {i: set() for i in range(n)}
+        for i, j in edges.tolist():
+            adj[i].add(j)
+            adj[j].add(i)
+        want = np.full(n, -1)
+        for start in range(n):
+            if want[start] >= 0:
+                continue
+            want[start], todo = start, [start]
+            while todo:
+                for j in adj[todo.pop()]:
+                    if want[j] < 0:
+                        want[j] = start
+                        todo.append(j)
+        np.testing.assert_array_equal(labels, want)
+        # the labels do not depend on the order or direction of the edges
+        shuffled = edges[rng.permutation(len(edges))][:, ::-1]
+        np.testing.assert_array_equal(connected_components(n, shuffled), labels)
+    assert connected_components(3, np.zeros((0, 2), np.int64)).tolist() == [0, 1, 2]
+    with pytest.raises(ValueError, match=r"\(E, 2\)"):
+        connected_components(3, np.array([0, 1, 2]))
+    with pytest.raises(ValueError, match=r"outside \[0, 3\)"):
+        connected_components(3, np.array([[0, 3]]))
+
+
 def test_bad_omega_names_expected_k(setup):
     _, tree, res, builder = setup
     for bad in (np.ones(7, int), np.full(8, 2), np.ones(8, float), [[1] * 8], "11111111"):

@@ -18,7 +18,8 @@ ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 
 class Squarer:
-    """A toy worker: squares numbers; dies or raises on request (deaths are one-shot)."""
+    """A toy worker: squares numbers; dies, raises or blocks on request (deaths and blocks are
+    one-shot: only an item's first attempt)."""
 
     def __init__(self, marker_dir: str) -> None:
         self.marker_dir = Path(marker_dir)
@@ -35,16 +36,28 @@ class Squarer:
                 os._exit(1)
         if payload.get("raise"):
             raise ValueError(f"bad item {x}")
-        if payload.get("sleep"):
-            import time
-
-            marker = self.marker_dir / f"slept-{x}"
-            if not marker.exists():
-                marker.write_text("1")
-                time.sleep(payload["sleep"])
+        if payload.get("block"):
+            started = self.marker_dir / f"started-{x}"
+            if not started.exists():  # the first attempt says it started, then never returns
+                started.write_text(str(os.getpid()))
+                _wait_for(self.marker_dir / f"release-{x}", 120.0)
+                raise RuntimeError(f"item {x} was never stopped")
         out = self.marker_dir / f"result-{x}.json"  # tasks persist their own results
         out.write_text(json.dumps({"x": x, "y": x * x}))
-        return {"x": x, "path": str(out)}
+        return {"x": x, "path": str(out), "pid": os.getpid()}
+
+
+def _wait_for(path: Path, limit_s: float) -> bool:
+    """Wait until ``path`` exists (True) or ``limit_s`` passes (False): the tests below wait on
+    such markers, never on a timer that races the work."""
+    import time
+
+    deadline = time.monotonic() + limit_s
+    while not path.exists():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 @pytest.fixture(scope="module")
@@ -80,11 +93,21 @@ def test_a_worker_that_dies_mid_run_is_retried_without_duplicates(ray_local, tmp
 def test_a_sigkilled_actor_restarts_and_the_run_finishes(ray_local, tmp_path):
     pool = _pool(tmp_path, n=1)
     pid = ray.get(pool[0].pid.remote())
-    items = [(f"i{x}", {"x": x, "sleep": 3.0 if x == 0 else 0}) for x in range(4)]
-    threading.Timer(1.5, lambda: os.kill(pid, signal.SIGKILL)).start()
-    outs = O.fan_out(pool, "run", items, max_retries=2)
-    assert sorted(o.item_id for o in outs) == ["i0", "i1", "i2", "i3"]
-    assert all(o.ok for o in outs)
+    items = [(f"i{x}", {"x": x, "block": x == 0}) for x in range(4)]
+    killed = []
+
+    def kill_once_item_0_runs() -> None:  # the event: item 0 says it started, then it is killed
+        if _wait_for(tmp_path / "started-0", 60.0):
+            killed.append(int((tmp_path / "started-0").read_text()))
+            os.kill(killed[0], signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_once_item_0_runs)
+    killer.start()
+    outs = {o.item_id: o for o in O.fan_out(pool, "run", items, max_retries=2)}
+    killer.join()
+    assert killed == [pid], "item 0 never started on the pool's actor"
+    assert sorted(outs) == ["i0", "i1", "i2", "i3"] and all(o.ok for o in outs.values())
+    assert outs["i0"].attempts >= 2 and outs["i0"].result["pid"] != pid  # redone elsewhere
     assert ray.get(pool[0].pid.remote()) != pid
 
 
@@ -101,11 +124,17 @@ def test_an_item_that_raises_is_recorded_and_the_rest_completes(ray_local, tmp_p
 
 def test_a_task_past_its_timeout_is_retried(ray_local, tmp_path):
     pool = _pool(tmp_path, n=1)
-    items = [("slow", {"x": 7, "sleep": 30.0}), ("fast", {"x": 8})]
-    # The retry's clock starts at resubmission, while the killed actor may still be restarting
-    # (seconds on a loaded machine): a 4 s timeout and two retries leave room for that.
-    outs = {o.item_id: o for o in O.fan_out(pool, "run", items, timeout_s=4.0, max_retries=2)}
+    pid = ray.get(pool[0].pid.remote())
+    # The first attempt at "slow" blocks until it is killed: only the timeout can end it. One
+    # call in flight, so "fast" does not queue behind it with its own clock running. The retry's
+    # clock starts at resubmission, while the killed actor may still be restarting (seconds on
+    # a loaded machine): three retries leave room for that.
+    items = [("slow", {"x": 7, "block": True}), ("fast", {"x": 8})]
+    outs = O.fan_out(pool, "run", items, timeout_s=4.0, max_retries=3, max_in_flight=1)
+    outs = {o.item_id: o for o in outs}
+    assert (tmp_path / "started-7").read_text() == str(pid)  # the first attempt ran, on pid
     assert outs["slow"].ok and outs["slow"].attempts >= 2
+    assert outs["slow"].result["pid"] != pid  # its actor was killed and restarted
     assert outs["fast"].ok
 
 

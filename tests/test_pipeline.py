@@ -175,25 +175,40 @@ def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built):
 
 
 @pytest.mark.slow
-def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(built):
+def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(built, tmp_path):
     ctx, out, train, _ = built
+    items = train[1:]  # stage 2's queries: train[0] failed stage 1
+    held = items[-1]
+    # The driver is killed in a state it is known to be in, not after a guessed delay: one
+    # query held in progress by its worker (a hold marker), every other one committed.
+    faults = tmp_path / "faults"
+    faults.mkdir()
+    (faults / f"hold-{held}").write_text("1")
     sets = [a for o in OVERRIDES for a in ("--set", o)]
     cmd = [sys.executable, str(ROOT / "jobs" / "stage2.py"), "--preset", "tiny", "--out", str(out)]
-    env = {**os.environ, "QGMG_FAULT_DIR": ""}
+    env = {**os.environ, "QGMG_FAULT_DIR": str(faults)}
     proc = subprocess.Popen([*cmd, *sets, "--force"], env=env, start_new_session=True)
     run = Run.open(str(out))
-    deadline = time.monotonic() + 240
-    # Withdrawn at the start (--force), then committed again one query at a time.
-    while time.monotonic() < deadline and proc.poll() is None:
-        if 1 <= len(run.committed("stage2")) < len(train) - 1:
-            break
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local Ray it started
-    proc.wait()
+    deadline = time.monotonic() + 300
+    try:
+        # Withdrawn at the start (--force), then committed again one query at a time.
+        while not (
+            (faults / f"holding-{held}").exists() and run.committed("stage2") == set(items) - {held}
+        ):
+            assert proc.poll() is None, "the driver ended while a query was held"
+            assert time.monotonic() < deadline, "stage 2 never reached the held state"
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local Ray it started
+        proc.wait()
     done = {r.shard_id: r.time for r in run.shards("stage2")}
-    assert 1 <= len(done) < len(train) - 1, "the driver was not killed mid-stage"
-    rerun = subprocess.run([*cmd, *sets], env=env, capture_output=True, text=True, timeout=300)
+    assert sorted(done) == sorted(set(items) - {held})
+    rerun_env = {**os.environ, "QGMG_FAULT_DIR": ""}
+    rerun = subprocess.run(
+        [*cmd, *sets], env=rerun_env, capture_output=True, text=True, timeout=300
+    )
+    (faults / f"hold-{held}").unlink()
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     after = {r.shard_id: r.time for r in run.shards("stage2")}
-    assert sorted(after) == sorted(train[1:])  # finished, each query once
+    assert sorted(after) == sorted(items)  # finished, each query once
     assert all(after[s] == t for s, t in done.items())  # committed shards were not redone
