@@ -348,6 +348,26 @@ def test_checkpoint_round_trip(tree, trained):
         ModelGenerator.load(out / "missing.pt")
 
 
+def test_a_version_3_generator_checkpoint_still_loads(trained, tmp_path):
+    # Version 3 kept the layout and the input scales ("normaliser") at the top level; the
+    # weights are the same, so a generator trained before samples the same after.
+    cfg, data, out, result = trained
+    blob = torch.load(out / "best.pt", weights_only=True)
+    v3 = {k: blob[k] for k in ("format", "data_schema_version", "config", "state_dict")}
+    v3.update(
+        format_version=3,
+        layout=blob["model"]["layout"],
+        normaliser=blob["model"]["scales"],
+        trainer={"epoch": 7, "val": 0.25},
+    )
+    torch.save(v3, tmp_path / "v3.pt")
+    old = ModelGenerator.load(tmp_path / "v3.pt")
+    assert old.scales == result.model.scales and old.cfg == cfg
+    a, _ = old.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    b, _ = result.model.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    assert np.array_equal(a, b)
+
+
 def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained, tmp_path_factory):
     cfg, data, out, _ = trained
     with pytest.raises(ValueError, match="generator.latent"):

@@ -273,6 +273,21 @@ def test_bf16_rollout_stays_close_to_fp32(tiny):
     assert diff < 0.05 * motion
 
 
+def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
+    from qgmg.models import gnn
+    from qgmg.models.dynamics import GNNDynamics
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree)
+    dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=True)
+    assert dyn.fused == gnn.fused_linear_available()
+    kernel = gnn.fused_linear if dyn.fused else gnn.plain_linear
+    assert all(m.linear is kernel for m in dyn.model.modules() if isinstance(m, gnn.MLP))
+    # The caller's model is left as it was: float32, plain kernels, so it can still train.
+    assert dyn.model is not model and next(model.net.parameters()).dtype == torch.float32
+    assert all(m.linear is gnn.plain_linear for m in model.modules() if isinstance(m, gnn.MLP))
+
+
 def test_rollout_rejects_bad_input(tiny):
     from qgmg.models.dynamics import GNNDynamics
     from qgmg.sim.state import State
