@@ -163,6 +163,8 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 def check_resume(blob: dict[str, Any], task: Task, spec: LoopSpec, path: Path) -> None:
     """Raise ValueError unless ``last.pt`` at ``path`` is a run of this config on this data."""
+    if not isinstance(blob.get("resume"), dict):
+        raise ValueError(f"{path}: holds no trainer state to resume from; {_FRESH}")
     old, new = checkpoint_config(blob), task.cfg
     if old.seed != new.seed:
         raise ValueError(f"{path}: a run with seed {old.seed}, not {new.seed}; {_FRESH}")
@@ -227,9 +229,9 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
             value = float(loss.detach())
             total, rows = total + value * n, rows + n
             bar.update(1)
+            best_so_far = f"{state.best_val:.4f}"
             # refresh=False: the bar's own mininterval paces the output
-            bar.set_postfix(epoch=epoch, loss=f"{value:.4f}", best=f"{state.best_val:.4f}",
-                            refresh=False)  # fmt: skip
+            bar.set_postfix(epoch=epoch, loss=f"{value:.4f}", best=best_so_far, refresh=False)
         task.module.eval()
         val = task.validate()
         train = total / max(rows, 1)
