@@ -133,16 +133,9 @@ def test_options_from_config_and_validation():
 @pytest.mark.parametrize(("scale", "lam"), [("none", 0.2), ("range", 0.05)])
 def test_one_update_is_the_softmax_weighted_mean_of_its_samples(scale, lam):
     std = 0.01
-    opts = MPPIOptions(
-        horizon=4,
-        samples=2048,
-        noise_var=std**2,
-        temperature=lam,
-        max_action=1.0,  # far beyond the noise: no sample is clipped
-        iters_first=1,
-        iters_after=1,
-        cost_scale=scale,
-    )
+    # max_action far beyond the noise: no sample is clipped
+    opts = dataclasses.replace(OPTS, horizon=4, samples=2048, noise_var=std**2, max_action=1.0)
+    opts = dataclasses.replace(opts, temperature=lam, cost_scale=scale, iters_first=1)
     mppi = MPPI(opts, seed=11)
     start = torch.tensor([[0.01, -0.02, 0.0]] * 4) * torch.arange(1, 5)[:, None]
     mppi.plan = start.clone()
@@ -214,16 +207,10 @@ def test_double_integrator_comes_to_rest_at_the_goal():
     # the goal (it travels at ~18 mm per step on the way). Closed loop, replanning every 2 steps
     # with warm starts; over seeds 0-7 the final error is 1.4-2.7 mm and the speed at the end
     # 2-10% of the peak.
-    opts = MPPIOptions(
-        horizon=12,
-        samples=128,
-        noise_var=1e-6,
-        temperature=0.02,
-        max_action=0.004,
-        iters_first=8,
-        iters_after=3,
-        cost_scale="range",
+    opts = dataclasses.replace(
+        OPTS, horizon=12, samples=128, noise_var=1e-6, temperature=0.02, max_action=0.004
     )
+    opts = dataclasses.replace(opts, iters_first=8, iters_after=3)
     goal = torch.tensor([0.1, -0.06, 0.04])
     w = discount_weights(opts.horizon, 0.95)
 
