@@ -426,7 +426,7 @@ def stage_train_generator(ctx: Context) -> dict:
 def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
     """The methods whose omega is the same for every query: ``full``, ``minimal`` and ``mode``
     (the most frequent training omega*; all ones before any stage-2 row exists)."""
-    from qgmg.models.generator import mode_baseline
+    from qgmg.evaluate import mode_baseline
 
     # Only training queries have stage-2 rows, so the view is the training data.
     stars = run.training_view().column("omega_star").to_pylist()
