@@ -385,11 +385,16 @@ def stage_stage2(ctx: Context) -> dict:
     return _finish(ctx, "stage2", summary, planned=len(items), failed=failed)
 
 
-def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int, device: str) -> dict:
+def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int) -> dict:
+    import ray
+
     from qgmg import trainers
     from qgmg.orchestrate import cap_threads
 
     cap_threads(threads)
+    # The device is what Ray gave this task, not what was asked for: a GPU is used exactly when
+    # one was reserved (and the trainer reports it).
+    device = "cuda" if ray.get_gpu_ids() else "cpu"
     return getattr(trainers, fn_name)(C.from_dict(cfg_dict), Run.open(run_uri), device=device)
 
 
@@ -402,7 +407,7 @@ def _run_trainer(ctx: Context, fn_name: str) -> dict:
     )
     cpus = min(cfg.ray.trainer_cpus, max(1, int(ray.cluster_resources().get("CPU", 1))))
     task = ray.remote(_trainer_task).options(num_cpus=cpus, num_gpus=gpus, max_retries=1)
-    ref = task.remote(fn_name, C.to_dict(cfg), ctx.run.uri, cpus, "cuda" if gpus else "cpu")
+    ref = task.remote(fn_name, C.to_dict(cfg), ctx.run.uri, cpus)
     try:
         return ray.get(ref)
     except ray.exceptions.RayTaskError as e:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from qgmg import config as C
+from qgmg.errors import QgmgError
 from qgmg.models.training import TrainResult
 from qgmg.store import Run
 
@@ -50,7 +51,7 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
 
     shard_ids = sorted(run.committed("interactions"))
     if not shard_ids:
-        raise ValueError(f"{run.uri}: no interaction shards; run the interactions stage first")
+        raise QgmgError(f"{run.uri}: no interaction shards; run the interactions stage first")
 
     def shards():
         return (run.read_arrays("interactions", sid) for sid in shard_ids)
@@ -67,7 +68,7 @@ def generator_data(run: Run):
 
     view = run.training_view()
     if view.num_rows == 0:
-        raise ValueError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
+        raise QgmgError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
     rows = view.select(["array_shard", "array_index", "query_class_label", "omega_star"])
     rows = rows.to_pylist()
     names = ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos")
