@@ -231,3 +231,45 @@ def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
         commands.parse_omega("1111", 8)
     with pytest.raises(ValueError, match="--model"):
         commands.show_episode(parser.parse_args(["show-episode", "--dynamics", "gnn"]))
+
+
+def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
+    """Four episodes of different queries, resolutions and noise run side by side (one world of
+    batch 4, one GNN call per MPPI iteration over every episode's samples) give each episode
+    exactly what it gives alone: the world steps its envs independently, every planner has its
+    own generator, and the GNN keeps every graph apart (its kernels compute each row from that
+    row, so here even the bits agree; the tolerance is for other kernels, where the order of a
+    sum may depend on what else is in the batch)."""
+    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.planning.episode import EpisodeSpec, run_episode, run_episodes
+    from qgmg.planning.push_query import sample_push_query
+    from qgmg.sim.world import World
+
+    cfg, tree, res, world, _ = setup
+    plan = C.preset("tiny").plan
+    torch.manual_seed(0)
+    gnn = GNNDynamics(DynamicsModel(cfg.model, cfg.graph, tree.n_segments), res, cfg.sim, tree)
+    k = tree.n_segments
+    rng = np.random.default_rng(5)
+    queries = [sample_push_query(world, plan, seed=s) for s in (1, 2, 3, 4)]
+    omegas = [np.ones(k, np.int8), np.zeros(k, np.int8), rng.integers(0, 2, k).astype(np.int8)]
+
+    def pick(state, goal):  # a generator: omega from the start (its own per-episode state)
+        return (np.arange(k) < 1 + int(state.ee_pos[0, 2] * 10) % k).astype(np.int8)
+
+    specs = [
+        EpisodeSpec(q.s1, q.goal, om, seed=10 + i) for i, (q, om) in enumerate(zip(queries, omegas))
+    ]
+    specs.append(EpisodeSpec(queries[3].s1, queries[3].goal, None, seed=13, generator=pick))
+    together = run_episodes(World(tree, cfg.sim, batch=len(specs)), gnn, specs, plan)
+    for sp, lock in zip(specs, together, strict=True):
+        alone = run_episode(
+            world, gnn, sp.s1, sp.goal, sp.omega, plan, seed=sp.seed, generator=sp.generator
+        )
+        assert lock.batch == len(specs) and alone.batch == 1
+        assert np.array_equal(lock.omegas, alone.omegas)
+        np.testing.assert_allclose(lock.actions, alone.actions, atol=1e-6)
+        assert lock.final_cost == pytest.approx(alone.final_cost, abs=1e-6)
+        assert lock.nothing_cost == pytest.approx(alone.nothing_cost, abs=1e-9)
+    with pytest.raises(ValueError, match="batch"):
+        run_episodes(world, gnn, specs, plan)

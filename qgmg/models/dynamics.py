@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import copy
 import json
+import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,7 @@ from qgmg.graph import (
     GraphBatch,
     GraphBuilder,
     Resolution,
+    batch_topologies,
     check_omega,
     global_feature_size,
     make_graph,
@@ -243,6 +246,10 @@ def step(
     return integrate(batch, pos, vel, accel, action)
 
 
+# Flat batches a GNNDynamics keeps: a few per omega mix of the episodes it is planning now.
+_MIXED_CACHE = 64
+
+
 class GNNDynamics:
     """The learned dynamics behind the Dynamics interface (``rollout``, ``rollout_omegas``)."""
 
@@ -271,7 +278,8 @@ class GNNDynamics:
         self.max_action = float(sim_cfg.max_action)
         b = self.builder
         self.geometry = (b.axis, b.half_length, b.contact_radius)
-        self._batches: dict[tuple[bytes, int], tuple[GraphBatch, torch.Tensor]] = {}
+        self._batches: dict[tuple, tuple[GraphBatch, torch.Tensor]] = {}
+        self._max_cached = _MIXED_CACHE
 
     def chunk_for(self, n_vertices: int) -> int:
         """Graphs per forward: ``chunk_graphs`` full-resolution graphs' worth of vertices.
@@ -282,47 +290,107 @@ class GNNDynamics:
         n_full = self.resolution.n_vertices(np.ones(self.builder.n_segments, np.int8))
         return max(1, int(round(self.chunk * n_full / max(n_vertices, 1))))
 
-    def _batch(self, omega: np.ndarray, n: int) -> tuple[GraphBatch, torch.Tensor]:
-        """``n`` copies of ω's graph on the device, and the model's output at rest (cached)."""
-        key = (omega.tobytes(), n)
+    def _mixed(self, key: tuple[tuple[bytes, int], ...]) -> tuple[GraphBatch, torch.Tensor]:
+        """The flat batch of ``count`` copies of each (ω bytes, count) run in ``key``, on the
+        device, with the model's output at rest (cached: an episode reuses its batches at every
+        MPPI iteration and replan)."""
         hit = self._batches.get(key)
         if hit is None:
-            batch = self.builder.repeated(omega, n).to(self.device)
+            k = self.builder.n_segments
+            topos = [
+                self.builder.topology(np.frombuffer(om, np.int8, k))
+                for om, n in key
+                for _ in range(n)
+            ]
+            batch = batch_topologies(topos, k).to(self.device)
             with torch.inference_mode():
                 hit = (batch, self.model.rest_output(batch))
+            if len(self._batches) >= self._max_cached:
+                self._batches.pop(next(iter(self._batches)))  # the oldest
             self._batches[key] = hit
         return hit
 
-    def rollout(self, state: Any, omega: Any, actions: torch.Tensor):
+    def _chunks(self, runs: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
+        """Split (episode, graphs, vertices per graph) runs into forwards of about
+        ``chunk_for(V)`` graphs of size V each, packing runs of different episodes together:
+        a chunk is full when the fractions ``graphs / chunk_for(V)`` of its pieces reach 1."""
+        chunks: list[list[tuple[int, int, int]]] = [[]]
+        room = 1.0
+        for e, n, v in runs:
+            per = self.chunk_for(v)
+            j = 0
+            while j < n:
+                take = min(n - j, max(1, int(math.floor(room * per + 1e-9))))
+                chunks[-1].append((e, j, take))
+                room -= take / per
+                j += take
+                if room <= 1e-9:
+                    chunks.append([])
+                    room = 1.0
+        return [c for c in chunks if c]
+
+    def rollout(self, state: Any, omega: Any, actions: torch.Tensor) -> Rollout:
         """Predicted vertex positions (S, H, V, 3) of S action sequences from a B=1 state.
 
         Actions are clipped per axis to ``sim.max_action`` as the world clips them. The graph of
         (state, ω) is built once and replicated; per horizon step there is one forward per chunk.
         """
-        om = check_omega(omega, self.builder.n_segments)
-        check_actions(actions)
-        if len(state) != 1:
-            raise ValueError(f"GNNDynamics.rollout: expected a B=1 state, got B={len(state)}")
-        s, h = actions.shape[:2]
-        topo = self.builder.topology(om)
-        v = topo.n_vertices
-        acts = actions.to(self.device, torch.float32).clamp(-self.max_action, self.max_action)
-        out = torch.empty(s, h, v, 3, dtype=torch.float32, device=self.device)
-        one = self.builder.repeated(om, 1)
-        pos1, vel1 = self.builder.state_rows(one, state)
-        pos1, vel1 = pos1.to(self.device), vel1.to(self.device)
+        return self.rollouts([state], [omega], [actions])[0]
+
+    def rollouts(
+        self, states: Sequence[Any], omegas: Sequence[Any], actions: Sequence[torch.Tensor]
+    ) -> list[Rollout]:
+        """``rollout`` for many (B=1 state, ω, (S_e, H, 3) actions) at once: the graphs of every
+        episode, of mixed sizes, go through shared forwards (one per chunk and horizon step).
+
+        Message passing, the global latent and the readout stay within each graph, so what one
+        episode's rollout predicts does not depend on the others in the call.
+        """
+        n_eps = len(states)
+        if not n_eps or len(omegas) != n_eps or len(actions) != n_eps:
+            raise ValueError(
+                f"GNNDynamics.rollouts: need as many omegas and action tensors as states (>= 1), "
+                f"got {n_eps} states, {len(omegas)} omegas, {len(actions)} action tensors"
+            )
+        k = self.builder.n_segments
+        oms = [check_omega(o, k) for o in omegas]
+        for st, a in zip(states, actions, strict=True):
+            check_actions(a)
+            if len(st) != 1:
+                raise ValueError(f"GNNDynamics.rollouts: expected B=1 states, got B={len(st)}")
+        h = actions[0].shape[1]
+        if any(a.shape[1] != h for a in actions):
+            raise ValueError("GNNDynamics.rollouts: every action tensor needs the same horizon")
+        topos = [self.builder.topology(o) for o in oms]
+        acts = [
+            a.to(self.device, torch.float32).clamp(-self.max_action, self.max_action)
+            for a in actions
+        ]
+        rows = []
+        for st, om in zip(states, oms, strict=True):
+            pos1, vel1 = self.builder.state_rows(self.builder.repeated(om, 1), st)
+            rows.append((pos1.to(self.device), vel1.to(self.device)))
+        outs = [
+            torch.empty(a.shape[0], h, t.n_vertices, 3, dtype=torch.float32, device=self.device)
+            for a, t in zip(acts, topos, strict=True)
+        ]
+        runs = [(e, len(a), t.n_vertices) for e, (a, t) in enumerate(zip(acts, topos, strict=True))]
         with torch.inference_mode():
-            chunk = self.chunk_for(v)
-            for c0 in range(0, s, chunk):
-                n = min(chunk, s - c0)
-                batch, rest = self._batch(om, n)
-                pos = pos1.repeat(n, 1)
-                vel = vel1.repeat(n, 1, 1)
+            for chunk in self._chunks(runs):
+                batch, rest = self._mixed(tuple((oms[e].tobytes(), n) for e, _j, n in chunk))
+                pos = torch.cat([rows[e][0].repeat(n, 1) for e, _j, n in chunk])
+                vel = torch.cat([rows[e][1].repeat(n, 1, 1) for e, _j, n in chunk])
+                sizes = [n * topos[e].n_vertices for e, _j, n in chunk]
                 for t in range(h):
-                    act = acts[c0 : c0 + n, t]
+                    act = torch.cat([acts[e][j : j + n, t] for e, j, n in chunk])
                     pos, vel = step(self.model, batch, pos, vel, act, self.geometry, rest)
-                    out[c0 : c0 + n, t] = pos.index_select(0, batch.objects).view(n, v, 3)
-        return Rollout(positions=out.cpu(), particles=topo.particles.copy())
+                    obj = pos.index_select(0, batch.objects)
+                    for (e, j, n), piece in zip(chunk, obj.split(sizes), strict=True):
+                        outs[e][j : j + n, t] = piece.view(n, topos[e].n_vertices, 3)
+        return [
+            Rollout(positions=o.cpu(), particles=t.particles.copy())
+            for o, t in zip(outs, topos, strict=True)
+        ]
 
     def rollout_omegas(
         self, state: Any, omegas: np.ndarray, actions: torch.Tensor, batch_graphs: int = 0

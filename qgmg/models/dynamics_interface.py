@@ -2,9 +2,10 @@
 
 A dynamics takes a true state, a resolution omega and action sequences, builds its own graph
 (that work is part of planning time) and returns the predicted positions of the graph's vertex
-particles. Two calls cover every use: ``rollout`` (S action sequences at one omega: MPPI) and
+particles. Three calls cover every use: ``rollout`` (S action sequences at one omega: MPPI),
+``rollouts`` (many such rollouts at once, of different states and omegas: lockstep episodes) and
 ``rollout_omegas`` (one action sequence at N omegas: a CMA-ES population in stage 1). The GNN
-implements both batched (``qgmg.models.dynamics``); the oracle backed by the true physics
+implements them batched (``qgmg.models.dynamics``); the oracle backed by the true physics
 (``qgmg.planning.dynamics``) implements them plainly, so MPPI, MPC and stage 1 can be tested
 apart from model quality. This module sits low in ``models`` so that both can use it.
 """
@@ -39,6 +40,13 @@ class Dynamics(Protocol):
 
     def rollout(self, state: State, omega: np.ndarray, actions: torch.Tensor) -> Rollout:
         """Roll (S, H, 3) displacement sequences from the B=1 ``state`` at resolution ``omega``."""
+        ...
+
+    def rollouts(
+        self, states: list[State], omegas: list[np.ndarray], actions: list[torch.Tensor]
+    ) -> list[Rollout]:
+        """``rollout`` of many (B=1 state, omega, (S_e, H, 3) actions) at once (lockstep
+        episodes); each result must not depend on the others in the call."""
         ...
 
     def rollout_omegas(

@@ -57,6 +57,12 @@ class OracleDynamics:
             out[unstable, t] = np.nan
         return Rollout(positions=torch.from_numpy(out), particles=particles)
 
+    def rollouts(
+        self, states: list[State], omegas: list[np.ndarray], actions: list[torch.Tensor]
+    ) -> list[Rollout]:
+        """``rollout`` for each (state, omega, actions) in turn (the world has one batch)."""
+        return [self.rollout(s, o, a) for s, o, a in zip(states, omegas, actions, strict=True)]
+
     def rollout_omegas(
         self, state: State, omegas: np.ndarray, actions: torch.Tensor, batch_graphs: int = 0
     ) -> list[torch.Tensor]:

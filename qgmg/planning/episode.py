@@ -43,8 +43,9 @@ class EpisodeResult:
     generator_s: float  # the part of planning_s spent sampling omega
     n_replans: int
     mppi_iterations: int  # batched rollouts run in total
-    wall_s: float  # the whole call, execution and the reference included
+    wall_s: float  # the whole call, execution and the reference included (shared: / batch)
     unstable: bool  # the executing world went unstable (the episode stops there)
+    batch: int = 1  # episodes run together in lockstep (planning_s is measured alone at 1)
 
     @property
     def relative_cost(self) -> float:
@@ -78,15 +79,30 @@ def _check_b1(name: str, state: State, n_particles: int) -> None:
         )
 
 
-def do_nothing_cost(
-    world: World, s1: State, goal_pos: np.ndarray, mask: np.ndarray, steps: int
-) -> float:
-    """Eq. 2 after ``steps`` zero actions from ``s1`` (the tree settles or keeps swinging)."""
-    world.set_state(s1)
-    zero = np.zeros((1, 3), dtype=np.float32)
+def do_nothing_costs(
+    world: World, starts: State, goals: list[np.ndarray], masks: list[np.ndarray], steps: int
+) -> np.ndarray:
+    """Eq. 2 of each env after ``steps`` zero actions from ``starts`` (B = the world's batch):
+    the reference of standing still (the tree settles or keeps swinging)."""
+    world.set_state(starts)
+    zero = np.zeros((world.batch, 3), dtype=np.float32)
     for _ in range(steps):
         world.step(zero)
-    return task_cost(world.get_state().pos[0], goal_pos, mask)
+    final = world.get_state().pos
+    return np.array(
+        [task_cost(final[e], g, m) for e, (g, m) in enumerate(zip(goals, masks, strict=True))]
+    )
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One closed-loop episode to run: its query, its resolution (or a generator), its noise."""
+
+    s1: State  # B=1 start
+    goal: State  # B=1 goal
+    omega: np.ndarray | None  # the resolution of every plan, or None with a generator
+    seed: int  # MPPI noise
+    generator: Generator | None = None  # samples omega (once, or at every replan)
 
 
 def run_episode(
@@ -100,84 +116,141 @@ def run_episode(
     seed: int,
     generator: Generator | None = None,
 ) -> EpisodeResult:
-    """Closed-loop MPC from ``s1`` toward ``goal`` in the B=1 ``world`` with the given dynamics.
+    """Closed-loop MPC from ``s1`` toward ``goal`` in the B=1 ``world`` with the given dynamics,
+    planned alone: its ``planning_s`` is the paper's planning time.
 
     ``omega`` is the resolution of every plan; or pass ``omega=None`` and a ``generator`` that
     samples it (once, or at every replan with ``plan_cfg.resample_omega``). The graph is rebuilt
     by the dynamics from the current true state at each replan.
     """
-    from qgmg.graph import check_omega
-
-    t_wall = time.perf_counter()
     if world.batch != 1:
         raise ValueError(f"run_episode: the executing world must have batch 1, got {world.batch}")
+    spec = EpisodeSpec(s1, goal, omega, seed, generator)
+    return run_episodes(world, dynamics, [spec], plan_cfg)[0]
+
+
+def run_episodes(
+    world: World, dynamics: Dynamics, specs: list[EpisodeSpec], plan_cfg: PlanConfig
+) -> list[EpisodeResult]:
+    """E closed-loop episodes in lockstep: env e of the world (batch E) executes episode e, each
+    episode has its own MPPI and noise, and every MPPI iteration of all of them is one call to
+    ``dynamics.rollouts`` (graphs of mixed resolutions in shared forwards).
+
+    An episode's result does not depend on what it runs beside: the world steps its envs
+    independently, each planner draws from its own generator, and the dynamics keep every graph
+    apart. Planning time is shared, though: with E > 1 each episode is given the batch's planning
+    time divided among the episodes still planning (``batch`` says how many ran together), so the
+    paper's planning time comes from episodes run alone (E = 1).
+    """
+    from qgmg.graph import check_omega
+    from qgmg.sim.state import State
+
+    t_wall = time.perf_counter()
+    e_all = len(specs)
+    if e_all < 1 or world.batch != e_all:
+        raise ValueError(
+            f"run_episodes: the world's batch ({world.batch}) must equal the number of episodes "
+            f"({e_all}, at least 1)"
+        )
     k = world.tree.n_segments
-    _check_b1("s1", s1, world.n_particles)
-    _check_b1("goal", goal, world.n_particles)
-    if (omega is None) == (generator is None):
-        raise ValueError("run_episode: pass either omega or a generator that samples it, not both")
-    if omega is not None:
-        omega = check_omega(omega, k)
+    omegas: list[np.ndarray | None] = []
+    for i, sp in enumerate(specs):
+        name = "" if e_all == 1 else f" of episode {i}"
+        _check_b1("s1" + name, sp.s1, world.n_particles)
+        _check_b1("goal" + name, sp.goal, world.n_particles)
+        if (sp.omega is None) == (sp.generator is None):
+            raise ValueError(
+                "run_episode: pass either omega or a generator that samples it, not both"
+            )
+        omegas.append(None if sp.omega is None else check_omega(sp.omega, k))
 
-    goal_pos = goal.pos[0]
-    moved = moved_mask(s1.pos[0], goal_pos, plan_cfg.delta)
-    nothing = do_nothing_cost(world, s1, goal_pos, moved, plan_cfg.episode_steps)
+    goals = [sp.goal.pos[0] for sp in specs]
+    moved = [
+        moved_mask(sp.s1.pos[0], g, plan_cfg.delta) for sp, g in zip(specs, goals, strict=True)
+    ]
+    starts = State.concat([sp.s1 for sp in specs])
+    nothing = do_nothing_costs(world, starts, goals, moved, plan_cfg.episode_steps)
 
-    mppi = MPPI(MPPIOptions.from_config(plan_cfg, world.cfg.max_action), seed=seed)
-    goal_points = _GoalPoints(goal_pos, moved)
+    options = MPPIOptions.from_config(plan_cfg, world.cfg.max_action)
+    mppis = [MPPI(options, seed=sp.seed) for sp in specs]
+    goal_points = [_GoalPoints(g, m) for g, m in zip(goals, moved, strict=True)]
     gamma = plan_cfg.gamma
 
-    world.set_state(s1)
+    world.set_state(starts)
     state = world.get_state()
-    positions, ee_path = [state.pos[0].copy()], [state.ee_pos[0].copy()]
-    costs = [task_cost(state.pos[0], goal_pos, moved)]
-    actions: list[np.ndarray] = []
-    omegas: list[np.ndarray] = []
-    planning_s = generator_s = 0.0
-    unstable = False
+    positions = [[state.pos[e].copy()] for e in range(e_all)]
+    ee_path = [[state.ee_pos[e].copy()] for e in range(e_all)]
+    costs = [[task_cost(state.pos[e], goals[e], moved[e])] for e in range(e_all)]
+    actions: list[list[np.ndarray]] = [[] for _ in range(e_all)]
+    used: list[list[np.ndarray]] = [[] for _ in range(e_all)]
+    planning_s = np.zeros(e_all)
+    generator_s = np.zeros(e_all)
+    active = list(range(e_all))
+    zero = np.zeros(3, dtype=np.float32)
     t = 0
-    while t < plan_cfg.episode_steps and not unstable:
-        t0 = time.perf_counter()
-        if generator is not None and (not omegas or plan_cfg.resample_omega):
-            omega = check_omega(generator(state, goal), k)
-            generator_s += time.perf_counter() - t0
-        current, w = state, omega
-
-        def evaluate(acts: torch.Tensor, current=current, w=w) -> torch.Tensor:
-            ro = dynamics.rollout(current, w, acts)
-            gpos, gmask = goal_points(ro.particles)
-            return trajectory_cost(ro.positions, gmask, gpos, gmask, gamma)
-
-        plan = mppi.command(evaluate).numpy()
-        planning_s += time.perf_counter() - t0
-        omegas.append(np.asarray(omega).copy())
+    while t < plan_cfg.episode_steps and active:
+        here = {e: state.select(e) for e in active}
+        for e in active:
+            gen = specs[e].generator
+            if gen is not None and (not used[e] or plan_cfg.resample_omega):
+                g0 = time.perf_counter()
+                omegas[e] = check_omega(gen(here[e], specs[e].goal), k)
+                dt = time.perf_counter() - g0
+                generator_s[e] += dt
+                planning_s[e] += dt
+        t_plan = time.perf_counter()
+        rounds = {e: mppis[e].begin() for e in active}
+        for it in range(max(rounds.values())):
+            todo = [e for e in active if it < rounds[e]]
+            samples = [mppis[e].sample() for e in todo]
+            outs = dynamics.rollouts([here[e] for e in todo], [omegas[e] for e in todo], samples)
+            for e, acts, ro in zip(todo, samples, outs, strict=True):
+                gpos, gmask = goal_points[e](ro.particles)
+                mppis[e].update(acts, trajectory_cost(ro.positions, gmask, gpos, gmask, gamma))
+        shared = (time.perf_counter() - t_plan) / len(active)
+        plans = {}
+        for e in active:
+            plans[e] = mppis[e].plan.numpy()
+            planning_s[e] += shared
+            used[e].append(np.asarray(omegas[e]).copy())
 
         n = min(plan_cfg.replan_every, plan_cfg.episode_steps - t)
-        for a in plan[:n]:
-            a = a[None].astype(np.float32)
-            unstable = bool(world.step(a)[0])
+        for j in range(n):
+            step = np.tile(zero, (e_all, 1))
+            for e in active:
+                step[e] = plans[e][j]
+            unstable = world.step(step)
             state = world.get_state()
-            actions.append(a[0])
-            positions.append(state.pos[0].copy())
-            ee_path.append(state.ee_pos[0].copy())
-            costs.append(task_cost(state.pos[0], goal_pos, moved))
+            for e in active:
+                actions[e].append(step[e].copy())
+                positions[e].append(state.pos[e].copy())
+                ee_path[e].append(state.ee_pos[e].copy())
+                costs[e].append(task_cost(state.pos[e], goals[e], moved[e]))
             t += 1
-            if unstable:
+            active = [e for e in active if not unstable[e]]
+            if not active:
                 break
-        mppi.shift(n)
+        for e in active:
+            mppis[e].shift(n)
 
-    return EpisodeResult(
-        final_cost=float(costs[-1]),
-        nothing_cost=float(nothing),
-        actions=np.asarray(actions, dtype=np.float32).reshape(-1, 3),
-        positions=np.stack(positions),
-        ee_path=np.stack(ee_path),
-        cost_per_step=np.asarray(costs, dtype=np.float64),
-        omegas=np.stack(omegas),
-        planning_s=planning_s,
-        generator_s=generator_s,
-        n_replans=len(omegas),
-        mppi_iterations=mppi.iterations,
-        wall_s=time.perf_counter() - t_wall,
-        unstable=unstable,
-    )
+    unstable = world.unstable()
+    wall = time.perf_counter() - t_wall
+    return [
+        EpisodeResult(
+            final_cost=float(costs[e][-1]),
+            nothing_cost=float(nothing[e]),
+            actions=np.asarray(actions[e], dtype=np.float32).reshape(-1, 3),
+            positions=np.stack(positions[e]),
+            ee_path=np.stack(ee_path[e]),
+            cost_per_step=np.asarray(costs[e], dtype=np.float64),
+            omegas=np.stack(used[e]),
+            planning_s=float(planning_s[e]),
+            generator_s=float(generator_s[e]),
+            n_replans=len(used[e]),
+            mppi_iterations=mppis[e].iterations,
+            wall_s=wall / e_all,
+            unstable=bool(unstable[e]),
+            batch=e_all,
+        )
+        for e in range(e_all)
+    ]

@@ -151,28 +151,39 @@ class MPPI:
         noise[0] = 0.0
         return (self.plan + noise).clamp_(-self.options.max_action, self.options.max_action)
 
+    def update(self, actions: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+        """One MPPI update from ``actions`` (drawn by ``sample``) and their costs (S,); returns
+        the new plan. ``refine`` is sample -> evaluate -> update; a caller that evaluates many
+        planners' samples together (lockstep episodes) calls the two halves itself."""
+        s = self.options.samples
+        if costs.shape != (s,):
+            raise ValueError(f"evaluate returned shape {tuple(costs.shape)}, expected ({s},)")
+        costs = costs.detach().to(self.dtype)
+        w = mppi_weights(costs, self.options.temperature, self._scale)
+        # Weighted mean of the clipped samples = plan + sum_k w_k * (effective noise)_k, and
+        # stays inside the bounds because it is a convex combination of bounded sequences.
+        self.plan = torch.einsum("s,sha->ha", w, actions)
+        self.last_costs, self.last_weights = costs, w
+        self.iterations += 1
+        return self.plan
+
     def refine(self, evaluate: Evaluate, iterations: int) -> torch.Tensor:
         """Run ``iterations`` MPPI updates of the plan; returns the new plan (H, A)."""
-        s = self.options.samples
         for _ in range(iterations):
             actions = self.sample()
-            costs = evaluate(actions)
-            if costs.shape != (s,):
-                raise ValueError(f"evaluate returned shape {tuple(costs.shape)}, expected ({s},)")
-            costs = costs.detach().to(self.dtype)
-            w = mppi_weights(costs, self.options.temperature, self._scale)
-            # Weighted mean of the clipped samples = plan + sum_k w_k * (effective noise)_k, and
-            # stays inside the bounds because it is a convex combination of bounded sequences.
-            self.plan = torch.einsum("s,sha->ha", w, actions)
-            self.last_costs, self.last_weights = costs, w
-            self.iterations += 1
+            self.update(actions, evaluate(actions))
         return self.plan.clone()
+
+    def begin(self) -> int:
+        """Start a plan for the current state: how many refinements it gets (iters_first cold,
+        iters_after once warm)."""
+        n = self.options.iters_after if self._warm else self.options.iters_first
+        self._warm = True
+        return n
 
     def command(self, evaluate: Evaluate) -> torch.Tensor:
         """The plan for the current state: iters_first refinements cold, iters_after when warm."""
-        n = self.options.iters_after if self._warm else self.options.iters_first
-        self._warm = True
-        return self.refine(evaluate, n)
+        return self.refine(evaluate, self.begin())
 
     def shift(self, n: int) -> None:
         """Warm start after executing ``n`` actions: drop them and fill the tail (zero/repeat)."""
