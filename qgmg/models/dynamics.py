@@ -310,23 +310,33 @@ class GNNDynamics:
             self._batches[key] = hit
         return hit
 
+    def forget_batches(self) -> None:
+        """Drop the cached flat batches (benchmarks time an episode's own batch building)."""
+        self._batches.clear()
+
     def _chunks(self, runs: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
-        """Split (episode, graphs, vertices per graph) runs into forwards of about
-        ``chunk_for(V)`` graphs of size V each, packing runs of different episodes together:
-        a chunk is full when the fractions ``graphs / chunk_for(V)`` of its pieces reach 1."""
+        """Split (episode, graphs, vertices per graph) runs into forwards of equal size, each
+        about ``chunk_for(V)`` graphs of size V, packing runs of different episodes together.
+
+        A piece of n graphs of size V fills n / chunk_for(V) of a forward; the forwards are as
+        few as that allows and evenly filled (32 graphs that fit 31 to a forward go as 16 + 16,
+        not 31 + 1: the overhead of a forward is paid once either way, its work is not).
+        """
+        per = {v: self.chunk_for(v) for _e, _n, v in runs}
+        total = sum(n / per[v] for _e, n, v in runs)
+        target = total / max(1, math.ceil(total - 1e-9))
         chunks: list[list[tuple[int, int, int]]] = [[]]
-        room = 1.0
+        room = target
         for e, n, v in runs:
-            per = self.chunk_for(v)
             j = 0
             while j < n:
-                take = min(n - j, max(1, int(math.floor(room * per + 1e-9))))
+                take = min(n - j, max(1, int(math.floor(room * per[v] + 1e-9))))
                 chunks[-1].append((e, j, take))
-                room -= take / per
+                room -= take / per[v]
                 j += take
                 if room <= 1e-9:
                     chunks.append([])
-                    room = 1.0
+                    room = target
         return [c for c in chunks if c]
 
     def rollout(self, state: Any, omega: Any, actions: torch.Tensor) -> Rollout:
