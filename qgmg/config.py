@@ -278,6 +278,15 @@ class Stage2Config:
     # Draws tried to find a candidate not evaluated before (0 = the paper's plain draw): a repeat
     # costs a whole MPC episode and tells nothing new when the episode is deterministic.
     redraws: int = num(32, 0, 10_000)
+    # R: closed-loop episodes per candidate, its cost their mean, with the same R MPPI seeds for
+    # every candidate of a query (common random numbers). The paper runs one (Algorithm 1 as
+    # written); one episode lets a reduction that got lucky on one noise draw pass.
+    seeds: int = num(1, 1, 64)
+    # A query is a label only if MPC at the prior ends progress_margin (m) below doing nothing:
+    # where no plan beats standing still, every reduction "keeps" the cost and omega* -> 0. Off in
+    # the paper's procedure, which labels every query.
+    require_progress: bool = False
+    progress_margin: float = num(0.002, 0.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -332,6 +341,9 @@ class RayConfig:
     trainer_cpus: int = num(2, 1, 256)  # CPUs a trainer task asks for
     trainer_gpus: float = num(0.0, 0.0, 8.0)  # GPUs a trainer task asks for (cluster: 1)
     progress_every_s: float = num(5.0, 0.1, 3600.0)  # summary line period when not a terminal
+    # Closed-loop episodes a worker plans side by side (lockstep: one world, one GNN call per MPPI
+    # iteration over all of them). Results do not depend on it; throughput does.
+    lockstep_episodes: int = num(16, 1, 4096)
 
 
 @dataclass(frozen=True)

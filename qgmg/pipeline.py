@@ -166,10 +166,17 @@ def invalidate(ctx: Context, stage: str) -> None:
 
 
 def _finish(
-    ctx: Context, stage: str, summary: dict, *, planned: int = 1, failed: list | None = None
+    ctx: Context,
+    stage: str,
+    summary: dict,
+    *,
+    planned: int = 1,
+    failed: list | None = None,
+    committed: int | None = None,
 ) -> dict:
     """Record how ``stage`` ended; a stage with failed items is recorded incomplete and its
-    driver stops with StageFailed naming them (a rerun retries exactly those)."""
+    driver stops with StageFailed naming them (a rerun retries exactly those). ``planned`` and
+    ``committed`` count units of output (default: one per item, the failed ones not committed)."""
     failed = failed or []
     mark = {
         "stage": stage,
@@ -177,7 +184,7 @@ def _finish(
         "exact": identity(ctx.run, stage, exact=True),
         "inputs": _current_inputs(ctx, stage),
         "planned": planned,
-        "committed": planned - len(failed),
+        "committed": planned - len(failed) if committed is None else committed,
         "failed": len(failed),
         "complete": not failed,
         "summary": summary,
@@ -186,9 +193,15 @@ def _finish(
     ctx.run.write_json(f"stages/{stage}.json", mark)
     ctx.summaries[stage] = summary
     if failed:
+        missing = planned - mark["committed"]
+        what = (
+            f"{len(failed)} of {planned} item(s) failed"
+            if committed is None
+            else f"{len(failed)} item(s) failed, {missing} of {planned} not done"
+        )
         raise StageFailed(
-            f"{stage}: {len(failed)} of {planned} item(s) failed (first: {failed[0].item_id}: "
-            f"{failed[0].error}); see failures/{stage}.json, and rerun to retry them"
+            f"{stage}: {what} (first: {failed[0].item_id}: {failed[0].error}); "
+            f"see failures/{stage}.json, and rerun to retry them"
         )
     return summary
 
@@ -364,25 +377,38 @@ def stage_stage1(ctx: Context) -> dict:
     return _finish(ctx, "stage1", summary, planned=len(items), failed=failed)
 
 
+def lockstep_groups(ids: list[str], size: int) -> list[list[str]]:
+    """``ids`` in order, in groups of ``size`` (the last may be smaller)."""
+    return [ids[i : i + size] for i in range(0, len(ids), max(1, size))]
+
+
 def stage_stage2(ctx: Context) -> dict:
-    """Stage 2 (Algorithm 1) for every query that has a stage-1 prior."""
+    """Stage 2 (Algorithm 1) for every query that has a stage-1 prior, in groups of queries a
+    worker runs side by side (``ray.lockstep_episodes`` episodes: R seeds per query)."""
     t = ctx.run.read_table("stage1", columns=["query_id", "omega_prior"])
+    prior = dict(
+        zip(t.column("query_id").to_pylist(), t.column("omega_prior").to_pylist(), strict=True)
+    )
+    done = ctx.run.committed("stage2")
+    todo = sorted(q for q in prior if q not in done)
+    per = max(1, ctx.cfg.ray.lockstep_episodes // ctx.cfg.stage2.seeds)
     items = [
-        (q, {"query_id": q, "omega_prior": om})
-        for q, om in zip(
-            t.column("query_id").to_pylist(), t.column("omega_prior").to_pylist(), strict=True
-        )
+        (g[0], {"queries": [{"query_id": q, "omega_prior": prior[q]} for q in g]})
+        for g in lockstep_groups(todo, per)
     ]
-    _, failed = _fan_out(ctx, "stage2", "stage2", items, ctx.run.committed("stage2"))
-    t2 = ctx.run.read_table("stage2", columns=["omega_star", "n_mpc"])
-    stars = t2.column("omega_star").to_pylist()
+    _, failed = _fan_out(ctx, "stage2", "stage2", items, set())
+    t2 = ctx.run.read_table("stage2", columns=["omega_star", "n_mpc", "feasible"])
+    feasible = t2.column("feasible").to_pylist()
+    stars = [o for o, ok in zip(t2.column("omega_star").to_pylist(), feasible, strict=True) if ok]
     summary = {
         "queries": t2.num_rows,
-        "failed": len(failed),
+        "labels": len(stars),
+        "infeasible": t2.num_rows - len(stars),
+        "failed": len(ctx.run.committed("stage1") - ctx.run.committed("stage2")),
         "mean_full_segments": float(np.mean([sum(o) for o in stars])) if stars else 0.0,
-        "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if stars else 0,
+        "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if t2.num_rows else 0,
     }
-    return _finish(ctx, "stage2", summary, planned=len(items), failed=failed)
+    return _finish(ctx, "stage2", summary, planned=len(prior), failed=failed, committed=t2.num_rows)
 
 
 def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int) -> dict:

@@ -15,7 +15,7 @@ from qgmg.sim.state import State
 
 if TYPE_CHECKING:
     from qgmg.optimize.stage1 import Stage1Result
-    from qgmg.optimize.stage2 import Stage2Result
+    from qgmg.optimize.stage2 import Stage2Label
     from qgmg.planning.episode import EpisodeResult
     from qgmg.queries import Query
 
@@ -108,8 +108,10 @@ def stage1_row(query_id: str, res: Stage1Result) -> dict[str, Any]:
     }
 
 
-def stage2_row(query_id: str, res: Stage2Result) -> dict[str, Any]:
-    """One ``stage2`` row (the full Algorithm 1 history included)."""
+def stage2_row(query_id: str, label: Stage2Label, seeds: int) -> dict[str, Any]:
+    """One ``stage2`` row (the full Algorithm 1 history included) from ``seeds`` episodes per
+    candidate."""
+    res = label.result
     return {
         "query_id": query_id,
         "omega_star": [int(v) for v in res.omega_star],
@@ -122,7 +124,12 @@ def stage2_row(query_id: str, res: Stage2Result) -> dict[str, Any]:
             }
             for s in res.history
         ],
-        "n_mpc": int(res.n_mpc),
+        "feasible": bool(label.feasible),
+        "reason": label.reason,
+        "seeds": int(seeds),
+        "prior_cost": float(label.prior_cost),
+        "nothing_cost": float(label.nothing_cost),
+        "n_mpc": int(res.n_mpc * seeds),
         "wall_s": float(res.wall_s),
         "traj_shard": None,
         "traj_index": None,

@@ -51,6 +51,22 @@ class Worker:
             self._worlds[batch] = World(self.tree, self.cfg.sim, batch)
         return self._worlds[batch]
 
+    def lockstep(self, specs: list) -> list:
+        """Closed-loop episodes of ``specs`` (``EpisodeSpec``), ``ray.lockstep_episodes`` at a
+        time side by side, in that order. Worlds come in powers of two (each batch size is
+        compiled once), the envs beyond a group idling."""
+        from qgmg.planning.episode import run_episodes
+
+        e_max = self.cfg.ray.lockstep_episodes
+        out = []
+        for i in range(0, len(specs), e_max):
+            group = specs[i : i + e_max]
+            size = min(1 << (len(group) - 1).bit_length(), max(e_max, 1))
+            out += run_episodes(
+                self.world(max(size, len(group))), self.dynamics(), group, self.cfg.plan
+            )
+        return out
+
     def _load(self, name: str, rel: str, loader):
         path = Path(self.run.path(rel, mkdir=False))
         if not path.exists():
@@ -147,33 +163,54 @@ class Worker:
         return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
 
     def stage2(self, payload: dict) -> dict:
-        """Stage 2 (Algorithm 1, closed-loop MPC in the world) for one query."""
-        from qgmg.optimize.stage2 import stage2
-        from qgmg.planning.episode import run_episode
+        """Stage 2 (Algorithm 1, closed-loop MPC in the world) for a group of queries side by
+        side: each round runs every query's next candidate, R seeds each, in lockstep."""
+        from qgmg.optimize.stage2 import stage2_queries
+        from qgmg.planning.episode import EpisodeSpec
 
-        qid = payload["query_id"]
-        item_fault(qid)
-        query = records.query_from(self.run.load_query(qid))
-        prior = np.asarray(payload["omega_prior"], np.int8)
-        world, dyn = self.world(1), self.dynamics()
-        # Common random numbers: every candidate omega plans with the same MPPI noise, so
-        # their costs differ by the resolution and not by the draw.
-        mpc_seed = seeds.derive(self.run.seed, "stage2-mpc", qid)
+        items = payload["queries"]
+        for it in items:
+            item_fault(it["query_id"])
+        ids = [it["query_id"] for it in items]
+        queries = [records.query_from(self.run.load_query(q)) for q in ids]
+        priors = [np.asarray(it["omega_prior"], np.int8) for it in items]
+        cfg = self.cfg.stage2
+        # Common random numbers: every candidate of a query plans with the same R MPPI seeds, so
+        # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
+        # episode per candidate always used.)
+        mpc = [
+            [seeds.derive(self.run.seed, "stage2-mpc", q)]
+            + [seeds.derive(self.run.seed, "stage2-mpc", q, r) for r in range(1, cfg.seeds)]
+            for q in ids
+        ]
+        t0 = time.perf_counter()
 
-        work = [0.0]  # seconds inside episodes: simulation and model work
+        def run_candidates(asks: list[tuple[int, np.ndarray]]) -> list[tuple[float, float]]:
+            specs = [
+                EpisodeSpec(queries[i].s1, queries[i].sg, omega, seed=s)
+                for i, omega in asks
+                for s in mpc[i]
+            ]
+            eps = self.lockstep(specs)
+            r = cfg.seeds
+            return [
+                (
+                    float(np.mean([e.final_cost for e in eps[j * r : (j + 1) * r]])),
+                    eps[j * r].nothing_cost,
+                )
+                for j in range(len(asks))
+            ]
 
-        def evaluate(omega: np.ndarray) -> float:
-            ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
-            work[0] += ep.wall_s
-            return ep.final_cost
-
-        res = stage2(evaluate, prior, self.cfg.stage2, seeds.derive(self.run.seed, "stage2", qid))
-        self.run.write_rows("stage2", qid, [records.stage2_row(qid, res)])
+        labels = stage2_queries(
+            run_candidates, priors, cfg, [seeds.derive(self.run.seed, "stage2", q) for q in ids]
+        )
+        for q, label in zip(ids, labels, strict=True):
+            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.seeds)])
         return {
-            "query_id": qid,
-            "omega_star": res.omega_star.tolist(),
-            "n_mpc": res.n_mpc,
-            "work_s": work[0],
+            "queries": ids,
+            "feasible": sum(lab.feasible for lab in labels),
+            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.seeds,
+            "work_s": time.perf_counter() - t0,
         }
 
     def episode(self, query: Any, method: str, omega: Any = None) -> tuple[np.ndarray, Any]:

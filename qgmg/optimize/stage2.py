@@ -27,7 +27,11 @@ from qgmg.graph import check_omega
 EvaluateOmega = Callable[[np.ndarray], float]
 """Runs one closed-loop MPC episode at a (K,) int8 resolution; returns its task cost (m)."""
 
-STOP_REASONS = ("grace", "all_zero", "max_iterations")
+RunCandidates = Callable[[list[tuple[int, np.ndarray]]], list[tuple[float, float]]]
+"""Runs the episodes of (query index, candidate omega) pairs, all together; returns for each its
+(task cost, do-nothing cost): the cost the mean over the query's R seeds (m)."""
+
+STOP_REASONS = ("grace", "all_zero", "max_iterations", "infeasible")
 
 
 @dataclass(frozen=True)
@@ -90,72 +94,166 @@ def propose(
     return cand
 
 
+class Algorithm1:
+    """Algorithm 1 for one query as a state machine: ``ask`` the next candidate that needs a
+    closed-loop episode, ``tell`` its cost, until ``ask`` returns None; then ``result``.
+
+    ``stage2`` drives it with one evaluation call per candidate; lockstep stage 2 drives many
+    queries' machines side by side, every candidate's episodes of every query run together.
+    The prior itself is always evaluated first (so c* is a measured cost even for an all-zero
+    prior). Candidates are drawn by ``propose`` from a numpy Generator seeded by ``seed``; a
+    candidate drawn again reuses its measured cost without being asked for.
+    """
+
+    def __init__(self, omega_prior: np.ndarray, cfg: Stage2Config, seed: int) -> None:
+        prior = np.asarray(omega_prior)
+        if prior.ndim != 1 or prior.size == 0:
+            raise ValueError(
+                f"stage2: omega_prior must be a (K,) 0/1 vector, got shape {prior.shape}"
+            )
+        prior = check_omega(prior, prior.size)
+        if not cfg.k_max_min <= cfg.k_max0 <= cfg.k_max_max:
+            raise ValueError(
+                f"stage2: need k_max_min <= k_max0 <= k_max_max, got "
+                f"{cfg.k_max_min}, {cfg.k_max0}, {cfg.k_max_max}"
+            )
+        self.cfg = cfg
+        self.t0 = time.perf_counter()
+        self.rng = np.random.default_rng(seed)
+        self.omega_star = prior.copy()
+        self.candidate: np.ndarray | None = prior.copy()
+        self.k_max = int(cfg.k_max0)
+        self.c_star = self.cost_star = math.inf
+        self.rejections = 0  # iterations in a row without a change of omega*
+        self.costs: dict[bytes, float] = {}  # every candidate evaluated so far, by its bytes
+        self.history: list[Stage2Step] = []
+        self.stop_reason = ""
+
+    def ask(self) -> np.ndarray | None:
+        """The next candidate to run episodes for, or None when the algorithm has stopped."""
+        while self.candidate is not None and self.candidate.tobytes() in self.costs:
+            self._step(reused=True)  # a repeat: its cost is known, no episode needed
+        return None if self.candidate is None else self.candidate.copy()
+
+    def tell(self, cost: float) -> None:
+        """The closed-loop cost of the candidate ``ask`` returned."""
+        if self.candidate is None:
+            raise ValueError("stage2: tell() after the algorithm stopped")
+        self.costs[self.candidate.tobytes()] = _as_cost(cost)
+        self._step(reused=False)
+
+    def _step(self, reused: bool) -> None:
+        cfg, candidate = self.cfg, self.candidate
+        cost = self.costs[candidate.tobytes()]
+        if not self.history or cost < self.c_star:
+            self.c_star = cost
+        # The first candidate (the prior) is accepted by definition (c^1 = c*). Later ones must
+        # also be finite: with every episode failed so far, c* = inf would accept anything.
+        accepted = not self.history or (math.isfinite(cost) and cost <= self.c_star + cfg.eps_tol)
+        if accepted:
+            # Every candidate after the first is a strict reduction of omega*, so an acceptance
+            # always changes omega* (the first one re-accepts the prior and starts the count).
+            self.omega_star, self.cost_star = candidate, cost
+            self.k_max = min(self.k_max + 1, cfg.k_max_max)
+            self.rejections = 0
+        else:
+            self.k_max = max(self.k_max - 1, cfg.k_max_min)
+            self.rejections += 1
+        self.history.append(
+            Stage2Step(candidate.copy(), cost, bool(accepted), self.c_star, self.k_max, reused)
+        )
+        if not self.omega_star.any():
+            self.stop_reason = "all_zero"
+        elif self.rejections >= cfg.i_grace:
+            self.stop_reason = "grace"
+        elif len(self.history) >= cfg.max_iterations:
+            self.stop_reason = "max_iterations"
+        else:
+            self.candidate = propose(
+                self.omega_star, self.k_max, self.rng, self.costs.keys(), cfg.redraws
+            )
+            return
+        self.candidate = None
+
+    def stop(self, reason: str) -> None:
+        """End early (e.g. the query turned out infeasible): ``result`` keeps what was seen."""
+        self.stop_reason = reason
+        self.candidate = None
+
+    def result(self) -> Stage2Result:
+        """The outcome once ``ask`` has returned None."""
+        if self.candidate is not None:
+            raise ValueError("stage2: result() before the algorithm stopped")
+        return Stage2Result(
+            omega_star=self.omega_star.copy(),
+            c_star=self.c_star,
+            cost_star=self.cost_star,
+            history=list(self.history),
+            n_mpc=len(self.costs),
+            stop_reason=self.stop_reason,
+            wall_s=time.perf_counter() - self.t0,
+        )
+
+
 def stage2(
     evaluate_omega: EvaluateOmega,
     omega_prior: np.ndarray,
     cfg: Stage2Config,
     seed: int,
 ) -> Stage2Result:
-    """Algorithm 1 from ``omega_prior``; one ``evaluate_omega`` call (MPC episode) per iteration.
+    """Algorithm 1 from ``omega_prior``; one ``evaluate_omega`` call (MPC episode) per distinct
+    candidate (see ``Algorithm1``)."""
+    algo = Algorithm1(omega_prior, cfg, seed)
+    while (candidate := algo.ask()) is not None:
+        algo.tell(evaluate_omega(candidate))
+    return algo.result()
 
-    The prior itself is always evaluated first (so c* is a measured cost even for an all-zero
-    prior). Candidates are drawn by ``propose`` from a numpy Generator seeded by ``seed``.
-    """
-    prior = np.asarray(omega_prior)
-    if prior.ndim != 1 or prior.size == 0:
-        raise ValueError(f"stage2: omega_prior must be a (K,) 0/1 vector, got shape {prior.shape}")
-    prior = check_omega(prior, prior.size)
-    if not cfg.k_max_min <= cfg.k_max0 <= cfg.k_max_max:
-        raise ValueError(
-            f"stage2: need k_max_min <= k_max0 <= k_max_max, got "
-            f"{cfg.k_max_min}, {cfg.k_max0}, {cfg.k_max_max}"
-        )
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    omega_star = prior.copy()
-    candidate = prior.copy()
-    k_max = int(cfg.k_max0)
-    c_star = cost_star = math.inf
-    rejections = 0  # iterations in a row without a change of omega*
-    costs: dict[bytes, float] = {}  # every candidate evaluated so far, by its bytes
-    history: list[Stage2Step] = []
-    while True:
-        key = candidate.tobytes()
-        reused = key in costs
-        if not reused:
-            costs[key] = _as_cost(evaluate_omega(candidate.copy()))
-        cost = costs[key]
-        if not history or cost < c_star:
-            c_star = cost
-        # The first candidate (the prior) is accepted by definition (c^1 = c*). Later ones must
-        # also be finite: with every episode failed so far, c* = inf would accept anything.
-        accepted = not history or (math.isfinite(cost) and cost <= c_star + cfg.eps_tol)
-        if accepted:
-            # Every candidate after the first is a strict reduction of omega*, so an acceptance
-            # always changes omega* (the first one re-accepts the prior and starts the count).
-            omega_star, cost_star = candidate, cost
-            k_max = min(k_max + 1, cfg.k_max_max)
-            rejections = 0
-        else:
-            k_max = max(k_max - 1, cfg.k_max_min)
-            rejections += 1
-        history.append(Stage2Step(candidate.copy(), cost, bool(accepted), c_star, k_max, reused))
-        if not omega_star.any():
-            reason = "all_zero"
-        elif rejections >= cfg.i_grace:
-            reason = "grace"
-        elif len(history) >= cfg.max_iterations:
-            reason = "max_iterations"
-        else:
-            candidate = propose(omega_star, k_max, rng, costs.keys(), cfg.redraws)
-            continue
-        break
-    return Stage2Result(
-        omega_star=omega_star.copy(),
-        c_star=c_star,
-        cost_star=cost_star,
-        history=history,
-        n_mpc=len(costs),
-        stop_reason=reason,
-        wall_s=time.perf_counter() - t0,
+
+@dataclass(frozen=True)
+class Stage2Label:
+    """Algorithm 1's outcome for one query, and whether it is a label at all."""
+
+    result: Stage2Result
+    feasible: bool  # MPC at the prior beat doing nothing by the margin (see ``feasibility``)
+    reason: str | None  # why not, if not
+    prior_cost: float  # the prior's mean closed-loop cost (m)
+    nothing_cost: float  # the do-nothing reference of the query (m)
+
+
+def feasibility(prior_cost: float, nothing_cost: float, cfg: Stage2Config) -> str | None:
+    """Why a query is no label (None if it is one): MPC at the prior must end at least
+    ``progress_margin`` below standing still. Where no plan beats doing nothing, every
+    reduction "keeps" the cost and omega* would slide to all zeros: a label of nothing."""
+    if not cfg.require_progress:
+        return None
+    c = _as_cost(prior_cost)
+    if c <= nothing_cost - cfg.progress_margin:
+        return None
+    return (
+        f"infeasible: MPC at the prior ends at {c:.4f} m, not {cfg.progress_margin:.4f} m below "
+        f"the do-nothing cost {nothing_cost:.4f} m"
     )
+
+
+def stage2_queries(
+    run_candidates: RunCandidates, priors: list[np.ndarray], cfg: Stage2Config, seeds: list[int]
+) -> list[Stage2Label]:
+    """Algorithm 1 for many queries side by side: each round asks every running query for its
+    next candidate and runs all of their episodes in one ``run_candidates`` call. Each query's
+    iterations stay sequential; its result does not depend on the others (its candidates are
+    drawn from its own ``seeds[i]``). A query whose prior is infeasible stops after the prior."""
+    algos = [Algorithm1(prior, cfg, seed) for prior, seed in zip(priors, seeds, strict=True)]
+    first: dict[int, tuple[float, float]] = {}
+    reasons: dict[int, str | None] = {}
+    while asks := [(i, c) for i, a in enumerate(algos) if (c := a.ask()) is not None]:
+        for (i, _c), (cost, nothing) in zip(asks, run_candidates(asks), strict=True):
+            algos[i].tell(cost)
+            if i not in first:  # the prior: is this query a label at all?
+                first[i] = (cost, nothing)
+                reasons[i] = feasibility(cost, nothing, cfg)
+                if reasons[i] is not None:
+                    algos[i].stop("infeasible")
+    return [
+        Stage2Label(a.result(), reasons[i] is None, reasons[i], *first[i])
+        for i, a in enumerate(algos)
+    ]

@@ -82,8 +82,8 @@ def _check_b1(name: str, state: State, n_particles: int) -> None:
 def do_nothing_costs(
     world: World, starts: State, goals: list[np.ndarray], masks: list[np.ndarray], steps: int
 ) -> np.ndarray:
-    """Eq. 2 of each env after ``steps`` zero actions from ``starts`` (B = the world's batch):
-    the reference of standing still (the tree settles or keeps swinging)."""
+    """Eq. 2 after ``steps`` zero actions from ``starts`` (B = the world's batch) for the first
+    len(goals) envs: the reference of standing still (the tree settles or keeps swinging)."""
     world.set_state(starts)
     zero = np.zeros((world.batch, 3), dtype=np.float32)
     for _ in range(steps):
@@ -147,10 +147,10 @@ def run_episodes(
 
     t_wall = time.perf_counter()
     e_all = len(specs)
-    if e_all < 1 or world.batch != e_all:
+    if e_all < 1 or world.batch < e_all:
         raise ValueError(
-            f"run_episodes: the world's batch ({world.batch}) must equal the number of episodes "
-            f"({e_all}, at least 1)"
+            f"run_episodes: the world's batch ({world.batch}) must hold the episodes ({e_all}, "
+            "at least 1)"
         )
     k = world.tree.n_segments
     omegas: list[np.ndarray | None] = []
@@ -168,7 +168,9 @@ def run_episodes(
     moved = [
         moved_mask(sp.s1.pos[0], g, plan_cfg.delta) for sp, g in zip(specs, goals, strict=True)
     ]
-    starts = State.concat([sp.s1 for sp in specs])
+    # Envs beyond the episodes idle at the first start (a world is compiled per batch size, so
+    # callers keep a few sizes and fill them).
+    starts = State.concat([sp.s1 for sp in specs] + [specs[0].s1] * (world.batch - e_all))
     nothing = do_nothing_costs(world, starts, goals, moved, plan_cfg.episode_steps)
 
     options = MPPIOptions.from_config(plan_cfg, world.cfg.max_action)
@@ -216,7 +218,7 @@ def run_episodes(
 
         n = min(plan_cfg.replan_every, plan_cfg.episode_steps - t)
         for j in range(n):
-            step = np.tile(zero, (e_all, 1))
+            step = np.tile(zero, (world.batch, 1))
             for e in active:
                 step[e] = plans[e][j]
             unstable = world.step(step)

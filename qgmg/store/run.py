@@ -462,9 +462,17 @@ class Run:
         return out
 
     def training_view(self) -> pa.Table:
-        """Queries joined with stage 2 on query_id: every queries column plus omega_star, c_star."""
+        """The labels: queries joined with stage 2 on query_id, every queries column plus
+        omega_star and c_star, for the feasible queries only (an infeasible one has a stage-2
+        row but no label; schema v1 knew no such thing, so all of a v1 run's rows are labels)."""
         queries = self.read_table("queries")
-        stage2 = self.read_table("stage2", columns=["query_id", "omega_star", "c_star"])
+        spec = self._table_spec("stage2")
+        feasible = "feasible" in spec.column_names
+        stage2 = self.read_table(
+            "stage2",
+            columns=["query_id", "omega_star", "c_star"],
+            filters=pc.field("feasible") if feasible else None,
+        )
         keys = stage2.column("query_id")
         if pc.count_distinct(keys).as_py() != len(keys):
             counts = pc.value_counts(keys).to_pylist()

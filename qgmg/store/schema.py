@@ -22,7 +22,10 @@ import pyarrow as pa
 
 from qgmg.store.errors import StoreError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # what this qgmg writes
+# Versions this qgmg reads: a run of an older one opens read-only (see data_schema/README.md,
+# "Versions", for what changed and how a reader of v1 fills in the difference).
+READABLE_VERSIONS = (1, 2)
 
 # Metadata keys written into every Parquet file and Zarr group.
 META_VERSION = "qgmg.schema_version"
@@ -84,6 +87,7 @@ class TableSpec:
     description: str
     key: tuple[str, ...]
     columns: tuple[ColumnSpec, ...]
+    version: int = SCHEMA_VERSION  # the schema version it belongs to
 
     @property
     def column_names(self) -> tuple[str, ...]:
@@ -110,7 +114,7 @@ class TableSpec:
             )
             for c in self.columns
         ]
-        return pa.schema(fields, metadata={META_VERSION: str(SCHEMA_VERSION), META_NAME: self.name})
+        return pa.schema(fields, metadata={META_VERSION: str(self.version), META_NAME: self.name})
 
 
 @dataclass(frozen=True)
@@ -202,15 +206,19 @@ def schema_dir(version: int = SCHEMA_VERSION) -> Path:
 
 
 @functools.lru_cache(maxsize=4)
-def load_schema(directory: str | Path | None = None) -> Schema:
-    """Load and check the schema files in ``directory`` (default: the current version's)."""
-    d = Path(directory) if directory is not None else schema_dir()
+def load_schema(directory: str | Path | None = None, version: int = SCHEMA_VERSION) -> Schema:
+    """Load and check the schema files of ``version`` (from ``directory``, by default the repo's
+    ``data_schema/v<version>``)."""
+    if version not in READABLE_VERSIONS:
+        raise SchemaError(
+            f"schema_version {version!r}: this qgmg reads {', '.join(map(str, READABLE_VERSIONS))}"
+        )
+    d = Path(directory) if directory is not None else schema_dir(version)
     index_path = d / "index.json"
     index = _read_json(index_path)
-    version = index.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if index.get("schema_version") != version:
         raise SchemaError(
-            f"{index_path}: schema_version {version!r}, this qgmg reads {SCHEMA_VERSION}"
+            f"{index_path}: schema_version {index.get('schema_version')!r}, expected {version}"
         )
     dims = tuple(
         DimSpec(name, _req(spec, "config", index_path), spec.get("description", ""))
@@ -223,12 +231,12 @@ def load_schema(directory: str | Path | None = None) -> Schema:
     for name in _req(index, "tables", index_path):
         path = d / "tables" / f"{name}.json"
         digest.update(path.read_bytes())
-        tables[name] = _table_spec(_read_json(path), name, path, aliases)
+        tables[name] = _table_spec(_read_json(path), name, path, aliases, version)
     groups: dict[str, GroupSpec] = {}
     for name in _req(index, "arrays", index_path):
         path = d / "arrays" / f"{name}.json"
         digest.update(path.read_bytes())
-        groups[name] = _group_spec(_read_json(path), name, path)
+        groups[name] = _group_spec(_read_json(path), name, path, version)
     return Schema(version, d, "sha256:" + digest.hexdigest(), dims, tables, groups)
 
 
@@ -336,17 +344,19 @@ def _req(obj: dict[str, Any], key: str, where: Path) -> Any:
     return obj[key]
 
 
-def _check_header(spec: dict[str, Any], name: str, path: Path) -> None:
-    if spec.get("schema_version") != SCHEMA_VERSION:
+def _check_header(spec: dict[str, Any], name: str, path: Path, version: int) -> None:
+    if spec.get("schema_version") != version:
         raise SchemaError(
-            f"{path}: schema_version {spec.get('schema_version')!r}, expected {SCHEMA_VERSION}"
+            f"{path}: schema_version {spec.get('schema_version')!r}, expected {version}"
         )
     if spec.get("name") != name:
         raise SchemaError(f"{path}: name {spec.get('name')!r} does not match the file name")
 
 
-def _table_spec(spec: dict[str, Any], name: str, path: Path, aliases: dict) -> TableSpec:
-    _check_header(spec, name, path)
+def _table_spec(
+    spec: dict[str, Any], name: str, path: Path, aliases: dict, version: int
+) -> TableSpec:
+    _check_header(spec, name, path, version)
     cols: list[ColumnSpec] = []
     for c in _req(spec, "columns", path):
         cname = _req(c, "name", path)
@@ -374,11 +384,11 @@ def _table_spec(spec: dict[str, Any], name: str, path: Path, aliases: dict) -> T
     for k in key:
         if k not in {x.name for x in cols}:
             raise SchemaError(f"{path}: key column {k!r} is not declared")
-    return TableSpec(name, spec.get("description", ""), key, tuple(cols))
+    return TableSpec(name, spec.get("description", ""), key, tuple(cols), version)
 
 
-def _group_spec(spec: dict[str, Any], name: str, path: Path) -> GroupSpec:
-    _check_header(spec, name, path)
+def _group_spec(spec: dict[str, Any], name: str, path: Path, version: int) -> GroupSpec:
+    _check_header(spec, name, path, version)
     arrays: list[ArraySpec] = []
     for a in _req(spec, "arrays", path):
         aname = _req(a, "name", path)
