@@ -69,15 +69,24 @@ def main() -> None:
     wall = time.perf_counter() - t0
     if rc != 0:
         raise SystemExit(f"pipeline failed with exit code {rc}")
-    report = json.loads((Path(out) / "stages" / "report.json").read_text())["summary"]
-    last = json.loads((Path(out) / "stages" / "last-all.json").read_text())
+    stages = Path(out) / "stages"
+    report = json.loads((stages / "report.json").read_text())["summary"]
+    labels = json.loads((stages / "stage2.json").read_text())["summary"]
+    last = json.loads((stages / "last-all.json").read_text())
+    gap_ci = report.get("cost_gap_ci") or [None, None]
     line = {
         "bench": "demo",
         "preset": args.preset,
         "wall_s": round(wall, 1),
         "peak_rss_gib": round(peak[0] / 2**30, 2),
+        "n_train_labels": labels.get("labels"),
+        "n_infeasible": labels.get("infeasible"),
+        "n_test": report.get("n_cost"),
+        "n_timed": report.get("n_timed"),
         "speedup": report.get("speedup"),
         "cost_gap": report.get("cost_gap"),
+        "gap_ci_high": gap_ci[1],
+        "generator_minus_contact": report.get("generator_minus_contact"),
         "minimal_over_full_cost": report.get("minimal_over_full_cost"),
         "resolution_matters": report.get("resolution_matters"),
         "stages_s": last["stages_s"],

@@ -6,7 +6,9 @@ The run's test split is one draw of a few dozen queries; its headline moves with
 landed in it. This evaluates the run's trained models on queries of trajectories ``first`` ..
 ``first + trajectories - 1`` (by default right after the run's own ``queries.n_trajectories``, so
 never in its train or test split), with the evaluation's seeds and the report's headline
-statistics (paired bootstrap intervals). Nothing is written to the run.
+statistics (paired bootstrap intervals). The queries of the first trajectories (``--timed`` of
+them) are planned alone, for the paper's planning times; the rest in lockstep, for their costs.
+Nothing is written to the run.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from qgmg.pipeline import METHODS as ALL_METHODS
 from qgmg.pipeline import episode_groups, fixed_omegas
 from qgmg.store import Run
 
-METHODS = ("full", "minimal", "mode", "generator")
+METHODS = ("full", "minimal", "mode", "generator", "contact")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -33,6 +35,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--first", type=int, default=None, help="first trajectory id (default: N)")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (one CPU each)")
+    ap.add_argument(
+        "--timed",
+        type=int,
+        default=None,
+        help="queries planned alone for their planning times (default: the run's eval.n_timed); "
+        "the first trajectories' queries, the rest in lockstep",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
 
@@ -66,7 +75,15 @@ def main(argv: list[str] | None = None) -> dict:
     O.init_ray("local", num_cpus=args.workers, object_store_gib=cfg.ray.object_store_gib)
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
-    items = [(f"t{tid}", {"trajectory_id": tid, "groups": groups, "omegas": omegas}) for tid in ids]
+    timed = cfg.eval.n_timed if args.timed is None else args.timed
+    n_alone = -(-timed // cfg.queries.queries_per_trajectory)  # trajectories planned alone
+    items = [
+        (
+            f"t{tid}",
+            {"trajectory_id": tid, "groups": groups, "omegas": omegas, "alone": i < n_alone},
+        )
+        for i, tid in enumerate(ids)
+    ]
     pool = O.make_pool(
         O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=args.workers)
     )

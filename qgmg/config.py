@@ -318,6 +318,9 @@ class EvalConfig:
     """Evaluation on held-out queries (paper: 100)."""
 
     n_test: int = num(100, 1, 10**6)
+    # Test queries whose episodes are planned alone: their planning times are the paper's (all of
+    # MPPI and generator sampling, nothing shared). The rest run in lockstep for their costs.
+    n_timed: int = num(100, 0, 10**6)
     bootstrap: int = num(2000, 10, 10**6)  # resamples for the 95% intervals
     # Resolution "matters" when minimal's cost is at least this multiple of full's (issue 9's bar).
     matters_ratio: float = num(1.5, 1.0, 100.0)

@@ -31,10 +31,12 @@ def _plt():
 
 
 def paired(eval_rows: list[dict], column: str) -> dict[str, dict[str, float]]:
-    """``{method: {query_id: value}}`` of one eval column."""
+    """``{method: {query_id: value}}`` of one eval column (rows without a value left out: the
+    planning time of an episode planned in lockstep is not measured)."""
     out: dict[str, dict[str, float]] = {}
     for r in eval_rows:
-        out.setdefault(r["method"], {})[r["query_id"]] = float(r[column])
+        if r.get(column) is not None:
+            out.setdefault(r["method"], {})[r["query_id"]] = float(r[column])
     return out
 
 
@@ -54,10 +56,11 @@ def bootstrap_ci(
 
 def shared_episodes(eval_rows: list[dict]) -> dict[str, str]:
     """``{method: twin}`` for methods whose every row points at the twin's episode (the
-    evaluation runs one episode for methods with the same fixed ω)."""
+    evaluation runs one episode for methods with the same fixed ω). Rows name their episode
+    (``episode``, '<query>--<method>'); rows of schema v1 runs name it by ``traj_shard``."""
     shard: dict[str, dict[str, str | None]] = {}
     for r in eval_rows:
-        shard.setdefault(r["method"], {})[r["query_id"]] = r["traj_shard"]
+        shard.setdefault(r["method"], {})[r["query_id"]] = r.get("episode") or r["traj_shard"]
     out = {}
     for m, mine in shard.items():
         if all(sid and not sid.endswith(f"--{m}") for sid in mine.values()):
@@ -73,14 +76,15 @@ def method_table(cost: dict, time_: dict) -> list[dict[str, Any]]:
     for m in METHODS:
         if m not in cost:
             continue
-        c, t = np.array(list(cost[m].values())), np.array(list(time_[m].values()))
+        c, t = np.array(list(cost[m].values())), np.array(list(time_.get(m, {}).values()))
         rows.append(
             {
                 "method": m,
                 "n": len(c),
+                "n_timed": len(t),
                 "cost_mean": float(c.mean()),
                 "cost_std": float(c.std(ddof=1)) if len(c) > 1 else 0.0,
-                "planning_s_mean": float(t.mean()),
+                "planning_s_mean": float(t.mean()) if len(t) else math.nan,
                 "planning_s_std": float(t.std(ddof=1)) if len(t) > 1 else 0.0,
             }
         )
@@ -93,16 +97,28 @@ def headline(cost: dict, time_: dict, cfg: C.Config) -> dict[str, Any]:
     out: dict[str, Any] = {}
     n, seed = cfg.eval.bootstrap, cfg.seed
     if "full" in cost and "generator" in cost:
+        # Planning times only where both episodes were planned alone; costs on every query.
+        timed = sorted(set(time_.get("full", {})) & set(time_.get("generator", {})))
+        if timed:
+            tf = np.array([time_["full"][k] for k in timed])
+            tg = np.array([time_["generator"][k] for k in timed])
+            pair_t = np.stack([tf, tg], axis=1)
+            out["speedup"] = float(tf.mean() / tg.mean())
+            out["speedup_ci"] = bootstrap_ci(
+                pair_t, lambda v: v[:, 0].mean() / v[:, 1].mean(), n, seed
+            )
+            out["n_timed"] = len(timed)
         q = sorted(set(cost["full"]) & set(cost["generator"]))
-        tf = np.array([time_["full"][k] for k in q])
-        tg = np.array([time_["generator"][k] for k in q])
         cf = np.array([cost["full"][k] for k in q])
         cg = np.array([cost["generator"][k] for k in q])
-        pair_t = np.stack([tf, tg], axis=1)
-        out["speedup"] = float(tf.mean() / tg.mean())
-        out["speedup_ci"] = bootstrap_ci(pair_t, lambda v: v[:, 0].mean() / v[:, 1].mean(), n, seed)
         out["cost_gap"] = float((cg - cf).mean())
         out["cost_gap_ci"] = bootstrap_ci(cg - cf, np.mean, n, seed + 1)
+        out["n_cost"] = len(q)
+    if "generator" in cost and "contact" in cost:
+        q = sorted(set(cost["generator"]) & set(cost["contact"]))
+        d = np.array([cost["generator"][k] - cost["contact"][k] for k in q])
+        out["generator_minus_contact"] = float(d.mean())
+        out["generator_minus_contact_ci"] = bootstrap_ci(d, np.mean, n, seed + 3)
     if "full" in cost and "minimal" in cost:
         q = sorted(set(cost["full"]) & set(cost["minimal"]))
         cf = np.array([cost["full"][k] for k in q])
@@ -245,15 +261,24 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         "`generator`, sampling ω. `contact` (not in the paper) keeps only the segment nearest the "
         "capsule at s1 at full resolution.",
         "",
-        "| method | episodes | final cost, mean (std) m | planning time, mean (std) s |",
-        "| --- | --- | --- | --- |",
+        "| method | episodes | final cost, mean (std) m | planned alone "
+        "| planning time, mean (std) s |",
+        "| --- | --- | --- | --- | --- |",
     ]
     for r in table:
         lines.append(
             f"| {r['method']} | {r['n']} | {r['cost_mean']:.4f} ({r['cost_std']:.4f}) | "
-            f"{r['planning_s_mean']:.3f} ({r['planning_s_std']:.3f}) |"
+            f"{r['n_timed']} | {r['planning_s_mean']:.3f} ({r['planning_s_std']:.3f}) |"
         )
-    lines.append("")
+    n_alone = sum(1 for r in rows if r.get("planned_alone", True))
+    lines += [
+        "",
+        f"Costs come from every episode; planning times from the {n_alone} rows whose episode was "
+        "planned alone (the first `eval.n_timed` test queries, every method: the paper's "
+        "planning time). The other episodes ran in lockstep, side by side in one worker, which "
+        "changes no cost but shares the planning time.",
+        "",
+    ]
     for method, twin in shared_episodes(rows).items():
         note = f"`{method}` plans with `{twin}`'s ω here, so its rows are `{twin}`'s episodes."
         lines += [note, ""]
@@ -276,6 +301,14 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
             f"**{head['speedup']:.2f}×** (95% CI {_fmt_ci(head['speedup_ci'])}); cost gap = "
             f"cost(generator) − cost(full) = **{head['cost_gap']:+.4f} m** "
             f"(95% CI {_fmt_ci(head['cost_gap_ci'])}). Paper: 2.1× at 0.006.",
+            "",
+        ]
+    if "generator_minus_contact" in head:
+        lines += [
+            f"**Against the contact rule:** cost(generator) − cost(contact) = "
+            f"{head['generator_minus_contact']:+.4f} m "
+            f"(95% CI {_fmt_ci(head['generator_minus_contact_ci'])}), paired over the same "
+            "queries.",
             "",
         ]
     lines += [

@@ -377,9 +377,9 @@ def stage_stage1(ctx: Context) -> dict:
     return _finish(ctx, "stage1", summary, planned=len(items), failed=failed)
 
 
-def lockstep_groups(ids: list[str], size: int) -> list[list[str]]:
-    """``ids`` in order, in groups of ``size`` (the last may be smaller)."""
-    return [ids[i : i + size] for i in range(0, len(ids), max(1, size))]
+def lockstep_groups(items: list, size: int) -> list[list]:
+    """``items`` in order, in groups of ``size`` (the last may be smaller)."""
+    return [items[i : i + size] for i in range(0, len(items), max(1, size))]
 
 
 def stage_stage2(ctx: Context) -> dict:
@@ -481,12 +481,14 @@ def episode_groups(
     return list(groups.values())
 
 
-def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
-    """(query, method) episodes on the held-out queries; ``mode`` from the training omega*.
+def eval_episodes(ctx: Context) -> list[dict]:
+    """The evaluation's episodes: one per (held-out query, method), ``mode`` from the training
+    omega*, each with the methods that share it and whether it is planned alone.
 
     Methods with the same fixed omega (``mode`` is often ``minimal``'s) share one episode: it is
     deterministic given the query, omega and seed, so its rows are written for each of them
-    (``also``) and the item is named after the first.
+    (``also``) and it is named after the first. The first ``eval.n_timed`` test queries are
+    planned alone (their planning times are the paper's); the rest run in lockstep.
     """
     cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
     ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
@@ -494,19 +496,39 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     omegas = {"generator": None, "contact": None, **fixed_omegas(ctx.run, k)}
     groups = episode_groups(METHODS, omegas)  # the same for every query
     return [
-        (f"{q}--{m}", {"query_id": q, "method": m, "omega": omegas[m], "also": also})
-        for q in ids
+        {
+            "query_id": q,
+            "method": m,
+            "omega": omegas[m],
+            "also": also,
+            "alone": i < cfg.eval.n_timed,
+        }
+        for i, q in enumerate(ids)
         for m, also in groups
+    ]
+
+
+def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
+    """Work items for the episodes not yet committed: one per episode planned alone, and groups
+    of ``ray.lockstep_episodes`` for the rest."""
+    done = ctx.run.committed("eval", "table")
+    todo = [e for e in eval_episodes(ctx) if f"{e['query_id']}--{e['method']}" not in done]
+    alone = [[e] for e in todo if e["alone"]]
+    together = lockstep_groups([e for e in todo if not e["alone"]], ctx.cfg.ray.lockstep_episodes)
+    return [
+        (f"{g[0]['query_id']}--{g[0]['method']}", {"episodes": g, "alone": g[0]["alone"]})
+        for g in alone + together
     ]
 
 
 def stage_evaluate(ctx: Context) -> dict:
     """Closed-loop MPC on held-out queries with every method."""
-    items = eval_plan(ctx)
-    _, failed = _fan_out(ctx, "evaluate", "evaluate", items, ctx.run.committed("eval", "table"))
+    planned = len(eval_episodes(ctx))
+    _, failed = _fan_out(ctx, "evaluate", "evaluate", eval_plan(ctx), set())
     rows = ctx.run.rows("eval")
-    summary = {"episodes": rows, "failed": len(failed)}
-    return _finish(ctx, "evaluate", summary, planned=len(items), failed=failed)
+    done = ctx.run.read_table("eval", columns=["episode"]).column("episode").unique()
+    summary = {"episodes": len(done), "rows": rows, "failed": len(failed)}
+    return _finish(ctx, "evaluate", summary, planned=planned, failed=failed, committed=len(done))
 
 
 def stage_report(ctx: Context) -> dict:

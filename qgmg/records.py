@@ -159,17 +159,22 @@ def eval_row(
     ep: EpisodeResult,
     n_vertices: int,
     traj_shard: str | None,
+    episode: str,
+    planned_alone: bool,
 ) -> dict[str, Any]:
-    """One ``eval`` row for a (query, method) episode."""
+    """One ``eval`` row for a (query, method) from ``episode`` (shared by the methods with the
+    same omega); its times only if it was planned alone."""
     return {
         "query_id": query_id,
         "method": method,
         "omega": [int(v) for v in omega],
         "final_cost": float(ep.final_cost),
         "nothing_cost": float(ep.nothing_cost),
-        "planning_s": float(ep.planning_s),
-        "generator_s": float(ep.generator_s),
+        "planning_s": float(ep.planning_s) if planned_alone else None,
+        "generator_s": float(ep.generator_s) if planned_alone else None,
         "episode_s": float(ep.wall_s),
+        "episode": episode,
+        "planned_alone": bool(planned_alone),
         "n_vertices": int(n_vertices),
         "traj_shard": traj_shard,
         "traj_index": 0 if traj_shard else None,

@@ -213,18 +213,18 @@ class Worker:
             "work_s": time.perf_counter() - t0,
         }
 
-    def episode(self, query: Any, method: str, omega: Any = None) -> tuple[np.ndarray, Any]:
-        """One closed-loop episode of ``query`` planned with ``method``: (its omega, episode).
+    def episode_spec(self, query: Any, method: str, omega: Any = None) -> Any:
+        """The closed-loop episode that evaluates ``method`` on ``query`` (an ``EpisodeSpec``).
 
         ``generator`` samples omega from the trained model (its time counted as planning) and
         ``contact`` picks it from the query's start; other methods plan with the given omega.
+        Every method plans with the same MPPI noise on a query.
         """
-        from qgmg.planning.episode import run_episode
+        from qgmg.planning.episode import EpisodeSpec
         from qgmg.queries import contact_omega
 
         qid = query.query_id
-        world, dyn = self.world(1), self.dynamics()
-        mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)  # the same noise for every method
+        mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)
         if method == "generator":
             gen = self.generator()
             gen_seed = seeds.derive(self.run.seed, "eval-generator", qid)
@@ -233,54 +233,68 @@ class Worker:
                 omegas, _s = gen.sample(state, goal, 1, seed=gen_seed)
                 return omegas[0]
 
-            ep = run_episode(
-                world, dyn, query.s1, query.sg, None, self.cfg.plan, seed=mpc_seed, generator=sample
-            )
-            return ep.omegas[0], ep
+            return EpisodeSpec(query.s1, query.sg, None, mpc_seed, generator=sample)
         if method == "contact":  # chosen from this query's start, like the generator
             omega = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
-        else:
-            omega = np.asarray(omega, np.int8)
-        ep = run_episode(world, dyn, query.s1, query.sg, omega, self.cfg.plan, seed=mpc_seed)
-        return omega, ep
+        return EpisodeSpec(query.s1, query.sg, np.asarray(omega, np.int8), mpc_seed)
+
+    def episodes(self, specs: list, alone: bool) -> list:
+        """Run episode specs: each planned alone (its planning time the paper's), or side by
+        side in lockstep (costs only)."""
+        from qgmg.planning.episode import run_episodes
+
+        if not alone:
+            return self.lockstep(specs)
+        return [
+            run_episodes(self.world(1), self.dynamics(), [sp], self.cfg.plan)[0] for sp in specs
+        ]
 
     def evaluate(self, payload: dict) -> dict:
-        """One evaluation episode: a held-out query planned with one method's omega."""
-        qid, method = payload["query_id"], payload["method"]
-        sid = f"{qid}--{method}"
-        item_fault(sid)
-        query = records.query_from(self.run.load_query(qid))
-        omega, ep = self.episode(query, method, payload["omega"])
-        self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
-        n_vertices = self.resolution.n_vertices(omega)
-        # Methods sharing this episode first, the item's own row last: once it is committed the
-        # item counts as done, so a crash in between reruns the whole item.
-        for other in payload.get("also", []):
-            row = records.eval_row(qid, other, omega, ep, n_vertices, sid)
-            self.run.write_rows("eval", f"{qid}--{other}", [row])
-        row = records.eval_row(qid, method, omega, ep, n_vertices, sid)
-        self.run.write_rows("eval", sid, [row])
-        return {"shard_id": sid, "final_cost": ep.final_cost, "planning_s": ep.planning_s}
+        """Evaluation episodes of held-out queries, each a (query, method) with the methods that
+        share its episode (``also``), planned alone or in lockstep (``alone``)."""
+        todo = payload["episodes"]
+        alone = bool(payload["alone"])
+        sids = [f"{e['query_id']}--{e['method']}" for e in todo]
+        for sid in sids:
+            item_fault(sid)
+        queries = {}
+        for e in todo:
+            if e["query_id"] not in queries:
+                queries[e["query_id"]] = records.query_from(self.run.load_query(e["query_id"]))
+        specs = [self.episode_spec(queries[e["query_id"]], e["method"], e["omega"]) for e in todo]
+        done = self.episodes(specs, alone)
+        for e, sid, ep in zip(todo, sids, done, strict=True):
+            qid, omega = e["query_id"], ep.omegas[0]
+            self.run.write_arrays("trajectories", sid, records.episode_arrays([ep]))
+            n_vertices = self.resolution.n_vertices(omega)
+            # Methods sharing this episode first, its own row last: once that is committed the
+            # episode counts as done, so a crash in between reruns it whole.
+            for method in (*e.get("also", []), e["method"]):
+                row = records.eval_row(qid, method, omega, ep, n_vertices, sid, sid, alone)
+                self.run.write_rows("eval", f"{qid}--{method}", [row])
+        return {"episodes": sids, "final_cost": [ep.final_cost for ep in done]}
 
     def fresh_queries(self, payload: dict) -> list[dict]:
         """Every method on the queries of a trajectory outside the run (drawn as the run's are,
-        from its seed): one row per (query, method), nothing stored."""
+        from its seed): one row per (query, method), nothing stored. The episodes are planned
+        alone (``alone``: planning times) or in lockstep (costs only)."""
         from qgmg.queries import sample_trajectory_queries
 
         tid = int(payload["trajectory_id"])
         sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid)
+        plan = [(q, m, also) for q in sample.queries for m, also in payload["groups"]]
+        specs = [self.episode_spec(q, m, payload["omegas"].get(m)) for q, m, _also in plan]
+        alone = bool(payload.get("alone", True))
         rows = []
-        for query in sample.queries:
-            for method, also in payload["groups"]:  # pipeline.episode_groups
-                omega, ep = self.episode(query, method, payload["omegas"].get(method))
-                rows += [
-                    {
-                        "query_id": query.query_id,
-                        "method": m,
-                        "omega": [int(v) for v in omega],
-                        "final_cost": float(ep.final_cost),
-                        "planning_s": float(ep.planning_s),
-                    }
-                    for m in (method, *also)
-                ]
+        for (query, method, also), ep in zip(plan, self.episodes(specs, alone), strict=True):
+            rows += [
+                {
+                    "query_id": query.query_id,
+                    "method": m,
+                    "omega": [int(v) for v in ep.omegas[0]],
+                    "final_cost": float(ep.final_cost),
+                    "planning_s": float(ep.planning_s) if alone else None,
+                }
+                for m in (method, *also)
+            ]
         return rows
