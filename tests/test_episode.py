@@ -258,7 +258,8 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
         return (np.arange(k) < 1 + int(state.ee_pos[0, 2] * 10) % k).astype(np.int8)
 
     specs = [
-        EpisodeSpec(q.s1, q.goal, om, seed=10 + i) for i, (q, om) in enumerate(zip(queries, omegas))
+        EpisodeSpec(q.s1, q.goal, om, seed=10 + i)
+        for i, (q, om) in enumerate(zip(queries[:3], omegas, strict=True))
     ]
     specs.append(EpisodeSpec(queries[3].s1, queries[3].goal, None, seed=13, generator=pick))
     together = run_episodes(World(tree, cfg.sim, batch=len(specs)), gnn, specs, plan)

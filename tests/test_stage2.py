@@ -229,3 +229,55 @@ def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
     assert res.n_mpc <= s2.max_iterations and np.isfinite(res.c_star)
     # Each episode is seeded, so a candidate's cost is reproducible.
     assert evaluate(res.history[0].omega) == res.history[0].cost
+
+
+# --------------------------------------------------------------------------------------------
+# many queries side by side, and labels that mean what they say
+# --------------------------------------------------------------------------------------------
+
+
+def test_queries_side_by_side_label_as_each_query_alone():
+    """Algorithm 1 run for many queries in rounds (all their next candidates in one call)
+    labels every query exactly as running it alone does: its candidates come from its own seed
+    and its costs only from its own episodes."""
+    from qgmg.optimize.stage2 import stage2_queries
+
+    rng = np.random.default_rng(3)
+    priors = [rng.integers(0, 2, K).astype(np.int8) for _ in range(6)]
+    priors[0] = np.ones(K, np.int8)
+    costs = [NoisyCost(seed=i) for i in range(6)]  # one noise stream per query, in its order
+    alone = [stage2(NoisyCost(seed=i), p, cfg2(), seed=100 + i) for i, p in enumerate(priors)]
+    rounds = []
+
+    def run_candidates(asks):
+        rounds.append(len(asks))
+        return [(costs[i](om), 1.0) for i, om in asks]  # doing nothing costs 1 m: all feasible
+
+    labels = stage2_queries(run_candidates, priors, cfg2(), [100 + i for i in range(6)])
+    assert max(rounds) == 6 and sum(rounds) == sum(r.n_mpc for r in alone)
+    for lab, ref in zip(labels, alone, strict=True):
+        assert lab.feasible and lab.reason is None
+        assert np.array_equal(lab.result.omega_star, ref.omega_star)
+        assert [s.cost for s in lab.result.history] == [s.cost for s in ref.history]
+        assert lab.prior_cost == ref.history[0].cost and lab.nothing_cost == 1.0
+
+
+def test_a_query_no_plan_beats_doing_nothing_on_is_infeasible_not_labelled():
+    from qgmg.optimize.stage2 import feasibility, stage2_queries
+
+    cfg = cfg2(require_progress=True, progress_margin=0.002)
+    prior = np.ones(K, np.int8)
+    # Query 0: MPC at the prior ends at 0.05 m, doing nothing at 0.30 m: a label. Query 1: the
+    # prior ends at 0.299 m, within the margin of doing nothing: no plan helps.
+    nothing = [0.30, 0.30]
+
+    def run_candidates(asks):
+        return [(needed_cost(om) + (0.0 if i == 0 else 0.241), nothing[i]) for i, om in asks]
+
+    ok, bad = stage2_queries(run_candidates, [prior, prior], cfg, [0, 1])
+    assert ok.feasible and all(ok.result.omega_star[k] == 1 for k in NEEDED)
+    assert not bad.feasible and bad.result.stop_reason == "infeasible"
+    assert len(bad.result.history) == 1 and np.array_equal(bad.result.omega_star, prior)
+    assert "0.2990 m" in bad.reason and "do-nothing cost 0.3000 m" in bad.reason
+    assert feasibility(0.2979, 0.30, cfg) is None and feasibility(math.inf, 0.30, cfg)
+    assert feasibility(0.5, 0.30, cfg2()) is None  # the paper's procedure labels every query
