@@ -10,6 +10,7 @@ import hashlib
 import os
 import posixpath
 import uuid
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.fs as pafs
@@ -49,7 +50,7 @@ def sha256_hex(data: bytes | pa.Buffer | memoryview) -> str:
 
 def write_file(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> None:
     """Write ``data`` to ``path`` (not atomic on its own; callers rename a temp file)."""
-    fs.create_dir(posixpath.dirname(path), recursive=True)
+    make_dirs(fs, posixpath.dirname(path))
     with fs.open_output_stream(path) as out:
         out.write(data)
 
@@ -86,19 +87,34 @@ def write_atomic(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> Non
     fs.move(tmp, path)
 
 
+def make_dirs(fs: pafs.FileSystem, path: str) -> None:
+    """Create folder ``path`` and its parents, where folders exist (an object store has none:
+    there pyarrow would put a marker object per level on every write)."""
+    if not is_object_store(fs):
+        fs.create_dir(path, recursive=True)
+
+
+def is_object_store(fs: pafs.FileSystem) -> bool:
+    """Whether ``fs`` is an object store (S3, GCS): no folders, no renames, one put per file."""
+    kinds = tuple(getattr(pafs, n) for n in ("S3FileSystem", "GcsFileSystem") if hasattr(pafs, n))
+    return isinstance(fs, kinds)
+
+
 def is_local(fs: pafs.FileSystem) -> bool:
     """Whether ``fs`` is this machine's file system (atomic renames, hard links, flock)."""
     return isinstance(fs, pafs.LocalFileSystem)
 
 
-def create_exclusive(fs: pafs.FileSystem, path: str, data: bytes) -> bool:
+def create_exclusive(fs: pafs.FileSystem, path: str, data: bytes, objects: Any = None) -> bool:
     """Create ``path`` holding ``data`` unless it exists; True if this call created it.
 
     Locally the file appears whole or not at all (written aside, then hard-linked into place,
-    which fails if the name is taken), so of two racing writers exactly one wins. Other file
-    systems check and then write, which two writers can both pass: the store's callers accept
-    that there (a run's lock says so when it is not on this machine's disk).
+    which fails if the name is taken), and on S3 (``objects``, a ``qgmg.store.objects``
+    ObjectStore) the put is conditional (If-None-Match), so of two racing writers exactly one
+    wins. Other file systems check and then write, which two writers can both pass.
     """
+    if objects is not None:
+        return objects.create(path, data) is not None
     if is_local(fs):
         tmp = temp_name(path)
         write_file(fs, tmp, data)

@@ -3,9 +3,12 @@
 On this machine's disk (or a shared mount with POSIX locks, such as NFSv4) the lock is an
 exclusive ``flock`` on ``<run>/lock.json``, which also records its holder (host, pid, start time).
 The kernel releases it when the holder exits in any way, so a lock whose holder is gone is taken
-over at once and safely: there is no stale state to judge. On other file systems (object stores)
-the lock is the file itself, created only if absent and kept fresh by a heartbeat; a lock whose
-heartbeat is older than ``stale_s`` belongs to a driver that is gone and is taken over.
+over at once and safely: there is no stale state to judge. On S3 the lock is the object itself,
+created only if absent (If-None-Match) and kept fresh by a heartbeat; a lock whose heartbeat is
+older than ``stale_s`` belongs to a driver that is gone and is taken over. Every rewrite of it (a
+beat, a takeover, the release) is conditional on the ETag its writer last saw (If-Match), so two
+drivers taking over one stale lock cannot both win, and a driver that lost its lock cannot write
+over its successor's. Other file systems check and then write, which two drivers can both pass.
 
 A process may take the lock of a run it already holds (nested stages); it is released when the
 outermost holder lets go.
@@ -79,9 +82,20 @@ class RunLock:
     """The lock of one run; ``with RunLock(fs, root, uri): ...`` holds it for the block."""
 
     def __init__(
-        self, fs: Any, root: str, uri: str, *, heartbeat_s: float = 10.0, stale_s: float = 60.0
+        self,
+        fs: Any,
+        root: str,
+        uri: str,
+        *,
+        heartbeat_s: float = 10.0,
+        stale_s: float = 60.0,
+        objects: Any = None,
+        on_release: Any = None,
     ) -> None:
+        """``objects``: the run's ObjectStore on S3 (conditional puts); ``on_release``: called by
+        the last holder just before it lets go (still holding the lock)."""
         self.fs, self.root, self.uri = fs, root, uri
+        self.objects, self.on_release = objects, on_release
         self.path = sfs.join(root, LOCK_FILE)
         self.heartbeat_s, self.stale_s = heartbeat_s, stale_s
         self.took_over: dict[str, Any] | None = None  # the gone holder this lock replaced
@@ -109,9 +123,11 @@ class RunLock:
                 return
             if sfs.is_local(self.fs):
                 release, holder = self._acquire_local()
+            elif self.objects is not None:
+                release, holder = self._acquire_conditional()
             else:
                 release, holder = self._acquire_object()
-            _HELD[self.path] = _Held(1, release, holder)
+            _HELD[self.path] = _Held(1, self._with_hook(release), holder)
 
     def release(self) -> None:
         """Let go of one hold; the last one frees the lock."""
@@ -123,6 +139,26 @@ class RunLock:
             if held.count == 0:
                 del _HELD[self.path]
                 held.release()
+
+    def _with_hook(self, release):
+        hook = self.on_release
+        if hook is None:
+            return release
+
+        def run_hook_then_release() -> None:
+            try:
+                hook()
+            finally:
+                release()
+
+        return run_hook_then_release
+
+    def _refused(self, holder: dict[str, Any] | None, beat: float) -> RunLockedError:
+        return RunLockedError(
+            f"{self.uri}: the run is held by another driver ({holder_text(holder)}, "
+            f"last heartbeat {time.time() - beat:.0f} s ago); wait for it to finish or "
+            "stop it, then rerun"
+        )
 
     # ---------------------------------------------------------------- this machine's disk
 
@@ -154,7 +190,56 @@ class RunLock:
 
         return release, me
 
-    # ---------------------------------------------------------------- object stores
+    # ---------------------------------------------------------------- S3: conditional puts
+
+    def _acquire_conditional(self):
+        objects = self.objects
+        me = _me()
+
+        def body() -> bytes:
+            return (json.dumps(me, sort_keys=True) + "\n").encode()
+
+        etag = objects.create(self.path, body())
+        if etag is None:
+            got = objects.get(self.path)
+            if got is None:  # released in between: try once more, as a newcomer
+                etag = objects.create(self.path, body())
+                if etag is None:
+                    raise RunLockedError(f"{self.uri}: another driver took the run's lock first")
+            else:
+                holder = _parse(got[0])
+                beat = (holder or {}).get("heartbeat")
+                if isinstance(beat, (int, float)) and time.time() - beat < self.stale_s:
+                    raise self._refused(holder, beat)
+                self.took_over = holder
+                etag = objects.replace(self.path, body(), got[1])  # only over what we judged
+                if etag is None:
+                    raise RunLockedError(f"{self.uri}: another driver took the run's lock first")
+        state = {"etag": etag}
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.heartbeat_s):
+                me["heartbeat"] = time.time()
+                try:
+                    new = objects.replace(self.path, body(), state["etag"])
+                except OSError:
+                    continue  # the store is unreachable for now: beat again later
+                if new is None:
+                    return  # taken over: this driver's writes are no longer the run's
+                state["etag"] = new
+
+        thread = threading.Thread(target=beat, name="qgmg-run-lock", daemon=True)
+        thread.start()
+
+        def release() -> None:
+            stop.set()
+            thread.join(timeout=5)
+            objects.delete(self.path, state["etag"])  # not a successor's lock
+
+        return release, me
+
+    # ---------------------------------------------------------------- other file systems
 
     def _acquire_object(self):
         me = _me()
@@ -163,11 +248,7 @@ class RunLock:
             holder = self.holder()
             beat = (holder or {}).get("heartbeat")
             if isinstance(beat, (int, float)) and time.time() - beat < self.stale_s:
-                raise RunLockedError(
-                    f"{self.uri}: the run is held by another driver ({holder_text(holder)}, "
-                    f"last heartbeat {time.time() - beat:.0f} s ago); wait for it to finish or "
-                    "stop it, then rerun"
-                )
+                raise self._refused(holder, beat)
             self.took_over = holder
             sfs.delete(self.fs, self.path)
             if not sfs.create_exclusive(self.fs, self.path, data):

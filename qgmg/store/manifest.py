@@ -30,6 +30,7 @@ _SHARD_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.=-]{0,199}$")
 _COMMIT = re.compile(r"^[0-9a-f]{16}$")
 _DIGEST = re.compile(r"^sha256:[0-9a-f]{64}$")
 _HEX = re.compile(r"^[0-9a-f]{64}$")
+_WRITER = re.compile(r"^[A-Za-z0-9_.:@-]{1,200}$")
 # One path segment of a file inside a Zarr store (zarr.json, array names, chunk keys "c", "0").
 _SEGMENT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}$")
 
@@ -56,6 +57,8 @@ class ShardRecord:
     # sha256 of what the shard holds, leaving out measured wall-clock times: a deterministic
     # recomputation of the shard (a healed one) has the same content, whatever its timings.
     content: str | None = None
+    # Who wrote it, if the writer said (e.g. the Ray node of the worker): for inspection only.
+    writer: str | None = None
 
     def to_json(self) -> bytes:
         return (json.dumps(asdict(self), indent=1, sort_keys=True) + "\n").encode()
@@ -65,6 +68,9 @@ class ShardRecord:
         """``content``, or the file checksum for records written before content existed."""
         return self.content or self.checksum
 
+    def to_obj(self) -> dict[str, Any]:
+        return asdict(self)
+
     @staticmethod
     def from_json(data: bytes, where: str) -> ShardRecord:
         """Parse and check a record; RecordError naming ``where`` if it is not a sound one."""
@@ -72,6 +78,11 @@ class ShardRecord:
             obj: Any = json.loads(data)
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise RecordError(f"manifest record {where} is corrupt ({e})") from None
+        return ShardRecord.from_obj(obj, where)
+
+    @staticmethod
+    def from_obj(obj: Any, where: str) -> ShardRecord:
+        """Check a record given as parsed JSON (e.g. an entry of a manifest index)."""
         if not isinstance(obj, dict):
             raise RecordError(f"manifest record {where} is corrupt (not a JSON object)")
         try:
@@ -116,6 +127,10 @@ class ShardRecord:
             isinstance(self.content, str) and _DIGEST.match(self.content)
         ):
             raise bad(f"bad content digest {self.content!r}")
+        if self.writer is not None and not (
+            isinstance(self.writer, str) and _WRITER.match(self.writer)
+        ):
+            raise bad(f"bad writer {self.writer!r}; expected 1-200 letters, digits or _.:@-")
         if self.kind == "table":
             if self.files is not None:
                 raise bad("a table shard lists no files")
@@ -174,3 +189,52 @@ def store_checksum(files: dict[str, str]) -> str:
     """One checksum for a directory store from the sha256 of each file in it."""
     listing = "".join(f"{rel}\t{files[rel]}\n" for rel in sorted(files))
     return "sha256:" + sha256_hex(listing.encode())
+
+
+def check_writer(writer: Any) -> str | None:
+    """``writer`` if it is None or a short name of letters, digits and ``_.:@-``."""
+    if writer is not None and not (isinstance(writer, str) and _WRITER.match(writer)):
+        raise ValueError(f"bad writer {writer!r}: expected 1-200 letters, digits or _.:@-")
+    return writer
+
+
+# A compacted copy of a records folder, kept in it: each record with the stamp (S3 ETag) its
+# object had when it was read. A reader lists the folder once and takes from the index every
+# record whose listed stamp is the one the index holds, reading only the others one by one. It is
+# a cache and untrusted like any record: each entry is checked as a record read from its file
+# would be, and an index that does not parse is ignored.
+INDEX_FILE = ".index.json"
+INDEX_FORMAT = "qgmg.manifest-index"
+INDEX_VERSION = 1
+
+
+def index_bytes(entries: dict[str, tuple[str, ShardRecord]]) -> bytes:
+    """The index of a records folder from {record file name: (stamp, record)}."""
+    body = {
+        "format": INDEX_FORMAT,
+        "version": INDEX_VERSION,
+        "records": {base: [stamp, rec.to_obj()] for base, (stamp, rec) in sorted(entries.items())},
+    }
+    return json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+
+
+def parse_index(data: bytes) -> dict[str, tuple[str, Any]]:
+    """{record file name: (stamp, record as parsed JSON)} of an index; {} if it is malformed."""
+    try:
+        obj = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    if not isinstance(obj, dict) or obj.get("format") != INDEX_FORMAT:
+        return {}
+    if obj.get("version") != INDEX_VERSION or not isinstance(obj.get("records"), dict):
+        return {}
+    out = {}
+    for base, entry in obj["records"].items():
+        if (
+            isinstance(base, str)
+            and isinstance(entry, list)
+            and len(entry) == 2
+            and isinstance(entry[0], str)
+        ):
+            out[base] = (entry[0], entry[1])
+    return out

@@ -17,7 +17,10 @@ import json
 import os
 import platform
 import subprocess
-from contextlib import nullcontext
+import tempfile
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -36,15 +39,20 @@ from qgmg.store import zarr_io
 from qgmg.store.errors import StoreError
 from qgmg.store.lock import LOCK_FILE, RunLock
 from qgmg.store.manifest import (
+    INDEX_FILE,
     RecordError,
     ShardRecord,
     check_shard_id,
+    check_writer,
     data_path,
+    index_bytes,
     new_commit,
+    parse_index,
     record_dir,
     record_path,
     store_checksum,
 )
+from qgmg.store.objects import ObjectStore
 from qgmg.store.schema import (
     META_NAME,
     META_SHARD,
@@ -100,10 +108,21 @@ class VerifyReport:
 class Run:
     """One run directory (or object-store prefix); see the module docstring for the protocol."""
 
-    def __init__(self, uri: str, fs: Any, root: str, meta: dict[str, Any], schema: Schema):
+    def __init__(
+        self,
+        uri: str,
+        fs: Any,
+        root: str,
+        meta: dict[str, Any],
+        schema: Schema,
+        objects: ObjectStore | None = None,
+    ):
         """Use ``Run.create`` or ``Run.open``; this only holds what they read."""
         self.uri = uri
         self.fs, self.root = fs, root
+        # On S3: conditional puts for records, run.json and the lock, and listings with ETags.
+        self.objects = objects
+        self._writer: str | None = None
         self.meta = meta
         self.schema = schema
         self.config: dict[str, Any] = meta["config"]
@@ -114,6 +133,19 @@ class Run:
         # that loads one query after another reads each record and shard once.
         self._record_cache: dict[str, tuple[Any, ShardRecord]] = {}
         self._table_cache: dict[str, tuple[tuple, pa.Table]] = {}
+        self._index_cache: dict[str, tuple[Any, dict[str, tuple[str, Any]]]] = {}
+
+    @property
+    def writer(self) -> str | None:
+        """Who this process is, written into every record it commits (None: not said)."""
+        return self._writer
+
+    @writer.setter
+    def writer(self, value: str | None) -> None:
+        try:
+            self._writer = check_writer(value)
+        except ValueError as e:
+            raise StoreError(str(e)) from None
 
     # ---------------------------------------------------------------- create / open
 
@@ -134,6 +166,7 @@ class Run:
         schema.resolve_dims(config_dict)
         _store_config(config_dict)
         fs, root = sfs.resolve(uri)
+        objects = ObjectStore.for_uri(uri, fs)
         path = sfs.join(root, RUN_FILE)
         if not sfs.is_file(sfs.file_info(fs, [path])[0]):
             try:
@@ -150,9 +183,9 @@ class Run:
                 "git": _git_state(),
                 "created": _now(),
             }
-            fs.create_dir(root, recursive=True)
-            if sfs.create_exclusive(fs, path, _json_bytes(meta)):
-                return cls(uri, fs, root, meta, schema)
+            sfs.make_dirs(fs, root)
+            if sfs.create_exclusive(fs, path, _json_bytes(meta), objects):
+                return cls(uri, fs, root, meta, schema, objects)
         if not exist_ok:
             raise StoreError(f"{uri}: a run already exists here (exist_ok=False)")
         run = cls.open(uri)
@@ -182,7 +215,7 @@ class Run:
                 f"this qgmg reads {SCHEMA_VERSION}"
             )
         try:
-            return cls(uri, fs, root, meta, load_schema())
+            return cls(uri, fs, root, meta, load_schema(), ObjectStore.for_uri(uri, fs))
         except SchemaError as e:
             raise StoreError(f"{path}: {e}") from None
 
@@ -196,6 +229,8 @@ class Run:
             self.uri,
             heartbeat_s=sc.lock_heartbeat_s,
             stale_s=sc.lock_stale_s,
+            objects=self.objects,
+            on_release=self._compact_quietly,
         )
 
     # ---------------------------------------------------------------- writing
@@ -220,7 +255,7 @@ class Run:
         buf = sink.getvalue()
 
         def write(path: str) -> None:
-            sfs.write_file(self.fs, path, buf)
+            self._put(path, buf)
 
         return self._commit(
             "table",
@@ -250,7 +285,7 @@ class Run:
 
         def write(path: str) -> None:
             for name, data in files.items():
-                sfs.write_file(self.fs, sfs.join(path, name), data)
+                self._put(sfs.join(path, name), data)
 
         return self._commit(
             "arrays",
@@ -282,7 +317,7 @@ class Run:
     def write_bytes(self, name: str, data: bytes) -> str:
         """Atomically write a file (e.g. a model checkpoint) at ``name``; returns its path."""
         path = self._abs(self._user_path(name))
-        sfs.write_atomic(self.fs, path, data)
+        self._put_atomic(path, data)
         return path
 
     def read_bytes(self, name: str) -> bytes:
@@ -296,8 +331,69 @@ class Run:
         """
         path = self._abs(self._user_path(name, write=False))
         if mkdir:
-            self.fs.create_dir(path.rsplit("/", 1)[0], recursive=True)
+            sfs.make_dirs(self.fs, path.rsplit("/", 1)[0])
         return path
+
+    def stamp(self, name: str) -> str | None:
+        """A stamp of the file ``name`` that changes whenever it is rewritten (its ETag on S3,
+        else its mtime and size), or None if there is no such file: a cache's key."""
+        path = self._abs(self._user_path(name, write=False))
+        if self.objects is not None:
+            return self.objects.head(path)
+        info = sfs.file_info(self.fs, [path])[0]
+        return f"{info.mtime_ns}:{info.size}" if sfs.is_file(info) else None
+
+    @contextmanager
+    def local_file(self, name: str) -> Iterator[Path]:
+        """A path on this machine holding the file ``name`` for the block (the file itself in
+        a local run, else a temporary copy); FileNotFoundError if there is none."""
+        path = self._abs(self._user_path(name, write=False))
+        if sfs.is_local(self.fs):
+            if not sfs.is_file(sfs.file_info(self.fs, [path])[0]):
+                raise FileNotFoundError(f"{path}: no such file")
+            yield Path(path)
+            return
+        with tempfile.TemporaryDirectory(prefix="qgmg-file-") as tmp:
+            local = Path(tmp) / path.rsplit("/", 1)[-1]
+            local.write_bytes(sfs.read_file(self.fs, path))
+            yield local
+
+    @contextmanager
+    def local_dir(self, name: str) -> Iterator[Path]:
+        """A folder on this machine standing for the run's folder ``name`` during the block,
+        for code that writes files by path (trainers' checkpoints, plots).
+
+        In a local run it is the folder itself. Elsewhere it is a temporary folder that starts
+        with a copy of what the run holds there (so a trainer resumes) and whose new or changed
+        files are written back into the run when the block ends, also when it raises (so a
+        failed trainer's last checkpoint is kept); a process killed inside the block loses what
+        it wrote there since it began.
+        """
+        rel = self._user_path(name)
+        base = self._abs(rel)
+        if sfs.is_local(self.fs):
+            os.makedirs(base, exist_ok=True)
+            yield Path(base)
+            return
+        with tempfile.TemporaryDirectory(prefix="qgmg-dir-") as tmp:
+            before: dict[str, str] = {}
+            for info in sfs.list_dir(self.fs, base, recursive=True):
+                if sfs.is_file(info):
+                    sub = info.path[len(base) + 1 :]
+                    data = sfs.read_file(self.fs, info.path)
+                    (Path(tmp) / sub).parent.mkdir(parents=True, exist_ok=True)
+                    (Path(tmp) / sub).write_bytes(data)
+                    before[sub] = sfs.sha256_hex(data)
+            try:
+                yield Path(tmp)
+            finally:
+                for local in sorted(Path(tmp).rglob("*")):
+                    sub = local.relative_to(tmp).as_posix()
+                    if not local.is_file() or local.name.endswith(".tmp") or ".tmp-" in sub:
+                        continue  # a writer's temp file, not a result
+                    data = local.read_bytes()
+                    if before.get(sub) != sfs.sha256_hex(data):
+                        self.write_bytes(f"{rel}/{sub}", data)
 
     def exists(self, name: str) -> bool:
         """Whether a file or directory ``name`` exists in the run."""
@@ -589,9 +685,99 @@ class Run:
         except SchemaError as e:
             raise StoreError(str(e)) from None
 
-    def _parse_record(self, path: str, kind: str, name: str, data: bytes) -> ShardRecord:
-        """A record read from ``path``, checked to be the one its place in the manifest says."""
-        rec = ShardRecord.from_json(data, path)
+    def _put(self, path: str, data: bytes | pa.Buffer) -> None:
+        """Write one file of the run (one request on S3)."""
+        if self.objects is not None:
+            self.objects.put(path, data)
+        else:
+            sfs.write_file(self.fs, path, data)
+
+    def _put_atomic(self, path: str, data: bytes | pa.Buffer) -> None:
+        """Write one file so readers see the old content or the new, never a part."""
+        if self.objects is not None:
+            self.objects.put(path, data)  # a single put is all or nothing
+        else:
+            sfs.write_atomic(self.fs, path, data)
+
+    def _read_raw(self, path: str) -> tuple[bytes, str | None] | None:
+        """A small file's bytes and (on S3) the ETag they had, or None if it is absent."""
+        if self.objects is not None:
+            return self.objects.get(path)
+        try:
+            return sfs.read_file(self.fs, path), None
+        except FileNotFoundError:
+            return None
+
+    def _list_stamped(self, folder: str) -> list[tuple[str, Any]]:
+        """(path, stamp) of each file in ``folder``: its ETag on S3, else (mtime, size)."""
+        if self.objects is not None:
+            return [(path, etag) for path, etag, _size in self.objects.list(folder)]
+        return [
+            (i.path, (i.mtime_ns, i.size)) for i in sfs.list_dir(self.fs, folder) if sfs.is_file(i)
+        ]
+
+    def _index(self, folder: str, listing: list[tuple[str, Any]]) -> dict[str, tuple[str, Any]]:
+        """The compacted index of a records folder as the listing shows it ({} if none)."""
+        path = sfs.join(folder, INDEX_FILE)
+        stamp = next((st for p, st in listing if p == path), None)
+        if stamp is None:
+            return {}
+        cached = self._index_cache.get(folder)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        got = self._read_raw(path)
+        if got is None:
+            return {}
+        index = parse_index(got[0])
+        self._index_cache[folder] = (got[1] or stamp, index)
+        return index
+
+    def compact(self) -> int:
+        """Write each table's and group's manifest index where its records changed since the
+        last one (S3 only: there it spares a reader one request per record); returns how many
+        were written. The driver holding the run's lock does it when a stage ends and when it
+        lets go of the lock."""
+        if self.objects is None:
+            return 0
+        written = 0
+        for kind, names in (("table", self.schema.tables), ("arrays", self.schema.groups)):
+            for name in names:
+                folder = self._abs(record_dir(kind, name))
+                good, _bad = self._scan(kind, name)
+                listing = self._list_stamped(folder)
+                entries = {}
+                for path, _stamp in listing:
+                    cached = self._record_cache.get(path)
+                    if cached is not None and path.endswith(".json"):
+                        entries[path.rsplit("/", 1)[-1]] = cached
+                current = self._index(folder, listing)
+                if {b: st for b, (st, _r) in entries.items()} == {
+                    b: st for b, (st, _r) in current.items()
+                }:
+                    continue
+                if not entries and not current:
+                    continue
+                self.objects.put(sfs.join(folder, INDEX_FILE), index_bytes(entries))
+                written += 1
+        return written
+
+    def _compact_quietly(self) -> None:
+        """``compact`` when a driver lets go of its lock: the index only saves requests, so a
+        failure to write it is a warning, not an error."""
+        try:
+            self.compact()
+        except (OSError, StoreError) as e:
+            warnings.warn(f"{self.uri}: manifest index not written ({e})", stacklevel=2)
+
+    def _parse_record(
+        self, path: str, kind: str, name: str, data: bytes | dict[str, Any]
+    ) -> ShardRecord:
+        """A record read from ``path`` (its bytes, or its entry in an index), checked to be the
+        one its place in the manifest says."""
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            rec = ShardRecord.from_json(data, path)
+        else:
+            rec = ShardRecord.from_obj(data, path)
         if (
             rec.kind != kind
             or rec.name != name
@@ -606,33 +792,40 @@ class Run:
     def _record(self, kind: str, name: str, shard_id: str) -> ShardRecord | None:
         """One shard's record, or None; StoreError if it is unsound."""
         path = self._abs(record_path(kind, name, shard_id))
-        try:
-            data = sfs.read_file(self.fs, path)
-        except FileNotFoundError:
-            return None
-        return self._parse_record(path, kind, name, data)
+        got = self._read_raw(path)
+        return None if got is None else self._parse_record(path, kind, name, got[0])
 
     def _scan(self, kind: str, name: str) -> tuple[list[ShardRecord], list[tuple[str, str]]]:
         """The sound records of a table or group (by shard id), and (path, reason) of each
-        unsound one. Records unchanged since the last scan are not read again."""
+        unsound one, from one listing of its folder. Records unchanged since this process read
+        them, or since the folder's index was compacted, are not read again."""
         good, bad = [], []
-        for info in sfs.list_dir(self.fs, self._abs(record_dir(kind, name))):
-            base = info.base_name
-            if not sfs.is_file(info) or base.startswith(".") or not base.endswith(".json"):
+        folder = self._abs(record_dir(kind, name))
+        listing = self._list_stamped(folder)
+        index = self._index(folder, listing)
+        for path, stamp in listing:
+            base = path.rsplit("/", 1)[-1]
+            if base.startswith(".") or not base.endswith(".json"):
                 continue
-            stamp = (info.mtime_ns, info.size)
-            cached = self._record_cache.get(info.path)
+            cached = self._record_cache.get(path)
             if cached is not None and cached[0] == stamp:
                 good.append(cached[1])
                 continue
             try:
-                rec = self._parse_record(info.path, kind, name, sfs.read_file(self.fs, info.path))
-            except FileNotFoundError:  # removed by a concurrent rerun of that shard
-                continue
+                hit = index.get(base)
+                if hit is not None and hit[0] == stamp:
+                    rec = self._parse_record(path, kind, name, hit[1])
+                else:
+                    got = self._read_raw(path)
+                    if got is None:  # removed by a concurrent rerun of that shard
+                        continue
+                    # The stamp of what was read (a rewrite may have come after the listing).
+                    stamp = got[1] or stamp
+                    rec = self._parse_record(path, kind, name, got[0])
             except RecordError as e:
-                bad.append((info.path, str(e)))
+                bad.append((path, str(e)))
                 continue
-            self._record_cache[info.path] = (stamp, rec)
+            self._record_cache[path] = (stamp, rec)
             good.append(rec)
         return sorted(good, key=lambda r: r.shard_id), bad
 
@@ -709,27 +902,36 @@ class Run:
         """Move a bad shard's record to quarantine/ if it is still the current one (a rewrite
         in between may have replaced it); True if it was moved."""
         path = self._abs(record_path(rec.kind, rec.name, rec.shard_id))
+        got = self._read_raw(path)
+        if got is None:
+            return False
         try:
-            current = self._record(rec.kind, rec.name, rec.shard_id)
+            current = self._parse_record(path, rec.kind, rec.name, got[0])
         except StoreError:
             current = rec  # the record went bad itself: set it aside all the same
-        if current is None or (current.commit, current.checksum) != (rec.commit, rec.checksum):
+        if (current.commit, current.checksum) != (rec.commit, rec.checksum):
             return False
-        self._quarantine(path, reason)
+        self._quarantine(path, reason, got)
         self._table_cache.pop(rec.name, None)
         return True
 
-    def _quarantine(self, record: str, reason: str) -> None:
-        """Keep a record (and why) under quarantine/, then withdraw it from the manifest."""
+    def _quarantine(
+        self, record: str, reason: str, got: tuple[bytes, str | None] | None = None
+    ) -> None:
+        """Keep a record (and why) under quarantine/, then withdraw it from the manifest (on
+        S3 only if it is still what was read: a rewrite in between is not withdrawn)."""
         rel = record[len(self.root) + 1 :]
-        try:
-            raw = sfs.read_file(self.fs, record).decode("utf-8", "replace")
-        except FileNotFoundError:
+        got = got or self._read_raw(record)
+        if got is None:
             return
+        raw = got[0].decode("utf-8", "replace")
         note = {"record": rel, "reason": reason, "time": _now(), "content": raw}
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%f")
-        sfs.write_atomic(self.fs, self._abs(f"{QUARANTINE}/{rel}.{stamp}.json"), _json_bytes(note))
-        sfs.delete(self.fs, record)
+        self._put_atomic(self._abs(f"{QUARANTINE}/{rel}.{stamp}.json"), _json_bytes(note))
+        if self.objects is not None:
+            self.objects.delete(record, got[1])
+        else:
+            sfs.delete(self.fs, record)
 
     def _commit(
         self,
@@ -757,6 +959,7 @@ class Run:
         else:  # object stores cannot rename a folder; the key is this write's own anyway
             write(final)
         _crash_point("before_record")
+        writer = self._writer
         rec = ShardRecord(
             kind=kind,
             name=name,
@@ -769,13 +972,51 @@ class Run:
             files=files,
             commit=commit,
             content=content,
+            writer=writer,
         )
+        path = self._abs(record_path(kind, name, shard_id))
+        if self.objects is not None:
+            return self._commit_conditional(path, rec, final)
         try:
             old = self._record(kind, name, shard_id)
         except StoreError:
             old = None  # an unsound record names nothing we may delete; it is replaced
-        sfs.write_atomic(self.fs, self._abs(record_path(kind, name, shard_id)), rec.to_json())
+        sfs.write_atomic(self.fs, path, rec.to_json())
         if old is not None and old.path != rel:
+            sfs.delete(self.fs, self._abs(old.path))
+        return rec
+
+    def _commit_conditional(self, path: str, rec: ShardRecord, final: str) -> ShardRecord:
+        """Put a record in place on S3 with no rename: created only if the shard has none
+        (If-None-Match), or put over the very record this writer read (If-Match its ETag).
+
+        Of two writers of one shard exactly one record wins: the other finds the condition
+        failed, deletes its own data (no record names it) and returns the winner's record, so
+        readers only ever see one whole shard. The data of a record that was replaced is deleted
+        once its successor is in place."""
+        got = self.objects.get(path)
+        old = None
+        if got is not None:
+            try:
+                old = self._parse_record(path, rec.kind, rec.name, got[0])
+            except StoreError:
+                old = None  # an unsound record names nothing we may delete; it is replaced
+        data = rec.to_json()
+        if got is None:
+            etag = self.objects.create(path, data)
+        else:
+            etag = self.objects.replace(path, data, got[1])
+        if etag is None:  # another writer committed this shard since we looked: it won
+            sfs.delete(self.fs, final)
+            winner = self._record(rec.kind, rec.name, rec.shard_id)
+            if winner is None:
+                raise StoreError(
+                    f"{rec.kind} {rec.name}/{rec.shard_id}: another writer committed and "
+                    "withdrew this shard while this one committed it; rerun to write it"
+                )
+            return winner
+        self._record_cache[path] = (etag, rec)
+        if old is not None and old.path != rec.path:
             sfs.delete(self.fs, self._abs(old.path))
         return rec
 
