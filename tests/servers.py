@@ -248,7 +248,9 @@ class RayCluster:
         self.nodes.append(temp)
         if started.returncode != 0:
             self.stop()
-            raise RuntimeError(f"ray start failed ({started.returncode}):\n{started.stderr[-3000:]}")
+            raise RuntimeError(
+                f"ray start failed ({started.returncode}):\n{started.stderr[-3000:]}"
+            )
         return temp
 
     def kill_node(self, temp: Path) -> int:

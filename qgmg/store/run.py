@@ -608,7 +608,7 @@ class Run:
             report.orphans = self._orphans()
             if repair:
                 for path in report.orphans:
-                    if sfs.delete(self.fs, path):
+                    if self._delete(path):
                         report.removed.append(path)
         return report
 
@@ -617,7 +617,7 @@ class Run:
 
         For free-form files (stage markers, model folders); shards go through ``clear``.
         """
-        return sfs.delete(self.fs, self._abs(self._user_path(name)))
+        return self._delete(self._abs(self._user_path(name)))
 
     def clear(self, name: str, kind: str | None = None) -> int:
         """Withdraw every committed shard of a table and/or array group (records first, so no
@@ -629,8 +629,8 @@ class Run:
         """
         records = [(k, rec) for k in self._kinds(name, kind) for rec in self._records(k, name)]
         for k, rec in records:
-            sfs.delete(self.fs, self._abs(record_path(k, name, rec.shard_id)))
-            sfs.delete(self.fs, self._abs(rec.path))
+            self._delete(self._abs(record_path(k, name, rec.shard_id)))
+            self._delete(self._abs(rec.path))
         self._table_cache.pop(name, None)
         return len(records)
 
@@ -698,6 +698,12 @@ class Run:
             self.objects.put(path, data)  # a single put is all or nothing
         else:
             sfs.write_atomic(self.fs, path, data)
+
+    def _delete(self, path: str) -> bool:
+        """Delete a file or folder of the run if it is there; True if this call deleted it."""
+        if self.objects is not None:
+            return self.objects.delete_all(path)
+        return sfs.delete(self.fs, path)
 
     def _read_raw(self, path: str) -> tuple[bytes, str | None] | None:
         """A small file's bytes and (on S3) the ETag they had, or None if it is absent."""
@@ -931,7 +937,7 @@ class Run:
         if self.objects is not None:
             self.objects.delete(record, got[1])
         else:
-            sfs.delete(self.fs, record)
+            self._delete(record)
 
     def _commit(
         self,
@@ -983,7 +989,7 @@ class Run:
             old = None  # an unsound record names nothing we may delete; it is replaced
         sfs.write_atomic(self.fs, path, rec.to_json())
         if old is not None and old.path != rel:
-            sfs.delete(self.fs, self._abs(old.path))
+            self._delete(self._abs(old.path))
         return rec
 
     def _commit_conditional(self, path: str, rec: ShardRecord, final: str) -> ShardRecord:
@@ -1007,7 +1013,7 @@ class Run:
         else:
             etag = self.objects.replace(path, data, got[1])
         if etag is None:  # another writer committed this shard since we looked: it won
-            sfs.delete(self.fs, final)
+            self._delete(final)
             winner = self._record(rec.kind, rec.name, rec.shard_id)
             if winner is None:
                 raise StoreError(
@@ -1017,7 +1023,7 @@ class Run:
             return winner
         self._record_cache[path] = (etag, rec)
         if old is not None and old.path != rec.path:
-            sfs.delete(self.fs, self._abs(old.path))
+            self._delete(self._abs(old.path))
         return rec
 
     def _verify_one(self, rec: ShardRecord) -> str | None:
