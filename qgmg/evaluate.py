@@ -133,10 +133,10 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
     from qgmg.trainers import generator_data
     from qgmg.workers import GENERATOR_CKPT
 
-    path = Path(run.path(GENERATOR_CKPT, mkdir=False))
-    if not path.exists():
+    if run.stamp(GENERATOR_CKPT) is None:
         return {}
-    gen = ModelGenerator.load(path)
+    with run.local_file(GENERATOR_CKPT) as path:  # the file itself, or a copy from S3
+        gen = ModelGenerator.load(path)
     data = generator_data(run)  # the training view's clouds, each query shard read once
     rng = np.random.default_rng(cfg.seed)
     pick = rng.permutation(len(labels))[: cfg.eval.class_queries]
@@ -214,17 +214,15 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
     table = method_table(cost, time_)
     head = headline(cost, time_, cfg)
-    plots = Path(run.path("eval/plots"))
-    plots.mkdir(parents=True, exist_ok=True)
-    _box_plots(cost, time_, plots / "cost_time.png")
-    plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
-
     view = run.training_view().to_pylist()
     labels = [r["query_class_label"] for r in view]
     target = class_frequencies([r["omega_star"] for r in view], labels)
     learned = _generator_frequencies(run, cfg, labels)
     counts = {lab: labels.count(lab) for lab in target}
-    _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
+    with run.local_dir("eval/plots") as plots:  # the run's folder, or a copy synced back
+        _box_plots(cost, time_, plots / "cost_time.png")
+        plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
+        _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
 
     lines = [
         f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",

@@ -171,6 +171,7 @@ def _finish(
     """Record how ``stage`` ended; a stage with failed items is recorded incomplete and its
     driver stops with StageFailed naming them (a rerun retries exactly those)."""
     failed = failed or []
+    ctx.run.compact()  # on S3: the next stage's readers list each records folder, not GET each
     mark = {
         "stage": stage,
         "identity": identity(ctx.run, stage),

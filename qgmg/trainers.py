@@ -38,7 +38,8 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
     def shards():
         return (run.read_arrays("interactions", sid) for sid in shard_ids)
 
-    res = train(shards, make_tree(cfg.tree), cfg, run.path("models/dynamics"), progress=True)
+    with run.local_dir("models/dynamics") as out:  # the run's folder, or a copy synced back
+        res = train(shards, make_tree(cfg.tree), cfg, out, progress=True)
     return {
         "shards": len(shard_ids),
         "epochs": res.epochs,
@@ -88,9 +89,8 @@ def train_generator(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, A
     from qgmg.sim.tree import make_tree
 
     data = generator_data(run)
-    res = train(
-        data, make_tree(cfg.tree), cfg, run.path("models/generator"), device=device, progress=True
-    )
+    with run.local_dir("models/generator") as out:  # the run's folder, or a copy synced back
+        res = train(data, make_tree(cfg.tree), cfg, out, device=device, progress=True)
     return {
         "examples": int(len(data.omega_star)),
         "n_train": res.n_train,

@@ -37,6 +37,7 @@ class Worker:
         self.cfg = C.from_dict(cfg_dict)
         init_taichi(self.cfg.sim.arch, threads)
         self.run = Run.open(run_uri)
+        self.run.writer = _ray_node()  # each record says which node wrote it
         self.tree = make_tree(self.cfg.tree)
         self.resolution = make_resolution(self.tree, self.cfg.graph)
         self.device = device
@@ -54,14 +55,13 @@ class Worker:
         return self._worlds[batch]
 
     def _load(self, name: str, rel: str, loader):
-        path = Path(self.run.path(rel, mkdir=False))
-        if not path.exists():
+        stamp = self.run.stamp(rel)  # a retrained model replaces the cached one
+        if stamp is None:
             raise FileNotFoundError(f"{rel} is missing from the run: train that model first")
-        st = path.stat()
-        stamp = (st.st_mtime_ns, st.st_size)  # a retrained model replaces the cached one
         cached = self._models.get(name)
         if cached is None or cached[0] != stamp:
-            self._models[name] = (stamp, loader(path))
+            with self.run.local_file(rel) as path:  # the file itself, or a copy from S3
+                self._models[name] = (stamp, loader(path))
         return self._models[name][1]
 
     def dynamics(self):
@@ -249,6 +249,16 @@ class Worker:
                     for m in (method, *also)
                 ]
         return rows
+
+
+def _ray_node() -> str | None:
+    """The Ray node this process runs on, or None outside Ray."""
+    try:
+        import ray
+
+        return ray.get_runtime_context().get_node_id() if ray.is_initialized() else None
+    except Exception:  # no Ray, or no runtime context: the records just do not say
+        return None
 
 
 def _maybe_fail(item_id: str) -> None:

@@ -10,12 +10,13 @@ Nothing here listens beyond this machine or writes into the home directory:
 - ``ray_token``: a Ray auth token in a temp folder and the environment that points Ray at it
   (``RAY_AUTH_TOKEN_PATH``): Ray 2.61's ``ray start`` refuses to run without one, and would
   otherwise look in ``~/.ray``.
-- ``RayCluster``: a head and further nodes, each its own ``ray start`` with its own CPUs, ports
-  and temp folder, so one node can be killed alone (``kill_node``).
+- ``RayCluster``: a head and further nodes on 127.0.0.1, each started by a process of its own
+  with its own CPUs, ports and temp folder, so one node can be killed alone (``kill_node``).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import shutil
@@ -186,13 +187,19 @@ def kill_processes_mentioning(text: str) -> int:
 
 
 class RayCluster:
-    """A Ray head and more nodes on 127.0.0.1, each a separate ``ray start``."""
+    """A Ray head and more nodes on 127.0.0.1, each started on its own."""
 
     def __init__(self, name: str, env: dict[str, str]):
         # Short: Ray's socket paths must stay under the kernel's 108 characters.
         self.base = Path("/tmp") / f"qgmg-{name}-{os.getpid()}"
         self.env = {**os.environ, **env, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
         self.env.pop("RAY_ADDRESS", None)
+        # Ray replaces 127.0.0.1 by this machine's outward address wherever it meets it, unless
+        # told it is not in a cluster; then every process of it (and the driver) stays on
+        # loopback. `ray start` refuses to add nodes in that mode, so nodes start through
+        # Ray's Node class (as `ray start` itself and ray.cluster_utils do).
+        self.env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+        self.env["RAY_USAGE_STATS_ENABLED"] = "0"
         self.nodes: list[Path] = []
         self.address: str | None = None
         self._used: list[int] = []
@@ -215,41 +222,40 @@ class RayCluster:
         temp = self.base / f"n{len(self.nodes)}"
         mgr, obj, agent, grpc, metrics, renv = self._ports(6)
         w0 = self._window()
-        cmd = [
-            str(BIN / "ray"),
-            "start",
-            "--node-ip-address=127.0.0.1",
-            f"--node-manager-port={mgr}",
-            f"--object-manager-port={obj}",
-            f"--dashboard-agent-listen-port={agent}",
-            f"--dashboard-agent-grpc-port={grpc}",
-            f"--metrics-export-port={metrics}",
-            f"--runtime-env-agent-port={renv}",
-            f"--min-worker-port={w0 + 1}",
-            f"--max-worker-port={w0 + 60}",
-            f"--num-cpus={num_cpus}",
-            "--num-gpus=0",
-            "--object-store-memory=200000000",
-            "--disable-usage-stats",
-            f"--temp-dir={temp}",
-        ]
+        params = {
+            "node_manager_port": mgr,
+            "object_manager_port": obj,
+            "dashboard_agent_listen_port": agent,
+            "metrics_agent_port": grpc,
+            "metrics_export_port": metrics,
+            "runtime_env_agent_port": renv,
+            "min_worker_port": w0 + 1,
+            "max_worker_port": w0 + 60,
+            "num_cpus": num_cpus,
+            "num_gpus": 0,
+            "object_store_memory": 200_000_000,
+            "temp_dir": str(temp),
+            "include_dashboard": False,
+        }
         if head:
             (gcs, client) = self._ports(2)
-            cmd += [
-                "--head",
-                f"--port={gcs}",
-                f"--ray-client-server-port={client}",
-                "--include-dashboard=false",
-            ]
+            params.update(gcs_server_port=gcs, ray_client_server_port=client)
+            # A lost node is declared dead within seconds, not the default half minute.
+            params["_system_config"] = {
+                "health_check_period_ms": 1000,
+                "health_check_timeout_ms": 1000,
+                "health_check_failure_threshold": 3,
+            }
             self.address = f"127.0.0.1:{gcs}"
         else:
-            cmd.append(f"--address={self.address}")
+            params["gcs_address"] = self.address
+        cmd = [sys.executable, str(Path(__file__).resolve()), "ray-node", json.dumps(params)]
         started = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=180)
         self.nodes.append(temp)
         if started.returncode != 0:
             self.stop()
             raise RuntimeError(
-                f"ray start failed ({started.returncode}):\n{started.stderr[-3000:]}"
+                f"a Ray node did not start ({started.returncode}):\n{started.stderr[-3000:]}"
             )
         return temp
 
@@ -264,8 +270,21 @@ class RayCluster:
         shutil.rmtree(self.base, ignore_errors=True)
 
 
+def _start_ray_node(params_json: str) -> None:
+    """Start one Ray node on 127.0.0.1 whose processes outlive this one (as `ray start` does)."""
+    import ray._private.node
+    from ray._private.parameter import RayParams
+
+    params = json.loads(params_json)
+    head = "gcs_address" not in params
+    ray_params = RayParams(node_ip_address="127.0.0.1", **params)
+    ray._private.node.Node(ray_params, head=head, shutdown_at_exit=False, spawn_reaper=False)
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "s3":
         _serve_s3(sys.argv[2])
+    elif len(sys.argv) == 3 and sys.argv[1] == "ray-node":
+        _start_ray_node(sys.argv[2])
     else:
-        sys.exit("usage: python tests/servers.py s3 PORT_FILE")
+        sys.exit("usage: python tests/servers.py s3 PORT_FILE | ray-node PARAMS_JSON")
