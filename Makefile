@@ -13,7 +13,7 @@ $(BIN)/python:
 # torch first, pinned: a range that admits a newer release pulls a multi-GB CUDA build.
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,s3]'
 	touch $(STAMP)
 
 install: $(STAMP)
