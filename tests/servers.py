@@ -79,6 +79,7 @@ class S3Server:
     def start(self, timeout_s: float = 60.0) -> S3Server:
         self.folder.mkdir(parents=True, exist_ok=True)
         port_file = self.folder / "port"
+        port_file.unlink(missing_ok=True)  # a previous server's
         log = open(self.folder / "s3.log", "wb")  # noqa: SIM115 (the child keeps it)
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "s3", str(port_file)],

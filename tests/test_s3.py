@@ -447,3 +447,21 @@ def test_qgmg_info_and_query_over_an_s3_run(s3, run, cli, capsys):
     assert "(1 row)" in capsys.readouterr().out
     # DuckDB reads only what the store hands it: it may not reach S3 (or files) itself.
     assert cli(["query", run.uri, f"SELECT * FROM read_parquet('{run.uri}/eval/*.parquet')"]) == 2
+
+
+def test_records_say_who_wrote_them_and_local_runs_keep_their_own_folders(tmp_path):
+    run = Run.create(str(tmp_path / "run"), _cfg(), seed=1)
+    with pytest.raises(StoreError, match="bad writer"):
+        run.writer = "not a name!"
+    run.writer = "0f3a" * 14  # a Ray node id
+    rec = run.write_rows("stage1", "q0", sample_rows("stage1", 1, run.dims))
+    assert rec.writer == "0f3a" * 14 and Run.open(run.uri).shards("stage1")[0].writer == rec.writer
+    with run.local_dir("models/dynamics") as out:  # a local run's folder is the folder itself
+        assert out == tmp_path / "run" / "models" / "dynamics"
+        (out / "best.pt").write_bytes(b"w")
+    stamp = run.stamp("models/dynamics/best.pt")
+    with run.local_file("models/dynamics/best.pt") as path:
+        assert path == out / "best.pt"
+    time.sleep(0.01)
+    (out / "best.pt").write_bytes(b"w2")
+    assert run.stamp("models/dynamics/best.pt") != stamp and run.compact() == 0

@@ -2,9 +2,11 @@
 
 A shard's data is written under a key of its own (``<name>/<shard_id>.<commit>.parquet`` or a
 ``.zarr`` folder, ``commit`` fresh for every write), then its record (one small JSON file under
-``manifest/``) is put in place in one atomic step. So a reader sees a shard only once all of its
-data is there, a rewrite replaces a shard in one step (its old data is deleted only after the new
-record is in place), and two writers of one shard never touch the same data.
+``manifest/``) is put in place in one atomic step: a rename on a disk, a conditional put on S3
+(created only if absent, or put over the very record the writer read), so there no rename is
+needed and of two writers of one shard exactly one record wins. So a reader sees a shard only
+once all of its data is there, a rewrite replaces a shard in one step (its old data is deleted
+only after the new record is in place), and two writers of one shard never touch the same data.
 
 A run folder may come from someone else, so every record read back is checked before anything
 uses it: it must name exactly the data path its kind, name, shard id and commit imply, and every

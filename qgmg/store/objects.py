@@ -81,6 +81,10 @@ class ObjectStore:
             if query.get(ours):
                 kwargs[theirs] = query[ours]
         session = botocore.session.get_session()
+        # Timestamps are not used here; parsing each listed object's date costs a third of a
+        # listing's time on the client (the AWS CLI keeps them as text the same way).
+        factory = session.get_component("response_parser_factory")
+        factory.set_parser_defaults(timestamp_parser=lambda text: text)
         if os.environ.get("AWS_PROFILE"):
             session.set_config_variable("profile", os.environ["AWS_PROFILE"])
         config = botocore.config.Config(

@@ -6,6 +6,9 @@ data is there, so a killed writer leaves nothing visible and a restarted job ski
 ``committed`` lists. What is read is checked: every file's sha256 against its record (and Parquet
 page checksums), so a corrupt shard is caught on read, set aside (its record moved to
 ``quarantine/``) and redone by the next run. One driver writes a run at a time (``lock``).
+On S3 (``qgmg.store.objects``) records are put with conditions instead of renames, folders are
+listed with ETags, and a compacted index per records folder spares a reader one request per
+record.
 Nothing here knows about Ray or trees: the schema says what a table or array group holds.
 """
 
@@ -749,12 +752,12 @@ class Run:
         for kind, names in (("table", self.schema.tables), ("arrays", self.schema.groups)):
             for name in names:
                 folder = self._abs(record_dir(kind, name))
-                good, _bad = self._scan(kind, name)
                 listing = self._list_stamped(folder)
+                good = {id(r) for r in self._scan(kind, name, listing)[0]}
                 entries = {}
                 for path, _stamp in listing:
                     cached = self._record_cache.get(path)
-                    if cached is not None and path.endswith(".json"):
+                    if cached is not None and id(cached[1]) in good:  # sound, as read now
                         entries[path.rsplit("/", 1)[-1]] = cached
                 current = self._index(folder, listing)
                 if {b: st for b, (st, _r) in entries.items()} == {
@@ -801,13 +804,16 @@ class Run:
         got = self._read_raw(path)
         return None if got is None else self._parse_record(path, kind, name, got[0])
 
-    def _scan(self, kind: str, name: str) -> tuple[list[ShardRecord], list[tuple[str, str]]]:
+    def _scan(
+        self, kind: str, name: str, listing: list[tuple[str, Any]] | None = None
+    ) -> tuple[list[ShardRecord], list[tuple[str, str]]]:
         """The sound records of a table or group (by shard id), and (path, reason) of each
         unsound one, from one listing of its folder. Records unchanged since this process read
         them, or since the folder's index was compacted, are not read again."""
         good, bad = [], []
         folder = self._abs(record_dir(kind, name))
-        listing = self._list_stamped(folder)
+        if listing is None:
+            listing = self._list_stamped(folder)
         index = self._index(folder, listing)
         for path, stamp in listing:
             base = path.rsplit("/", 1)[-1]
