@@ -146,6 +146,14 @@ def test_a_rewrite_replaces_the_shard_and_deletes_the_old_data(s3, run):
     assert first.commit != second.commit and run.read_table("eval").num_rows == 2
     data = [k for k in _keys(s3, _prefix(run)) if k.startswith(f"{_prefix(run)}eval/")]
     assert data == [f"{_prefix(run)}{second.path}"]
+    run.write_arrays("trajectories", "t0", sample_arrays("trajectories", run.dims))
+    run.write_arrays("trajectories", "t01", sample_arrays("trajectories", run.dims))
+    assert run.clear("eval") == 1 and run.clear("trajectories") == 2
+    left = [k for k in _keys(s3, _prefix(run)) if "eval" in k or "trajectories" in k]
+    assert left == [] and run.committed("eval") == set()
+    run.write_bytes("models/a/best.pt", b"1")
+    run.write_bytes("models/ab.pt", b"2")  # shares a prefix with the folder, not its contents
+    assert run.remove("models/a") and not run.exists("models/a") and run.exists("models/ab.pt")
 
 
 _CRASH_SCRIPT = textwrap.dedent(

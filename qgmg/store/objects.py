@@ -147,24 +147,27 @@ class ObjectStore:
                 return out
 
     def delete_all(self, path: str) -> bool:
-        """Delete the object ``path`` and every object under ``path/`` (a Zarr store); True if
-        there was any. (pyarrow's deletes put a marker object for the emptied folder.)"""
+        """Delete the object ``path`` and every object under ``path/`` (a Zarr store), in one
+        listing and one batch request per 1000; True if there was any. (pyarrow's deletes put a
+        marker object in place of an emptied folder.)"""
         bucket, key = split(path.rstrip("/"))
         keys, token = [], None
         while True:
-            kwargs = {"Bucket": bucket, "Prefix": key + "/"}
+            kwargs = {"Bucket": bucket, "Prefix": key}
             if token:
                 kwargs["ContinuationToken"] = token
             try:
                 resp = self.client.list_objects_v2(**kwargs)
             except Exception as e:
                 raise self._error("LIST", path, e) from None
-            keys += [o["Key"] for o in resp.get("Contents", ())]
+            keys += [
+                o["Key"]
+                for o in resp.get("Contents", ())
+                if o["Key"] == key or o["Key"].startswith(key + "/")  # not siblings "key2"
+            ]
             token = resp.get("NextContinuationToken")
             if not resp.get("IsTruncated") or not token:
                 break
-        found = bool(keys) or self.head(path) is not None
-        keys.append(key)
         for i in range(0, len(keys), 1000):  # DeleteObjects takes at most 1000 keys
             batch = {"Objects": [{"Key": k} for k in keys[i : i + 1000]], "Quiet": True}
             try:
@@ -174,7 +177,7 @@ class ObjectStore:
             if resp.get("Errors"):
                 err = resp["Errors"][0]
                 raise OSError(f"{self.uri}: S3 DELETE {bucket}/{err.get('Key')} failed: {err}")
-        return found
+        return bool(keys)
 
     # ---------------------------------------------------------------- conditional requests
 
