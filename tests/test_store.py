@@ -17,8 +17,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from qgmg import config as C
+from qgmg.faults import CRASH_ENV, CRASH_EXIT
 from qgmg.store import SCHEMA_VERSION, Run, StoreError, load_schema
-from qgmg.store.run import CRASH_ENV
 from qgmg.store.schema import SchemaError, parse_type, schema_dir, types_match
 from qgmg.store.where import WhereError, parse_where
 
@@ -555,7 +555,7 @@ def test_killed_writer_leaves_no_visible_partial_data(run, kind):
         code = _CRASH_SCRIPT.format(tests=os.path.dirname(__file__), uri=run.uri, kind=kind)
         env = {**os.environ, CRASH_ENV: point}
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
-        assert proc.returncode == 86, proc.stderr.decode()[-2000:]
+        assert proc.returncode == CRASH_EXIT, proc.stderr.decode()[-2000:]
         # at either point the old shard (if any) is still the visible one, whole
         if old is not None:
             assert run.read_table("eval").to_pylist() == old
