@@ -178,6 +178,7 @@ def _finish(
     driver stops with StageFailed naming them (a rerun retries exactly those). ``planned`` and
     ``committed`` count units of output (default: one per item, the failed ones not committed)."""
     failed = failed or []
+    ctx.run.compact()  # on S3: the next stage's readers list each records folder, not GET each
     mark = {
         "stage": stage,
         "identity": identity(ctx.run, stage),

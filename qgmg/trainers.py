@@ -56,8 +56,8 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
     def shards():
         return (run.read_arrays("interactions", sid) for sid in shard_ids)
 
-    out = run.path("models/dynamics")
-    res = train(shards, make_tree(cfg.tree), cfg, out, device=device, progress=True)
+    with run.local_dir("models/dynamics") as out:  # the run's folder, or a copy synced back
+        res = train(shards, make_tree(cfg.tree), cfg, out, device=device, progress=True)
     return summary(res, device, shards=len(shard_ids))
 
 
@@ -99,6 +99,6 @@ def train_generator(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, A
     from qgmg.sim.tree import make_tree
 
     data = generator_data(run)
-    out = run.path("models/generator")
-    res = train(data, make_tree(cfg.tree), cfg, out, device=device, progress=True)
+    with run.local_dir("models/generator") as out:  # the run's folder, or a copy synced back
+        res = train(data, make_tree(cfg.tree), cfg, out, device=device, progress=True)
     return summary(res, device, examples=len(data))
