@@ -108,22 +108,37 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
 def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, rows, shared):
     import pyarrow as pa
 
-    cfg = _cfg()
+    cfg = C.preset("tiny", [*OVERRIDES, "eval.n_timed=1", "ray.lockstep_episodes=3"])
     k = cfg.tree.n_segments
     # (first, rest): segment 0 and the other K - 1 segments of each training omega*.
     stars = [[a] + [b] * (k - 1) for a, b in rows]
-    run = SimpleNamespace(training_view=lambda: pa.table({"omega_star": stars}))
+    run = SimpleNamespace(
+        training_view=lambda: pa.table({"omega_star": stars}),
+        committed=lambda name, kind=None: set(),
+    )
     monkeypatch.setattr(P, "_query_ids", lambda run, split: ["q1", "q2"])
-    items = P.eval_plan(P.Context(cfg=cfg, run=run, log=lambda m: None))
-    assert len(items) == 2 * (len(P.METHODS) - sum(map(len, shared.values())))
+    ctx = P.Context(cfg=cfg, run=run, log=lambda m: None)
+    episodes = P.eval_episodes(ctx)
+    assert len(episodes) == 2 * (len(P.METHODS) - sum(map(len, shared.values())))
     for q in ("q1", "q2"):
-        mine = {p["method"]: p for i, p in items if p["query_id"] == q}
-        also = {m: p["also"] for m, p in mine.items() if p["also"]}
+        mine = {e["method"]: e for e in episodes if e["query_id"] == q}
+        also = {m: e["also"] for m, e in mine.items() if e["also"]}
         assert also == shared
-        # Every method has exactly one row: its own item's or a sharer's.
+        # Every method has exactly one row: its own episode's or a sharer's.
         covered = sorted([*mine, *(m for a in also.values() for m in a)])
         assert covered == sorted(P.METHODS)
-        assert all(f"{q}--{p['method']}" == i for i, p in items if p["query_id"] == q)
+        assert all(e["alone"] == (q == "q1") for e in mine.values())  # eval.n_timed = 1
+    # Work items: each episode planned alone is its own item, the rest go 3 to a lockstep item.
+    items = P.eval_plan(ctx)
+    alone = [p for _i, p in items if p["alone"]]
+    together = [p for _i, p in items if not p["alone"]]
+    assert all(len(p["episodes"]) == 1 for p in alone) and len(alone) == len(episodes) // 2
+    assert [len(p["episodes"]) for p in together] == [3] * (len(episodes) // 6) + (
+        [len(episodes) // 2 % 3] if len(episodes) // 2 % 3 else []
+    )
+    assert all(
+        i == f"{p['episodes'][0]['query_id']}--{p['episodes'][0]['method']}" for i, p in items
+    )
 
 
 def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
@@ -184,7 +199,7 @@ def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(bu
     res = main(["--run", str(out), "--trajectories", "2", "--json"])
     assert res["trajectories"] == [n, n + 2] and res["failed_trajectories"] == 0
     assert res["n_queries"] >= 1
-    assert set(res["methods"]) == {"full", "minimal", "mode", "generator"}
+    assert set(res["methods"]) == {"full", "minimal", "mode", "generator", "contact"}
     assert res["speedup"] > 0 and np.isfinite(res["cost_gap"])
     omegas = P.fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
     for twin in ("full", "minimal"):  # the same omega plans the same episode
@@ -249,7 +264,9 @@ def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(b
     faults = tmp_path / "faults"
     faults.mkdir()
     (faults / f"hold-{held}").write_text("1")
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    # One query per stage-2 item, so one held query holds up no other (ray.* may change on a
+    # resume: it says how to compute, not what).
+    sets = [a for o in (*OVERRIDES, "ray.lockstep_episodes=1") for a in ("--set", o)]
     cmd = [sys.executable, str(ROOT / "jobs" / "stage2.py"), "--preset", "tiny", "--out", str(out)]
     env = {**os.environ, "QGMG_FAULT_DIR": str(faults)}
     proc = subprocess.Popen([*cmd, *sets, "--force"], env=env, start_new_session=True)

@@ -118,12 +118,12 @@ def sample_arrays(group: str, dims: dict, seed: int = 0, n: int | None = None) -
 
 
 def test_schema_declares_every_table_and_group_with_version():
-    assert SCHEMA.version == SCHEMA_VERSION == 1
+    assert SCHEMA.version == SCHEMA_VERSION == 2
     assert list(SCHEMA.tables) == ["queries", "stage1", "stage2", "eval", "interactions"]
     assert list(SCHEMA.groups) == ["interactions", "queries", "trajectories"]
     for spec in SCHEMA.tables.values():
         meta = spec.arrow_schema().metadata
-        assert meta[b"qgmg.schema_version"] == b"1"
+        assert meta[b"qgmg.schema_version"] == b"2"
     omega = SCHEMA.table("stage2").column("omega_star")
     assert omega.arrow_type == pa.list_(pa.int8())
     assert omega.checks[0].length == "K" and omega.checks[0].allowed == (0, 1)
@@ -151,13 +151,15 @@ def test_type_strings_parse_and_reject_garbage():
 
 
 def test_schema_with_another_version_is_refused(tmp_path):
-    d = tmp_path / "v1"
+    d = tmp_path / "v2"
     (d / "tables").mkdir(parents=True)
     index = json.loads((schema_dir() / "index.json").read_text())
-    index["schema_version"] = 2
+    index["schema_version"] = 3
     (d / "index.json").write_text(json.dumps(index))
-    with pytest.raises(SchemaError, match="index.json: schema_version 2"):
+    with pytest.raises(SchemaError, match="index.json: schema_version 3, expected 2"):
         load_schema(d)
+    with pytest.raises(SchemaError, match="schema_version 3: this qgmg reads 1, 2"):
+        load_schema(version=3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,7 +179,7 @@ def test_every_table_round_trips(run, table):
     assert back.schema.equals(SCHEMA.table(table).arrow_schema(), check_metadata=False)
     assert back.to_pylist() == rows
     meta = pq.read_schema(run.path(rec.path)).metadata
-    assert meta[b"qgmg.schema_version"] == b"1" and meta[b"qgmg.shard_id"] == b"s0"
+    assert meta[b"qgmg.schema_version"] == b"2" and meta[b"qgmg.shard_id"] == b"s0"
     assert run.rows(table) == 5 and run.committed(table, "table") == {"s0", "s1"}
 
 
@@ -255,6 +257,11 @@ def _stage2_row(k: int, **kw) -> dict:
         "omega_star": [1] * k,
         "c_star": 0.1,
         "history": [{"omega": [1] * k, "cost": 0.1, "accepted": True}],
+        "feasible": True,
+        "reason": None,
+        "seeds": 1,
+        "prior_cost": 0.1,
+        "nothing_cost": 0.2,
         "n_mpc": 2,
         "wall_s": 1.5,
         "traj_shard": None,
@@ -362,9 +369,9 @@ def test_run_of_another_schema_version_or_config_is_refused(tmp_path, run):
     more_cpus["ray"]["num_cpus"] = 64  # how to compute, not what: resuming is fine
     assert Run.create(run.uri, more_cpus, seed=3).config["ray"]["num_cpus"] == 2
     meta = json.loads(open(run.path("run.json")).read())
-    meta["schema_version"] = 2
+    meta["schema_version"] = 3
     open(run.path("run.json"), "w").write(json.dumps(meta))
-    with pytest.raises(StoreError, match=r"run.json: schema_version 2, this qgmg reads 1"):
+    with pytest.raises(StoreError, match=r"run.json: schema_version 3, this qgmg reads 1, 2"):
         Run.open(run.uri)
 
 
@@ -372,11 +379,11 @@ def test_parquet_file_of_another_version_is_refused(run):
     rec = run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
     path = run.path(rec.path)
     table = pq.read_table(path)
-    table = table.replace_schema_metadata({"qgmg.schema_version": "2"})
+    table = table.replace_schema_metadata({"qgmg.schema_version": "3"})
     pq.write_table(table, path)
     _rewrite_record(run, "table", "eval", "e0", path)
     with pytest.raises(
-        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '2', this qgmg reads 1"
+        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '3', the run's is 2"
     ):
         run.read_table("eval")
 
@@ -742,6 +749,8 @@ def _eval_run(run):
                 "planning_s": 1.0 + i,
                 "generator_s": 0.0,
                 "episode_s": 2.0 + i,
+                "episode": f"q{i}--{method}",
+                "planned_alone": True,
                 "n_vertices": 48 if method == "full" else 8,
                 "traj_shard": None,
                 "traj_index": None,
@@ -756,7 +765,7 @@ def test_qgmg_info_prints_what_the_run_holds(run, cli, capsys):
     run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims))
     assert cli(["info", run.uri, "--verify"]) == 0
     out = capsys.readouterr().out
-    assert "schema    v1" in out and "preset=tiny" in out and "K=8" in out
+    assert "schema    v2" in out and "preset=tiny" in out and "K=8" in out
     line = next(ln for ln in out.splitlines() if ln.startswith("eval "))
     assert line.split()[1:3] == ["2", "3"]  # shards, rows
     line = next(ln for ln in out.splitlines() if ln.startswith("interactions ") and "KiB" in ln)
@@ -1003,3 +1012,43 @@ def test_writers_of_one_zarr_shard_never_fail_and_one_consistent_shard_wins(run)
     assert len(seeds) == 1  # one whole write, not a mix of two
     report = run.verify(repair=True)  # losers' data, if any, is an orphan: removed
     assert report.ok and run.verify().orphans == [] and run.read_arrays("interactions", "i0")
+
+
+# --------------------------------------------------------------------------------------------
+# runs of schema v1 (written by an earlier qgmg) stay readable
+# --------------------------------------------------------------------------------------------
+
+V1_RUN = os.path.join(os.path.dirname(__file__), "data", "run_v1")
+
+
+@pytest.fixture
+def v1_run(tmp_path) -> Run:
+    import shutil
+
+    return Run.open(str(shutil.copytree(V1_RUN, tmp_path / "run_v1")))
+
+
+def test_a_v1_run_reads_with_its_own_schema(v1_run, cli, capsys):
+    from qgmg.evaluate import shared_episodes
+
+    assert v1_run.version == 1 and v1_run.read_only and v1_run.verify().ok
+    eval_rows = v1_run.read_table("eval").to_pylist()
+    assert "episode" not in eval_rows[0] and len(eval_rows) == 2  # v1 rows, as they were
+    assert shared_episodes(eval_rows) == {"minimal": "full"}  # named by traj_shard in v1
+    stage2 = v1_run.read_table("stage2")
+    assert "feasible" not in stage2.column_names
+    assert v1_run.training_view().num_rows == stage2.num_rows  # every v1 row is a label
+    assert v1_run.read_arrays("queries", "a0")["s1_pos"].shape[0] == 2
+    assert cli(["info", v1_run.uri, "--verify"]) == 0
+    assert "schema    v1" in capsys.readouterr().out
+    assert cli(["query", v1_run.uri, "SELECT count(*) AS n FROM eval"]) == 0
+
+
+def test_a_v1_run_is_never_written(v1_run):
+    with pytest.raises(StoreError, match=r"schema v1, which this qgmg reads but does not write"):
+        v1_run.write_rows("stage1", "s9", sample_rows("stage1", 1, v1_run.dims))
+    with pytest.raises(StoreError, match="does not write"):
+        v1_run.clear("eval")
+    with pytest.raises(StoreError, match="does not write"):
+        Run.create(v1_run.uri, v1_run.config, seed=v1_run.seed)  # no resuming into it either
+    assert v1_run.committed("eval") == {"s0"}

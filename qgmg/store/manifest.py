@@ -24,7 +24,7 @@ from typing import Any
 
 from qgmg.store.errors import StoreError
 from qgmg.store.fs import sha256_hex
-from qgmg.store.schema import SCHEMA_VERSION
+from qgmg.store.schema import READABLE_VERSIONS, SCHEMA_VERSION
 
 KINDS = ("table", "arrays")
 _KIND_DIR = {"table": "tables", "arrays": "arrays"}
@@ -91,10 +91,10 @@ class ShardRecord:
             rec = ShardRecord(**obj)
         except TypeError as e:
             raise RecordError(f"manifest record {where} is corrupt ({e})") from None
-        if rec.schema_version != SCHEMA_VERSION:
+        if rec.schema_version not in READABLE_VERSIONS:
             raise RecordError(
                 f"manifest record {where}: schema_version {rec.schema_version!r}, "
-                f"this qgmg reads {SCHEMA_VERSION}"
+                f"this qgmg reads {', '.join(map(str, READABLE_VERSIONS))}"
             )
         rec.check(where)
         return rec

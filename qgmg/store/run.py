@@ -61,6 +61,7 @@ from qgmg.store.schema import (
     META_NAME,
     META_SHARD,
     META_VERSION,
+    READABLE_VERSIONS,
     SCHEMA_VERSION,
     Schema,
     SchemaError,
@@ -125,6 +126,10 @@ class Run:
         self._writer: str | None = None
         self.meta = meta
         self.schema = schema
+        # A run of an older schema version is read (its own schema declares its tables) and
+        # never written: its shards would mix two versions.
+        self.version: int = schema.version
+        self.read_only = self.version != SCHEMA_VERSION
         self.config: dict[str, Any] = meta["config"]
         self.seed: int = meta["seed"]
         self.dims: dict[str, int] = schema.resolve_dims(self.config)
@@ -189,6 +194,7 @@ class Run:
         if not exist_ok:
             raise StoreError(f"{uri}: a run already exists here (exist_ok=False)")
         run = cls.open(uri)
+        run._writable()  # resuming a run needs it to be of the version this qgmg writes
         _check_same(uri, run, config_dict, seed)
         return run
 
@@ -209,13 +215,15 @@ class Run:
             raise StoreError(f"{path}: not a qgmg run.json (needs config and seed)")
         if not isinstance(meta["config"], dict):
             raise StoreError(f"{path}: config must be an object")
-        if meta.get("schema_version") != SCHEMA_VERSION:
+        version = meta.get("schema_version")
+        if version not in READABLE_VERSIONS:
             raise StoreError(
-                f"{path}: schema_version {meta.get('schema_version')!r}, "
-                f"this qgmg reads {SCHEMA_VERSION}"
+                f"{path}: schema_version {version!r}, this qgmg reads "
+                f"{', '.join(map(str, READABLE_VERSIONS))}"
             )
         try:
-            return cls(uri, fs, root, meta, load_schema(), ObjectStore.for_uri(uri, fs))
+            schema = load_schema(version=version)
+            return cls(uri, fs, root, meta, schema, ObjectStore.for_uri(uri, fs))
         except SchemaError as e:
             raise StoreError(f"{path}: {e}") from None
 
@@ -314,8 +322,17 @@ class Run:
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise StoreError(f"{self._abs(name)}: not valid JSON ({e})") from None
 
+    def _writable(self) -> None:
+        """StoreError unless this run may be written (it is of the current schema version)."""
+        if self.read_only:
+            raise StoreError(
+                f"{self.uri}: a run of schema v{self.version}, which this qgmg reads but does not "
+                f"write (it writes v{SCHEMA_VERSION}); start a new run"
+            )
+
     def write_bytes(self, name: str, data: bytes) -> str:
         """Atomically write a file (e.g. a model checkpoint) at ``name``; returns its path."""
+        self._writable()
         path = self._abs(self._user_path(name))
         self._put_atomic(path, data)
         return path
@@ -530,10 +547,9 @@ class Run:
             attrs, arrays = zarr_io.decode(files)
         except Exception as e:  # zarr raises many types on garbage; all mean one thing here
             raise self._bad_shard(rec, f"{base}: not a readable Zarr store ({e})") from None
-        if attrs.get(META_VERSION) != SCHEMA_VERSION:
+        if attrs.get(META_VERSION) != self.version:
             raise StoreError(
-                f"{base}: schema_version {attrs.get(META_VERSION)!r}, this qgmg reads "
-                f"{SCHEMA_VERSION}"
+                f"{base}: schema_version {attrs.get(META_VERSION)!r}, the run's is {self.version}"
             )
         return arrays
 
@@ -625,6 +641,7 @@ class Run:
 
         For free-form files (stage markers, model folders); shards go through ``clear``.
         """
+        self._writable()
         return self._delete(self._abs(self._user_path(name)))
 
     def clear(self, name: str, kind: str | None = None) -> int:
@@ -635,6 +652,7 @@ class Run:
         naming it, and nothing is deleted. A stage redone on new inputs clears its old outputs
         instead of resuming over them.
         """
+        self._writable()
         records = [(k, rec) for k in self._kinds(name, kind) for rec in self._records(k, name)]
         for k, rec in records:
             self._delete(self._abs(record_path(k, name, rec.shard_id)))
@@ -751,7 +769,7 @@ class Run:
         last one (S3 only: there it spares a reader one request per record); returns how many
         were written. The driver holding the run's lock does it when a stage ends and when it
         lets go of the lock."""
-        if self.objects is None:
+        if self.objects is None or self.read_only:
             return 0
         written = 0
         for kind, names in (("table", self.schema.tables), ("arrays", self.schema.groups)):
@@ -965,6 +983,7 @@ class Run:
     ) -> ShardRecord:
         """Write a shard's data under a fresh key (``write(path)``), then put its record in
         place; the data of the record it replaced is deleted only after that."""
+        self._writable()
         commit = new_commit()
         rel = data_path(kind, name, shard_id, commit)
         final = self._abs(rel)
@@ -1170,8 +1189,9 @@ def _git_state() -> dict[str, Any] | None:
 def _check_file_schema(path: str, physical: pa.Schema, declared: pa.Schema) -> None:
     meta = physical.metadata or {}
     version = meta.get(META_VERSION.encode(), b"").decode() or None
-    if version != str(SCHEMA_VERSION):
-        raise StoreError(f"{path}: schema_version {version!r}, this qgmg reads {SCHEMA_VERSION}")
+    want = (declared.metadata or {}).get(META_VERSION.encode(), b"").decode()
+    if version != want:
+        raise StoreError(f"{path}: schema_version {version!r}, the run's is {want}")
     for f in declared:
         idx = physical.get_field_index(f.name)
         if idx < 0:
