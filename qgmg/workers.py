@@ -274,6 +274,27 @@ class Worker:
                 self.run.write_rows("eval", f"{qid}--{method}", [row])
         return {"episodes": sids, "final_cost": [ep.final_cost for ep in done]}
 
+    def audit(self, payload: dict) -> list[dict]:
+        """A label audit of training queries: each query's omega* and full resolution 1^K
+        re-run with R fresh MPPI seeds that stage 2 never used, in lockstep; nothing stored."""
+        from qgmg.planning.episode import EpisodeSpec
+
+        ids, r = payload["query_ids"], int(payload["seeds"])
+        full = np.ones(self.tree.n_segments, np.int8)
+        plan = []
+        for q in ids:
+            query = records.query_from(self.run.load_query(q))
+            star = np.asarray(payload["omega_star"][q], np.int8)
+            for name, omega in (("star", star), ("full", full)):
+                for i in range(r):
+                    seed = seeds.derive(self.run.seed, "audit-mpc", q, i)
+                    plan.append((q, name, EpisodeSpec(query.s1, query.sg, omega, seed)))
+        eps = self.lockstep([sp for _q, _n, sp in plan])
+        return [
+            {"query_id": q, "omega": name, "final_cost": float(ep.final_cost)}
+            for (q, name, _sp), ep in zip(plan, eps, strict=True)
+        ]
+
     def fresh_queries(self, payload: dict) -> list[dict]:
         """Every method on the queries of a trajectory outside the run (drawn as the run's are,
         from its seed): one row per (query, method), nothing stored. The episodes are planned

@@ -211,6 +211,21 @@ def _manifest_times(out: Path) -> dict[str, float]:
     return {str(p): p.stat().st_mtime_ns for p in (out / "manifest").rglob("*.json")}
 
 
+def test_the_label_audit_reruns_labels_and_full_resolution_on_fresh_seeds(built):
+    from benchmarks.labels import class_ratio, main
+
+    # Fig. 3 structure, by hand: 2 of 2 class segments full against 1 of 6 others -> 6x.
+    assert class_ratio([[1, 1, 0, 0, 0, 0, 0, 1]], [[0, 1]]) == pytest.approx(6.0)
+    res = main(["--run", str(built.out), "--queries", "2", "--seeds", "1", "--json"])
+    assert res["n_audited"] == 2 and res["failed_items"] == 0
+    assert res["n_labels"] == len(built.train) and res["n_infeasible"] == 0
+    assert np.isfinite(res["regret_mean"]) and res["regret_ci"][0] <= res["regret_ci"][1]
+    assert 0 <= res["all_zero_fraction"] <= 1 and 0 <= res["drops_contact_fraction"] <= 1
+    assert res["contact_lost_in_prior"] + res["contact_lost_in_stage2"] == round(
+        res["drops_contact_fraction"] * res["n_labels"]
+    )
+
+
 def test_rerunning_a_finished_pipeline_does_no_work(built):
     ctx, out = built.ctx, built.out
     before = _manifest_times(out)
