@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from qgmg import config as C
-from qgmg.sim.tree import Tree, connected_components, make_tree, radius_pairs
+from qgmg.sim.tree import Tree, connected_components, make_rod, make_tree, radius_pairs
 
 SEEDS = range(5)
 
@@ -101,6 +101,70 @@ def test_edges_valid_and_graph_connected(trees):
         length = np.linalg.norm(t.rest[e[:, 0]] - t.rest[e[:, 1]], axis=1)
         assert (length > 0).all() and (length < 3 * t.spacing).all()
         assert (connected_components(t.n_particles, e) == 0).all()
+
+
+def test_slices_carry_the_true_wood_whatever_the_spacing(trees):
+    for s in SEEDS:
+        paper, local = trees[("paper", s)], trees[("local", s)]
+        for t in (paper, local):
+            n = len(t.slice_parent)
+            assert t.slice_radius.shape == (n,) and t.slice_length.shape == (n,)
+            assert t.slice_tangent.shape == (n, 3) and t.slice_volume.shape == (n,)
+            np.testing.assert_allclose(np.linalg.norm(t.slice_tangent, axis=1), 1.0, atol=1e-5)
+            # the drawn radius is clamped at thin_min * h; the true one is not
+            drawn = np.zeros(n)
+            np.maximum.at(drawn, t.slice_of, t.radius)
+            assert (t.slice_radius <= drawn + 1e-6).all() and (t.slice_radius > 0).all()
+            # particles lie in their slice's cross-section plane
+            off = t.rest - t.slice_center[t.slice_of]
+            assert np.abs(np.sum(off * t.slice_tangent[t.slice_of], 1)).max() < 1e-5
+        # same skeleton: the same axis length and wood at either particle count
+        assert paper.slice_length.sum() == pytest.approx(local.slice_length.sum(), rel=1e-4)
+        assert paper.slice_volume.sum() == pytest.approx(local.slice_volume.sum(), rel=1e-4)
+        assert len(paper.slice_parent) > len(local.slice_parent)
+
+
+def test_rod_is_a_straight_pinned_cylinder():
+    cfg = C.preset("tiny").tree
+    rod = make_rod(cfg, 0.5, 0.02, 0.025)
+    assert rod.n_segments == 1 and rod.segment_names == ("rod",)
+    assert np.abs(rod.slice_center[:, :2]).max() < 1e-9
+    np.testing.assert_allclose(rod.slice_radius, 0.02)
+    assert rod.slice_length.sum() == pytest.approx(0.5, rel=1e-5)
+    assert rod.slice_volume.sum() == pytest.approx(np.pi * 0.02**2 * 0.5, rel=1e-4)
+    assert rod.pinned.any() and (rod.rest[rod.pinned, 2] <= 0.05 + 1e-6).all()
+    assert (np.linalg.norm(rod.rest[:, :2], axis=1) <= 0.02 + 1e-6).all()
+    with pytest.raises(ValueError, match="radius must be a positive"):
+        make_rod(cfg, 0.5, -0.01, 0.025)
+    with pytest.raises(ValueError, match="fewer than 3 slices"):
+        make_rod(cfg, 0.5, 0.01, 0.4)
+
+
+def test_rods_cut_the_tree_into_pieces_of_the_segment_length():
+    from qgmg.sim.rods import build_rods
+
+    for preset in ("local", "paper"):
+        cfg = C.preset(preset)
+        tree = make_tree(cfg.tree)
+        rods = build_rods(tree, cfg.sim)
+        free = ~rods.pinned
+        span = np.array(
+            [
+                tree.slice_length[a:b].sum()
+                for a, b in zip(rods.first_slice[:-1], rods.first_slice[1:], strict=True)
+            ]
+        )
+        # inner pieces are about segment_length; a branch's last piece may be shorter
+        assert 0.6 * cfg.sim.segment_length < np.median(span[free]) < 1.4 * cfg.sim.segment_length
+        assert rods.mass.sum() == pytest.approx(cfg.sim.density * tree.slice_volume.sum())
+        assert (rods.parent[1:] < np.arange(1, rods.n_bodies)).all() and rods.parent[0] == -1
+        # the stiffest joint is at the trunk's base, the softest at a twig
+        bend = rods.k_rot[free].trace(axis1=1, axis2=2)
+        assert np.argmax(bend) == 0 or rods.parent[np.flatnonzero(free)[np.argmax(bend)]] <= 1
+    local, paper = (
+        build_rods(make_tree(C.preset(p).tree), C.preset(p).sim) for p in ("local", "paper")
+    )
+    assert abs(local.n_bodies - paper.n_bodies) < 0.15 * paper.n_bodies
 
 
 def test_radius_pairs_matches_brute_force():

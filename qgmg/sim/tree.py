@@ -14,7 +14,7 @@ into base / middle / tip pieces, its side branches going with the piece they for
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +24,18 @@ from qgmg.config import TreeConfig
 
 @dataclass(frozen=True, eq=False)
 class Tree:
-    """A tree as data: rest pose, radii, segments, physics adjacency, pins, skeleton slices."""
+    """A tree as data: rest pose, radii, segments, particle adjacency, pins, skeleton slices.
+
+    A slice is a cross-section of a branch: its particles lie in the plane through
+    ``slice_center`` perpendicular to ``slice_tangent``. The slices of a branch split its axis
+    into consecutive pieces (``slice_length``, which sum to the branch's length beyond the
+    parent's volume), so a slice's wood (``slice_volume``) does not depend on the spacing.
+    """
 
     rest: np.ndarray  # (P, 3) float32 rest positions (the equilibrium pose)
     radius: np.ndarray  # (P,) float32 branch radius at each particle (>= thin_min * h)
     segment: np.ndarray  # (P,) int32 segment label in [0, K)
-    edges: np.ndarray  # (E, 2) int32 particle adjacency used by the physics, i < j
+    edges: np.ndarray  # (E, 2) int32 particle adjacency (neighbours within edge_radius * h), i < j
     pinned: np.ndarray  # (P,) bool, particles fixed to the base
     n_segments: int  # K
     seed: int
@@ -39,6 +45,10 @@ class Tree:
     slice_of: np.ndarray  # (P,) int32 cross-section each particle was sampled on
     slice_parent: np.ndarray  # (S,) int32 neighbouring slice toward the base (-1 at the root)
     slice_center: np.ndarray  # (S, 3) float32 slice centres on the branch axes
+    slice_radius: np.ndarray  # (S,) float32 true branch radius at each slice (not clamped)
+    slice_tangent: np.ndarray  # (S, 3) float32 unit branch axis at each slice (base to tip)
+    slice_length: np.ndarray  # (S,) float32 metres of branch axis each slice stands for
+    slice_volume: np.ndarray  # (S,) float32 wood volume of that length of branch (m^3)
     segment_names: tuple[str, ...] = field(default=())  # K human-readable names
     spacing: float = 0.0  # particle spacing h (metres)
 
@@ -247,11 +257,27 @@ class _Slices:
     dist: np.ndarray  # (S,) skeleton distance from the root slice
     first: dict[int, int]  # branch -> its first slice
     members: list[list[int]]  # particle ids per slice
+    radius: np.ndarray  # (S,) true branch radius
+    tangent: np.ndarray  # (S, 3)
+    length: np.ndarray  # (S,) branch axis the slice stands for
+    volume: np.ndarray  # (S,) wood in that length
+
+
+def _slice_spans(b: _Branch, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis length and wood volume each slice at arcs ``ts`` stands for: the branch from
+    ``t_start`` to its tip, cut halfway between neighbouring slices (Simpson's rule is exact
+    for the squared radius of a linear taper)."""
+    cuts = np.concatenate([[b.t_start], 0.5 * (ts[1:] + ts[:-1]), [b.length]])
+    lo, hi = cuts[:-1], cuts[1:]
+    r_lo, r_mid, r_hi = b.radius_at(lo), b.radius_at(0.5 * (lo + hi)), b.radius_at(hi)
+    volume = np.pi * (hi - lo) / 6.0 * (r_lo**2 + 4.0 * r_mid**2 + r_hi**2)
+    return hi - lo, volume
 
 
 def _sample(branches: list[_Branch], h: float, cfg: TreeConfig):
     pos, rad, slice_of = [], [], []
     s_center, s_branch, s_arc, s_parent, s_dist, members = [], [], [], [], [], []
+    s_radius, s_tangent, s_length, s_volume = [], [], [], []
     first: dict[int, int] = {}
     slices_of_branch: dict[int, list[int]] = {}
     for bid, b in enumerate(branches):
@@ -260,6 +286,11 @@ def _sample(branches: list[_Branch], h: float, cfg: TreeConfig):
         tans = b.tangent_at(ts)
         radii = b.radius_at(ts)
         rings = _ring_counts(radii, h, cfg)
+        span, vol = _slice_spans(b, ts)
+        s_radius.extend(radii)
+        s_tangent.extend(tans)
+        s_length.extend(span)
+        s_volume.extend(vol)
         e1, _ = _perp_basis(tans[0])
         ids = []
         for k, (t, c, tan, r, nr) in enumerate(zip(ts, centers, tans, radii, rings, strict=True)):
@@ -313,6 +344,10 @@ def _sample(branches: list[_Branch], h: float, cfg: TreeConfig):
         np.array(s_dist),
         first,
         members,
+        np.array(s_radius),
+        np.array(s_tangent),
+        np.array(s_length),
+        np.array(s_volume),
     )
     return np.array(pos), np.array(rad), np.array(slice_of), slices
 
@@ -524,12 +559,36 @@ def make_tree(cfg: TreeConfig) -> Tree:
         )
     branches = _skeleton(cfg)
     h = _tune_spacing(branches, cfg)
+    return _assemble(branches, h, cfg, lambda slices: _segment(branches, slices, cfg))
+
+
+def make_rod(cfg: TreeConfig, length: float, radius: float, spacing: float) -> Tree:
+    """A straight vertical rod of one ``radius`` (m), pinned at its base like a trunk, sampled
+    like the tree's branches at ``spacing`` (m): one segment. A beam to check the material
+    against (tip stiffness 3EI/L^3, first mode 0.56 sqrt(EI/(rho A)) / L^2)."""
+    for name, value in (("length", length), ("radius", radius), ("spacing", spacing)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"make_rod: {name} must be a positive number of metres, got {value}")
+    if spacing > 0.5 * length:
+        raise ValueError(f"make_rod: spacing {spacing} m leaves fewer than 3 slices on {length} m")
+    n = max(2, int(np.ceil(length / cfg.skeleton_step)))
+    pts = np.zeros((n + 1, 3))
+    pts[:, 2] = np.linspace(0.0, length, n + 1)
+    rod = _Branch(pts, pts[:, 2].copy(), float(radius), float(radius), 0, -1, 0.0, 0.0)
+
+    def one_segment(slices: _Slices):
+        return np.zeros(len(slices.branch), dtype=np.int64), ("rod",)
+
+    return _assemble([rod], float(spacing), replace(cfg, n_segments=1), one_segment)
+
+
+def _assemble(branches: list[_Branch], h: float, cfg: TreeConfig, segment_fn) -> Tree:
     pos, rad, slice_of, slices = _sample(branches, h, cfg)
     edges = _edges(pos, slice_of, slices, h, cfg)
     comp = connected_components(len(pos), edges)
     if (comp != 0).any():
         raise ValueError("tree: particle graph is not connected (skeleton sampling failed)")
-    seg_of_slice, names = _segment(branches, slices, cfg)
+    seg_of_slice, names = segment_fn(slices)
     sb = slices.branch[slice_of]
     depth = np.array([branches[b].depth for b in sb])
     dist = slices.dist[slice_of]
@@ -549,6 +608,10 @@ def make_tree(cfg: TreeConfig) -> Tree:
         slice_of=slice_of.astype(np.int32),
         slice_parent=slices.parent.astype(np.int32),
         slice_center=slices.center.astype(np.float32),
+        slice_radius=slices.radius.astype(np.float32),
+        slice_tangent=slices.tangent.astype(np.float32),
+        slice_length=slices.length.astype(np.float32),
+        slice_volume=slices.volume.astype(np.float32),
         segment_names=names,
         spacing=float(h),
     )
