@@ -71,31 +71,59 @@ class TreeConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Taichi tree physics and the capsule end-effector."""
+    """Tree physics (elastic rods of wood, qgmg.sim.world) and the capsule end-effector."""
 
     dt: float = num(0.05, 1e-4, 1.0)  # seconds per control step
+    # Implicit (backward Euler) substeps per control step, and Gauss-Newton iterations per
+    # substep (each one direct solve over the whole tree). The first mode's frequency agrees
+    # within 1% from 10 substeps (5 ms) and 1 iteration up, the minimum the figures hold at
+    # (README "Physics"); numerical damping adds about pi f dt / substeps to the damping ratio
+    # (0.013 at 25 substeps and 2 Hz).
     substeps: int = num(25, 1, 1000)
-    solver_iterations: int = num(4, 1, 200)  # constraint iterations per substep
-    gravity: float = num(-9.81, -50.0, 0.0)  # m/s^2 along z
-    damping: float = num(2.0, 0.0, 1000.0)  # 1/s, velocity damping toward rest
-    stiffness: float = num(1.0, 0.0, 1.0)  # shape-matching stiffness at the tips (0..1)
-    stiffness_base: float = num(1.0, 0.0, 1.0)  # ... at the trunk (stiffer toward the base)
-    # Shape-matching clusters span slices up to `reach` skeleton hops from a centre slice; reach
-    # shrinks linearly from the trunk to the deepest branches (bigger clusters are stiffer).
-    cluster_reach: int = num(6, 1, 64)  # on the trunk
-    cluster_reach_tip: int = num(3, 1, 64)  # on the deepest branches
-    cluster_stride: float = num(1.0, 0.1, 2.0)  # centres every stride * reach slices
-    pin_weight: float = num(100.0, 1.0, 1e6)  # weight of pinned particles in cluster fits
-    rotation_iters: int = num(1, 1, 20)  # rotation-extraction steps per solver iteration
-    polar_iters: int = num(12, 1, 100)  # Newton steps of the exact fit at a step's start
+    solver_iterations: int = num(1, 1, 64)
+    # Step-length control: an iteration's step is scaled down, for the whole env, so no body
+    # turns more than this (rad). Ordinary motion turns bodies ~1e-3 rad per iteration and is
+    # never touched; a violent release (a trunk pushed 20 cm near its base stores kJ) would
+    # otherwise outrun the linearisation. An incomplete step only dissipates.
+    max_turn: float = num(0.1, 1e-3, 3.0)
+    gravity: float = num(-9.81, -50.0, 0.0)  # m/s^2 along z; the rest pose is its equilibrium
+    # The rod's rigid pieces are this long (whole slices: round(segment_length / h), at least
+    # one), so `local` and `paper` discretise the same rods alike whatever their particle count.
+    segment_length: float = num(0.08, 0.001, 1.0)  # metres
+    # The wood. A 1.6 m tree of 6 cm radius in green wood (E ~ 10 GPa) sways at tens of Hz and
+    # barely bends under a push; the default is a sapling-like material (first mode of the
+    # default tree ~2 Hz, trees of this height sway at 0.5-4 Hz). Shear modulus: wood's
+    # longitudinal G is ~E/14 (USDA Wood Handbook, ch. 5). Density: green wood, ~half water.
+    youngs_modulus: float = num(8.0e7, 1e3, 1e12)  # Pa
+    shear_modulus: float = num(5.7e6, 1e2, 1e12)  # Pa
+    density: float = num(1000.0, 1.0, 1e5)  # kg/m^3
+    # Rayleigh damping: modal damping ratio zeta(w) = mass_damping / (2 w) + stiffness_damping
+    # * w / 2 at angular frequency w. The defaults give zeta ~0.08 at the first mode (2 Hz);
+    # measured trees: ~0.03-0.2 (Moore & Maguire 2004, Trees 18:195).
+    mass_damping: float = num(1.0, 0.0, 1000.0)  # 1/s, drag on every body's velocity
+    stiffness_damping: float = num(0.006, 0.0, 10.0)  # s, on every joint's strain rate
+    # Contact: the capsule pushes each body's piece of branch (a cylinder around the axis from
+    # joint to joint, as wide as its particles reach) out along the normal, one way and
+    # frictionless, by projected Gauss-Seidel over the contacts with the whole tree's
+    # compliance. An overlap a step starts with (a capsule placed into the tree) is pushed out
+    # at most depenetration_speed instead of in one substep.
+    contact_iterations: int = num(6, 1, 200)  # Gauss-Seidel sweeps per iteration
+    max_contacts: int = num(32, 1, 1024)  # bodies in contact per env at once (more are ignored)
+    depenetration_speed: float = num(0.5, 0.0, 100.0)  # m/s
     capsule_radius: float = num(0.05, 0.005, 1.0)  # metres (paper: a large cylindrical effector)
     capsule_half_length: float = num(0.15, 0.0, 2.0)  # metres, half the axis segment
     capsule_axis: str = choice("x", "x", "y", "z")  # fixed orientation of the capsule's axis
     capsule_clearance: float = num(0.05, 0.0, 5.0)  # metres from the tree at the default reset
     max_action: float = num(0.02, 1e-4, 1.0)  # metres per control step, per axis clip
     velocity_history: int = num(5, 1, 32)  # last N end-effector velocity commands (paper: 5)
-    unstable_speed: float = num(20.0, 0.1, 1e4)  # m/s: any particle faster -> env unstable
-    unstable_strain: float = num(0.5, 0.01, 10.0)  # relative edge stretch past which -> unstable
+    # Blow-up detection (sticky per env, with a reason): non-finite values, a body point faster
+    # than unstable_speed in any substep, or mechanical energy growing in one control step by
+    # more than unstable_energy_gain times (energy at its start + work done on the tree) +
+    # unstable_energy_floor. Contact squeeze never trips these; a diverging solve does. 50 m/s:
+    # a 20 cm push just above the base tilts the whole tree and whips its twigs at ~20 m/s.
+    unstable_speed: float = num(50.0, 0.1, 1e4)  # m/s
+    unstable_energy_gain: float = num(1.0, 0.0, 1e6)
+    unstable_energy_floor: float = num(0.01, 0.0, 1e6)  # J
     arch: str = choice("cpu", "cpu", "cuda", "gpu")
     threads: int = num(2, 1, 256)
     # The env loop is padded to this many (mostly idle) items: Taichi's CPU backend runs a
