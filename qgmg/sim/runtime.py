@@ -5,6 +5,11 @@ from __future__ import annotations
 _initialised: tuple[str, int] | None = None
 
 
+def initialised() -> tuple[str, int] | None:
+    """The (arch, threads) Taichi was initialised with in this process, or None."""
+    return _initialised
+
+
 def init_taichi(arch: str = "cpu", threads: int = 1, debug: bool = False) -> tuple[str, int]:
     """Initialise Taichi once for this process; later calls return the first (arch, threads).
 
@@ -30,6 +35,10 @@ def init_taichi(arch: str = "cpu", threads: int = 1, debug: bool = False) -> tup
         debug=debug,
         log_level=ti.WARN,
         offline_cache=True,
+        # Taichi's control-flow-graph passes grow superlinearly with the world's one-launch
+        # step kernel (2-3 minutes of compile); without them it compiles in under a minute and
+        # runs as fast.
+        cfg_optimization=False,
     )
     _initialised = (arch, threads)
     return _initialised
