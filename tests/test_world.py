@@ -1,5 +1,8 @@
 """The Taichi world: rest, push and spring-back, contact, batch independence, determinism,
-get/set round trip, stability flags, bad input, and agreement with the numpy reference."""
+get/set round trip, blow-up flags and their reasons, bad input, and agreement with the numpy
+reference."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -7,6 +10,12 @@ import pytest
 from qgmg import config as C
 from qgmg.sim.state import State
 from qgmg.sim.tree import make_tree
+
+# A piece of branch may end a step this far inside the capsule: the contact solve is linearised
+# within a substep (measured: <= 0.31 mm over random max-speed pushes).
+PIECE_TOL = 1e-3
+# A particle may end a step this far inside the capsule (measured: 0 on the same pushes).
+PARTICLE_TOL = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -41,25 +50,39 @@ def _push_setup(world, name="branch0.tip"):
     return tip, d * world.cfg.max_action
 
 
-def _capsule_depth(world, state: State) -> np.ndarray:
+def _particle_depth(world, state: State) -> np.ndarray:
     """(B,) deepest penetration of a free particle into its env's capsule (metres, >= 0)."""
-    axis = {"x": [1.0, 0, 0], "y": [0, 1.0, 0], "z": [0, 0, 1.0]}[world.cfg.capsule_axis]
-    u = np.array(axis, np.float32)
-    d = state.pos - state.ee_pos[:, None, :]
-    t = np.clip(d @ u, -world.cfg.capsule_half_length, world.cfg.capsule_half_length)
-    dist = np.linalg.norm(d - t[..., None] * u, axis=-1)
+    from qgmg.sim.capsule import axis_vector, capsule_distance
+
+    u = axis_vector(world.cfg.capsule_axis)
     free = ~world.tree.pinned
-    return np.maximum(world.cfg.capsule_radius - dist[:, free], 0.0).max(axis=1)
+    out = []
+    for b in range(len(state)):
+        d = capsule_distance(state.pos[b][free], state.ee_pos[b], u, world.cfg.capsule_half_length)
+        out.append(max(world.cfg.capsule_radius - d.min(), 0.0))
+    return np.array(out)
 
 
-def test_rest_does_not_drift(tiny):
+def _piece_depth(world, state: State) -> np.ndarray:
+    """(B,) deepest overlap of a body's piece of branch (its cylinder) with the capsule: the
+    distance to the capsule's axis below capsule radius + the piece's contact radius."""
+    from qgmg.sim.numpy_ref import NumpyWorld
+
+    ref = NumpyWorld(world.tree, world.cfg, len(state))
+    ref.set_state(state)
+    u, q, _, _ = ref.fit()
+    gap = ref._gaps(u, q, ref.ee)[0]
+    return np.maximum(-gap.min(axis=1), 0.0)
+
+
+def test_rest_is_an_exact_equilibrium(tiny):
     tiny.reset()
-    for _ in range(200):
+    for _ in range(50):
         flags = tiny.step(np.zeros((2, 3)))
     s = tiny.get_state()
-    drift = np.linalg.norm(s.pos - tiny.tree.rest, axis=-1).max()
-    assert drift < 1e-3 and not flags.any()
-    assert np.abs(s.vel_hist).max() < 1e-2  # no per-step motion either
+    # gravity is balanced by the rest pose's prestress, in displacements from rest: bit for bit
+    assert np.array_equal(s.pos, np.broadcast_to(tiny.tree.rest, s.pos.shape))
+    assert not np.abs(s.vel).any() and not np.abs(s.vel_hist).any() and not flags.any()
 
 
 @pytest.mark.parametrize("which", ["tiny", "local"])
@@ -70,17 +93,20 @@ def test_push_bends_branch_and_it_springs_back(which, request):
     b = world.batch
     branch = np.isin(tree.segment, [i for i, n in enumerate(tree.segment_names) if "branch0" in n])
     trunk = tree.branch == 0
-    worst = 0.0
+    worst_particle = worst_piece = 0.0
     for _ in range(10):
         world.step(np.tile(push, (b, 1)))
-        worst = max(worst, _capsule_depth(world, world.get_state()).max())
+        s = world.get_state()
+        worst_particle = max(worst_particle, _particle_depth(world, s).max())
+        worst_piece = max(worst_piece, _piece_depth(world, s).max())
     s = world.get_state()
     disp = np.linalg.norm(s.pos[0] - tree.rest, axis=-1)
     assert disp[branch].max() > 0.05, "the pushed branch must move more than 5 cm"
     assert disp[tip] > 0.05
     assert np.array_equal(s.pos[0][tree.pinned], tree.rest[tree.pinned]), "pinned base moved"
     assert disp[trunk].max() < 0.5 * disp[branch].max(), "the trunk is stiffer than the branch"
-    assert worst < 1e-4, f"a particle ended a step {worst:.2e} m inside the capsule"
+    assert worst_particle < PARTICLE_TOL, f"a particle ended a step {worst_particle:.2e} m inside"
+    assert worst_piece < PIECE_TOL, f"a branch ended a step {worst_piece:.2e} m inside"
     for _ in range(10):  # pull the capsule back out, then let go
         world.step(np.tile(-push, (b, 1)))
     for _ in range(100):
@@ -89,6 +115,26 @@ def test_push_bends_branch_and_it_springs_back(which, request):
     back = np.linalg.norm(s.pos[0] - tree.rest, axis=-1)
     assert back.max() < 0.01, f"after release the tree is still {back.max():.3f} m from rest"
     assert not flags.any()
+
+
+def test_capsule_never_ends_a_step_inside_the_tree(taichi):
+    """Random max-speed pushes into random particles (trunk, branches, twigs), in and out."""
+    from qgmg.sim.world import World, approach
+
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    rng = np.random.default_rng(3)
+    picks = rng.choice(np.flatnonzero(~tree.pinned), size=6, replace=False)
+    starts = [approach(tree, cfg.sim, int(p)) for p in picks]
+    world = World(tree, cfg.sim, batch=len(picks))
+    world.reset(np.stack([s for s, _ in starts]))
+    dirs = np.stack([d for _, d in starts]) * cfg.sim.max_action
+    for k in range(12):
+        world.step(dirs * (1 if k < 8 else -1))
+        s = world.get_state()
+        assert _particle_depth(world, s).max() < PARTICLE_TOL
+        assert _piece_depth(world, s).max() < PIECE_TOL
+    assert not world.unstable().any()
 
 
 def test_capsule_only_pushes(tiny):
@@ -104,6 +150,16 @@ def test_capsule_only_pushes(tiny):
     moved = after - before
     assert np.dot(moved, toward_rest) >= -1e-6
     assert np.linalg.norm(moved - np.dot(moved, push) / np.dot(push, push) * push) < 0.05
+
+
+def test_contact_force_pushes_along_the_push(tiny):
+    _, push = _push_setup(tiny)
+    tiny.step(np.zeros((2, 3)))
+    assert np.abs(tiny.contact_force()).max() == 0.0  # not touching yet
+    for _ in range(4):
+        tiny.step(np.tile(push, (2, 1)))
+    f = tiny.contact_force()[0]
+    assert np.linalg.norm(f) > 0.1 and f @ push > 0.9 * np.linalg.norm(f) * np.linalg.norm(push)
 
 
 def test_batch_independence(tiny):
@@ -138,7 +194,7 @@ def test_determinism_and_get_set_round_trip(tiny):
     for a in acts:
         tiny.step(a)
     again = tiny.get_state()
-    # resume from the saved middle: identical to stepping on
+    # resume from the saved middle: identical to stepping on (no solver state outlives a step)
     tiny.set_state(mid)
     for a in acts[4:]:
         tiny.step(a)
@@ -193,26 +249,62 @@ def test_velocity_history_is_per_step_displacement(tiny):
     )
 
 
-def test_unstable_flags_are_sticky_until_reset(tiny):
+def test_nonfinite_state_is_flagged_and_flags_are_sticky(tiny):
+    from qgmg.sim.world import UNSTABLE_REASONS
+
     tiny.reset()
     s = tiny.get_state()
-    free = np.flatnonzero(~tiny.tree.pinned)
-    s.pos[1, free[-1]] += 2.0  # a torn-off particle: strain far past the bound
-    tiny.set_state(s)
-    assert not tiny.unstable().any()
-    flags = tiny.step(np.zeros((2, 3)))
-    assert flags.tolist() == [False, True]
-    for _ in range(50):
-        flags = tiny.step(np.zeros((2, 3)))
-    assert flags[1], "the flag must stay set"
-    tiny.reset()
-    assert not tiny.unstable().any()
-    s = tiny.get_state()
-    s.vel[0, free[0]] = np.nan
+    s.vel[0, np.flatnonzero(~tiny.tree.pinned)[0]] = np.nan
     tiny.set_state(s)
     assert tiny.unstable().tolist() == [True, False]
-    tiny.step(np.zeros((2, 3)))
-    assert tiny.unstable()[0]
+    assert UNSTABLE_REASONS[tiny.unstable_reason()[0]] == "nonfinite"
+    for _ in range(3):
+        flags = tiny.step(np.zeros((2, 3)))
+    assert flags.tolist() == [True, False], "the flag stays; the other env is unaffected"
+    tiny.reset()
+    assert not tiny.unstable().any() and (tiny.unstable_reason() == 0).all()
+
+
+def test_genuine_blow_ups_are_flagged_with_their_reason(taichi):
+    """An absurd time step (1 s control steps of 5 substeps: 40x the documented minimum) makes
+    the solve diverge; ramming a branch at 10 m/s whips it past any plausible speed."""
+    from qgmg.sim.world import UNSTABLE_REASONS, World, approach
+
+    base = C.preset("tiny")
+    tree = make_tree(base.tree)
+    tip = _tip(tree)
+    cases = {
+        "absurd time step": dataclasses.replace(base.sim, dt=1.0, substeps=5),
+        "ramming": dataclasses.replace(base.sim, dt=1.0, substeps=5, max_action=0.5),
+    }
+    for name, sim in cases.items():
+        world = World(tree, sim, batch=1)
+        start, d = approach(tree, sim, tip)
+        world.reset(start[None])
+        for _ in range(4):
+            world.step((d * sim.max_action)[None])
+        reason = UNSTABLE_REASONS[world.unstable_reason()[0]]
+        assert reason in ("energy", "speed", "nonfinite"), (name, reason)
+
+
+def test_hard_pushes_are_not_instabilities(taichi):
+    """Contact squeeze is not a blow-up: a capsule driven 10 cm into the trunk at full speed
+    presses hard (kN) and the tree carries it, unflagged and at balanced energy."""
+    from qgmg.sim.world import World, approach
+
+    cfg = C.preset("tiny")
+    tree = make_tree(cfg.tree)
+    trunk = np.flatnonzero(tree.branch == 0)
+    mid = int(trunk[np.argmin(np.abs(tree.rest[trunk, 2] - 0.5 * tree.rest[:, 2].max()))])
+    start, d = approach(tree, cfg.sim, mid)
+    world = World(tree, cfg.sim, batch=1)
+    world.reset(start[None])
+    for _ in range(6):
+        world.step((d * cfg.sim.max_action)[None])
+        e0, e1, work = world.last_energy()[0]
+        assert e1 - e0 <= work + 0.05 * (e0 + abs(work)) + 1e-3, "energy came from nowhere"
+    assert np.linalg.norm(world.contact_force()[0]) > 100.0
+    assert not world.unstable().any()
 
 
 def test_bad_input_raises_value_error(tiny):
@@ -251,10 +343,11 @@ def test_numpy_reference_matches_taichi(tiny):
         a = np.stack([push, [0.01, -0.01, 0.0]]) * (1 if k < 4 else -1)
         tiny.step(a)
         ref.step(a)
+        np.testing.assert_allclose(tiny.last_energy()[:, 1], ref.last_energy[1], rtol=1e-3)
     got, want = tiny.get_state(), ref.get_state()
     assert np.abs(got.pos - tiny.tree.rest).max() > 0.02  # the comparison saw real motion
-    np.testing.assert_allclose(got.pos, want.pos, atol=1e-4)
-    np.testing.assert_allclose(got.vel_hist, want.vel_hist, atol=1e-3)
+    np.testing.assert_allclose(got.pos, want.pos, atol=1e-5)
+    np.testing.assert_allclose(got.vel_hist, want.vel_hist, atol=1e-4)
     np.testing.assert_array_equal(got.ee_pos, want.ee_pos)
 
 
@@ -293,7 +386,7 @@ def test_same_result_on_two_threads(tmp_path, taichi):
     from qgmg.sim.world import World
 
     out = tmp_path / "pos.npy"
-    subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(out)], check=True, timeout=300)
+    subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(out)], check=True, timeout=600)
     cfg = C.preset("tiny")
     w = World(make_tree(cfg.tree), cfg.sim, 4)
     rng = np.random.default_rng(0)

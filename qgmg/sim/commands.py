@@ -1,4 +1,5 @@
-"""CLI: ``qgmg show-tree`` and ``qgmg show-push`` (pictures of the tree and the world)."""
+"""CLI: ``qgmg show-tree``, ``qgmg show-push`` and ``qgmg show-modes`` (pictures of the tree,
+the world, and the material's first mode)."""
 
 from __future__ import annotations
 
@@ -42,6 +43,32 @@ def _show_push(args) -> int:
     return 1 if run.unstable else 0
 
 
+def _show_modes(args) -> int:
+    import numpy as np
+
+    from qgmg.sim.modes import longest_main_branch_tip, release
+    from qgmg.sim.runtime import init_taichi
+    from qgmg.sim.tree import make_tree
+    from qgmg.sim.viz import plot_modes
+
+    cfg = _config(args)
+    init_taichi(cfg.sim.arch, cfg.sim.threads)
+    tree = make_tree(cfg.tree)
+    if args.where == "top":
+        trunk = np.flatnonzero(tree.branch == 0)
+        particle = int(trunk[np.argmax(tree.rest[trunk, 2])])
+    else:
+        particle = longest_main_branch_tip(tree)
+    run = release(tree, cfg.sim, particle=particle, push=args.push, record_s=args.seconds)
+    drawn = plot_modes(run, args.out)
+    print(
+        f"{drawn.path}: {args.where} released from {1000 * run.pushed:.0f} mm: "
+        f"{run.fit.freq_hz:.3f} Hz, damping ratio {run.fit.damping_ratio:.3f}, "
+        f"residual {1000 * run.residual:.2f} mm, unstable={run.unstable}"
+    )
+    return 1 if run.unstable else 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the sim subcommands."""
     from qgmg.config import add_arguments
@@ -59,3 +86,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=8, help="control steps of pushing")
     p.add_argument("--out", default="push.png", help="output PNG")
     p.set_defaults(func=_show_push)
+
+    p = sub.add_parser(
+        "show-modes", help="tip trace after a release, with its fitted frequency and damping"
+    )
+    add_arguments(p)
+    p.add_argument("--seed", type=int, default=None, help="tree seed (overrides tree.seed)")
+    p.add_argument(
+        "--where",
+        choices=("top", "branch"),
+        default="top",
+        help="release the top of the trunk (the first mode) or the longest main branch's tip",
+    )
+    p.add_argument("--push", type=float, default=0.09, help="metres the capsule pushes first")
+    p.add_argument("--seconds", type=float, default=4.0, help="seconds recorded after release")
+    p.add_argument("--out", default="modes.png", help="output PNG")
+    p.set_defaults(func=_show_modes)

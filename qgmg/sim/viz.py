@@ -1,4 +1,5 @@
-"""Pictures of the tree and the world (matplotlib, Agg): segments, and a push and its release."""
+"""Pictures of the tree and the world (matplotlib, Agg): segments, a push and its release, and
+the tip trace of a release with its fitted first mode (to check a material against)."""
 
 from __future__ import annotations
 
@@ -207,6 +208,51 @@ def plot_push(tree: Tree, cfg: SimConfig, run: PushRun, path: str | Path) -> Pat
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+@dataclass
+class ModesPlot:
+    """What ``plot_modes`` drew, read back from the figure's artists."""
+
+    path: Path
+    trace: np.ndarray  # (T, 2) time (s), tip displacement (mm) of the plotted trace
+    fit: np.ndarray  # (T', 2) the plotted fitted curve (s, mm)
+    title: str
+
+
+def plot_modes(run, path: str | Path, title: str | None = None) -> ModesPlot:
+    """The tip trace of a release (``qgmg.sim.modes.Release``) in mm against time, its fitted
+    damped sine and envelope, and the fit's frequency and damping ratio in the title."""
+    plt = _plt()
+    fit = run.fit
+    t = np.asarray(run.time, np.float64)
+    fine = np.linspace(t[0], t[-1], 400)
+    fig, ax = plt.subplots(figsize=(8.5, 4.2), constrained_layout=True)
+    (trace_line,) = ax.plot(
+        t, 1e3 * run.trace, "o", ms=3, color="tab:blue", label="tip (simulated)"
+    )
+    (fit_line,) = ax.plot(fine, 1e3 * fit(fine), "-", color="tab:red", lw=1.2, label="damped sine")
+    wd = 2 * np.pi * fit.freq_hz
+    sigma = fit.damping_ratio * wd / np.sqrt(max(1.0 - fit.damping_ratio**2, 1e-12))
+    env = fit.amplitude * np.exp(-sigma * fine)
+    for sign in (1, -1):
+        ax.plot(fine, 1e3 * (fit.offset + sign * env), ":", color="tab:red", lw=0.8)
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    ax.set_xlabel("time since release (s)")
+    ax.set_ylabel("tip displacement along the push (mm)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=9)
+    text = title or (
+        f"release of particle {run.particle} from {1e3 * run.pushed:.0f} mm: "
+        f"f = {fit.freq_hz:.3f} Hz, damping ratio {fit.damping_ratio:.3f}, "
+        f"residual {1e3 * run.residual:.2f} mm{', UNSTABLE' if run.unstable else ''}"
+    )
+    ax.set_title(text, fontsize=10)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    drawn = ModesPlot(path, trace_line.get_xydata(), fit_line.get_xydata(), ax.get_title())
+    plt.close(fig)
+    return drawn
 
 
 def demo_world(cfg: Config, out_dir: str | Path) -> dict:
