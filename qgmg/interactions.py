@@ -74,14 +74,20 @@ def random_omegas(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
 
 
 def collect_interactions(
-    world: Any, resolution: Resolution, cfg: Config, rng: np.random.Generator, n_trajectories: int
+    world: Any,
+    resolution: Resolution,
+    cfg: Config,
+    rng: np.random.Generator,
+    n_trajectories: int,
+    reasons: dict[str, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Run ``n_trajectories`` random pushes in ``world`` (batches of world.batch); a shard's arrays.
 
     Returns ``particles`` (M,), ``pos`` (N, T+1, M, 3), ``vel_hist0`` (N, M, H, 3) and
     ``ee_hist0`` (N, H, 3) (the initial histories, m/s as in State), ``ee_pos`` (N, T+1, 3),
     ``actions`` (N, T, 3) as applied (clipped), ``omega`` (N, T, K) int8, and the counts
-    ``n_unstable`` and ``n_no_start`` of dropped trajectories (0-d int64).
+    ``n_unstable`` and ``n_no_start`` of dropped trajectories (0-d int64). A ``reasons`` dict
+    gains the count of unstable trajectories per reason (``qgmg.sim.world.UNSTABLE_REASONS``).
     """
     if n_trajectories < 1:
         raise ValueError(f"n_trajectories must be >= 1, got {n_trajectories}")
@@ -120,6 +126,8 @@ def collect_interactions(
             pos[:, t + 1], ee[:, t + 1] = st.pos[:, parts], st.ee_pos
         ok = ~world.unstable()[:want] & np.isfinite(pos[:want]).all(axis=(1, 2, 3))
         n_unstable += int((~ok).sum())
+        if reasons is not None:
+            _count_reasons(reasons, world.unstable_reason()[:want][~ok])
         kept["pos"].append(pos[:want][ok])
         kept["ee_pos"].append(ee[:want][ok])
         kept["vel_hist0"].append(s0.vel_hist[:want][ok][:, parts])
@@ -134,6 +142,14 @@ def collect_interactions(
     out["n_unstable"] = np.array(n_unstable, dtype=np.int64)
     out["n_no_start"] = np.array(n_no_start, dtype=np.int64)
     return out
+
+
+def _count_reasons(counts: dict[str, int], codes: np.ndarray) -> None:
+    from qgmg.sim.world import UNSTABLE_REASONS
+
+    for code in codes:
+        name = UNSTABLE_REASONS[int(code)]
+        counts[name] = counts.get(name, 0) + 1
 
 
 def check_shard(arrays: dict[str, np.ndarray]) -> tuple[int, int]:

@@ -55,6 +55,8 @@ class QuerySample:
     n_unstable: int = 0  # trajectories dropped: the world went unstable before the last cut-off
     n_still: int = 0  # queries dropped: no particle moved more than plan.delta by the cut-off
     n_no_start: int = 0  # trajectories dropped: no collision-free start in max_start_tries
+    # n_unstable by reason (qgmg.sim.world.UNSTABLE_REASONS: nonfinite, speed, energy)
+    unstable_reasons: dict[str, int] = field(default_factory=dict)
 
     def extend(self, other: QuerySample) -> None:
         """Add another sample's queries and counts to this one."""
@@ -63,6 +65,8 @@ class QuerySample:
         self.n_unstable += other.n_unstable
         self.n_still += other.n_still
         self.n_no_start += other.n_no_start
+        for name, n in other.unstable_reasons.items():
+            self.unstable_reasons[name] = self.unstable_reasons.get(name, 0) + n
 
 
 @dataclass(frozen=True)
@@ -224,9 +228,14 @@ def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int]) -> Query
         unstable |= world.step(acts[t - 1])
         if t in wanted:
             snaps[t] = world.get_state()
+    from qgmg.sim.world import UNSTABLE_REASONS
+
+    reason = world.unstable_reason()
     for j, p in enumerate(plans):
         if unstable[j]:
             out.n_unstable += 1
+            name = UNSTABLE_REASONS[int(reason[j])]
+            out.unstable_reasons[name] = out.unstable_reasons.get(name, 0) + 1
             continue
         s1_j = s1.select(j)
         for w in p.windows:
