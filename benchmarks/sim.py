@@ -152,6 +152,7 @@ def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 
                         "bench": "sim_material",
                         "preset": preset,
                         "seed": seed,
+                        "excite": "trunk_top",
                         "substeps": sub,
                         "iterations": it,
                         "freq_hz": round(r.fit.freq_hz, 4),
@@ -163,6 +164,26 @@ def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 
                         "wall_s": round(time.perf_counter() - t, 2),
                     }
                 )
+
+        # the first protocol, at the preset's own setting: a main branch's tip carries
+        # its own modes besides the tree's sway, so one damped sine describes it less well
+        r = release(tree, base.sim)
+        rows.append(
+            {
+                "bench": "sim_material",
+                "preset": preset,
+                "seed": seed,
+                "excite": "main_branch_tip",
+                "substeps": base.sim.substeps,
+                "iterations": base.sim.solver_iterations,
+                "freq_hz": round(r.fit.freq_hz, 4),
+                "damping_ratio": round(r.fit.damping_ratio, 4),
+                "residual_mm": round(1e3 * r.residual, 3),
+                "pushed_mm": round(1e3 * r.pushed, 1),
+                "fit_rms_mm": round(1e3 * r.fit.rms, 2),
+                "unstable": r.unstable,
+            }
+        )
 
     def spread(f):
         f = np.asarray(f)

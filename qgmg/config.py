@@ -64,7 +64,7 @@ class TreeConfig:
     ring_fill: float = num(0.35, 0.0, 1.0)  # ring j of a slice exists while j*h <= r + fill*h
     thin_radius: float = num(0.7, 0.1, 1.0)  # a slice with no ring: a triangle at this * r,
     thin_min: float = num(0.35, 0.0, 1.0)  # ... but at least this * h from the axis
-    edge_radius: float = num(1.6, 1.0, 4.0)  # physics edges join particles within this * h
+    edge_radius: float = num(1.6, 1.0, 4.0)  # tree.edges join particles within this * h
     count_tolerance: float = num(0.1, 0.0, 1.0)  # allowed relative miss of n_particles
     pin_height: float = num(0.05, 0.0, 1.0)  # metres of trunk pinned (at least two slices)
 

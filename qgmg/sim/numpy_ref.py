@@ -18,7 +18,6 @@ from qgmg.sim.state import State
 from qgmg.sim.tree import Tree
 
 F32 = np.float32
-REASONS = ("stable", "nonfinite", "speed", "energy")
 
 
 def _mv(m: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -119,7 +118,7 @@ class NumpyWorld:
         return State(self.x, self.v, self.ee, self.ee_hist, self.vel_hist).copy()
 
     def unstable(self) -> np.ndarray:
-        """(B,) bool."""
+        """(B,) bool; ``self.reason`` holds the index into ``UNSTABLE_REASONS`` as in World."""
         return self.reason > 0
 
     # ---------------------------------------------------------------- physics

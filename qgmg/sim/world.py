@@ -1,10 +1,11 @@
 """The Taichi world: B trees of elastic wooden rods and B kinematic capsules, stepped together.
 
-Physics. Every slice of the tree is a rigid body joined to its parent slice by an elastic joint
-with the stiffness of the rod between them (``qgmg.sim.rods``: bending E I / l, so r^4 along the
-tree); particles ride their slice rigidly (x = c + R q). A control step
+Physics. The tree is cut into rigid pieces of branch (bodies of a few slices, about
+``segment_length`` long), each joined to its parent piece by an elastic joint with the stiffness
+of the rod between them (``qgmg.sim.rods``: bending E I / l, so r^4 along the tree); particles
+ride their piece rigidly (x = c + R q). A control step
 
-1. fits every slice's pose and velocity (linear and angular) to its particles (exact for rigid
+1. fits every body's pose and velocity (linear and angular) to its particles (exact for rigid
    input; ``qgmg.sim.layout``), so no solver state outlives a step and ``set_state(get_state())``
    continues exactly;
 2. takes ``substeps`` backward-Euler steps of h = dt / substeps. Each predicts the bodies
@@ -16,15 +17,16 @@ tree); particles ride their slice rigidly (x = c + R q). A control step
 
    over the poses by ``solver_iterations`` Gauss-Newton iterations. The matrix is assembled at
    the predicted pose and factored once per substep: the joints form a tree, so eliminating
-   leaves first is exact in O(S) 6x6 blocks (Baraff 1996; Deul et al. 2018's direct solver for
-   stiff rods). Stiffness is compliance in physical units, so the result does not depend on
+   leaves first is exact in O(bodies) 6x6 blocks (Baraff 1996; Deul et al. 2018's direct solver
+   for stiff rods). Stiffness is compliance in physical units, so the result does not depend on
    the substep or iteration count beyond their discretisation error (XPBD with a direct solve:
-   Macklin et al. 2016, 2019);
+   Macklin et al. 2016, 2019). A step that would turn a body more than ``max_turn`` is
+   shortened (violent releases only);
 3. writes the particles from the bodies.
 
-Contact: each slice's piece of branch (a cylinder of its particles' radius, from the joint with
-its parent to its centre) is kept outside the capsule, which moves linearly across the substeps
-and only pushes (one way, frictionless). Per iteration the contacts' impulses come from projected
+Contact: each body's piece of branch (a cylinder around its axis from joint to joint, as wide as
+its particles reach) is kept outside the capsule, which moves linearly across the substeps and
+only pushes (one way, frictionless). Per iteration the contacts' forces come from projected
 Gauss-Seidel on their gaps after the elastic step, with the whole tree's compliance between them
 (J H^-1 J^T through the factors: a contact's path to the root), then one tree solve applies both.
 An overlap a step starts with leaves at ``depenetration_speed`` at most.
@@ -34,8 +36,9 @@ non-finite values, a body point faster than ``unstable_speed``, or mechanical en
 more than the configured share of what the capsule and gravity put in. Contact squeeze is not an
 instability.
 
-Each env runs its substeps serially inside one parallel-over-envs kernel launch per control step:
-no atomics, no races, so results are bit-identical for any thread count and batch composition.
+Each env runs its substeps serially inside one parallel-over-envs kernel launch per control step
+(``qgmg.sim.kernels``): no atomics, no races, so results are bit-identical for any thread count
+and batch composition.
 """
 
 import math
@@ -47,6 +50,7 @@ from qgmg.config import SimConfig
 from qgmg.sim import kernels as K
 from qgmg.sim.capsule import AXES, axis_vector, capsule_distance
 from qgmg.sim.layout import Layout, build_layout, contact_margin
+from qgmg.sim.rods import Rods, build_rods
 from qgmg.sim.state import State
 from qgmg.sim.tree import Tree
 
@@ -69,12 +73,9 @@ def default_ee(tree: Tree, cfg: SimConfig) -> np.ndarray:
     return pos.astype(np.float32)
 
 
-def _branch_clearance(tree: Tree, centre: np.ndarray, cfg: SimConfig) -> float:
+def _branch_clearance(rods: Rods, centre: np.ndarray, cfg: SimConfig) -> float:
     """Smallest gap (m) between a capsule at ``centre`` and the tree's pieces of branch (each
-    body's cylinder of its particles' radius, ``qgmg.sim.rods``)."""
-    from qgmg.sim.rods import build_rods
-
-    rods = build_rods(tree, cfg)
+    body's cylinder of its particles' reach, ``qgmg.sim.rods``)."""
     axis = axis_vector(cfg.capsule_axis)
     ends = rods.center[:, None, :] + rods.piece  # (N, 2, 3)
     # the distance from the capsule's axis segment to each piece, by dense sampling of the
@@ -105,12 +106,13 @@ def approach(tree: Tree, cfg: SimConfig, particle: int, gap: float = 0.01):
     d = d / np.linalg.norm(d)
     if d[2] < 0:
         d = -d
+    rods = build_rods(tree, cfg)
     centre = tree.slice_center[s].astype(np.float64)
     surface = float(np.linalg.norm(tree.rest[tree.slice_of == s] - centre, axis=1).max())
     best = None
     for cand in (d, -d):
         start = centre - cand * (cfg.capsule_radius + surface + gap)
-        clear = _branch_clearance(tree, start, cfg)
+        clear = _branch_clearance(rods, start, cfg)
         if best is None or clear > best[0] + 1e-3:
             best = (clear, start, cand)
     clear, start, d = best
@@ -118,7 +120,7 @@ def approach(tree: Tree, cfg: SimConfig, particle: int, gap: float = 0.01):
         if clear >= 0:
             break
         start = start - 0.005 * d
-        clear = _branch_clearance(tree, start, cfg)
+        clear = _branch_clearance(rods, start, cfg)
     return start.astype(np.float32), d.astype(np.float32)
 
 
