@@ -91,11 +91,11 @@ def test_nan_fails_the_range_check_naming_the_key(raw):
 
 def test_nan_and_infinity_in_a_config_file_are_refused(tmp_path):
     path = tmp_path / "cfg.json"
-    path.write_text('{"preset": "tiny", "sim": {"damping": NaN}}')  # json.loads accepts NaN
-    with pytest.raises(C.ConfigError, match=r"cfg\.json: sim\.damping=nan"):
+    path.write_text('{"preset": "tiny", "sim": {"mass_damping": NaN}}')  # json.loads accepts NaN
+    with pytest.raises(C.ConfigError, match=r"cfg\.json: sim\.mass_damping=nan"):
         C.load(path)
-    path.write_text('{"preset": "tiny", "sim": {"damping": Infinity}}')
-    with pytest.raises(C.ConfigError, match=r"sim\.damping=inf is out of range"):
+    path.write_text('{"preset": "tiny", "sim": {"mass_damping": Infinity}}')
+    with pytest.raises(C.ConfigError, match=r"sim\.mass_damping=inf is out of range"):
         C.load(path)
     with pytest.raises(C.ConfigError, match=r"sim\.gravity=-inf is out of range"):
         C.preset("tiny", ["sim.gravity=-inf"])
