@@ -81,8 +81,7 @@ def main(argv: list[str] | None = None) -> dict:
             progress=O.Progress(len(items), "fresh queries"),
         )
     finally:
-        for actor in pool:
-            ray.kill(actor)
+        O.close_pool(pool)
         if owned:  # before printing: the workers' log lines would follow the JSON
             ray.shutdown()
     failed = [o for o in outcomes if not o.ok]

@@ -348,6 +348,19 @@ def make_pool(spec: PoolSpec) -> list[Any]:
     return [remote.remote(*spec.args, **spec.kwargs) for _ in range(spec.n_workers)]
 
 
+def close_pool(pool: list[Any], timeout_s: float = 60.0) -> None:
+    """End a pool's actors: each first asked to ``close`` (so it can let go of what it holds:
+    a worker's Taichi writes its compiled kernels to the disk cache only when it ends cleanly),
+    then killed whatever it answered."""
+    import ray
+
+    closing = [a.close.remote() for a in pool if hasattr(a, "close")]
+    if closing:
+        ray.wait(closing, num_returns=len(closing), timeout=timeout_s)
+    for actor in pool:
+        ray.kill(actor)
+
+
 def fan_out(
     pool: list[Any],
     method: str,

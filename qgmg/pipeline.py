@@ -236,8 +236,7 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
                 progress=progress,
             )
         finally:
-            for actor in pool:
-                ray.kill(actor)
+            O.close_pool(pool)
     progress.close()
     failed = [o for o in outcomes if not o.ok]
     record = f"failures/{stage}.json"

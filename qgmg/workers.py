@@ -80,6 +80,14 @@ class Worker:
             "generator", GENERATOR_CKPT, lambda p: ModelGenerator.load(p, device=self.device)
         )
 
+    def close(self) -> None:
+        """End this worker's Taichi cleanly: only then does it write the kernels it compiled to
+        the disk cache, so the next pool's workers load them instead of compiling again."""
+        from qgmg.sim.runtime import shutdown_taichi
+
+        self._worlds.clear()
+        shutdown_taichi()
+
     def pid(self, _payload: Any = None) -> int:
         """This actor's process id (fault-injection tests kill it)."""
         return os.getpid()

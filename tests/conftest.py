@@ -28,6 +28,30 @@ def taichi():
     return init_taichi("cpu", threads=1)
 
 
+_COMPILE = """
+import numpy as np
+from qgmg import config as C
+from qgmg.sim.runtime import init_taichi, shutdown_taichi
+from qgmg.sim.tree import make_tree
+from qgmg.sim.world import World
+init_taichi("cpu", 1)
+cfg = C.preset("tiny")
+World(make_tree(cfg.tree), cfg.sim, batch=1).step(np.zeros((1, 3), np.float32))
+shutdown_taichi()
+"""
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """The world's kernels compiled once, first, into Taichi's disk cache, by a process that
+    ends cleanly (Taichi writes the cache only then): every later process (this one, Ray
+    workers, job subprocesses) loads them instead of each compiling them for about a minute."""
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-c", _COMPILE], check=True, capture_output=True)
+
+
 @pytest.fixture(scope="session")
 def tiny_cfg() -> C.Config:
     return C.preset("tiny")

@@ -42,3 +42,16 @@ def init_taichi(arch: str = "cpu", threads: int = 1, debug: bool = False) -> tup
     )
     _initialised = (arch, threads)
     return _initialised
+
+
+def shutdown_taichi() -> None:
+    """End this process's Taichi program (worlds die with it): its compiled kernels are written
+    to the disk cache now, where a process killed without a clean exit would lose them."""
+    global _initialised
+    if _initialised is None:
+        return
+    import taichi as ti
+
+    ti.reset()
+    _initialised = None
+
