@@ -297,7 +297,7 @@ def interaction_plan(cfg: C.Config) -> list[tuple[str, dict]]:
 def stage_interactions(ctx: Context) -> dict:
     """Random interactions for dynamics training, one Zarr shard per task."""
     items = interaction_plan(ctx.cfg)
-    _, failed = _fan_out(
+    outcomes, failed = _fan_out(
         ctx, "interactions", "interactions", items, ctx.run.committed("interactions")
     )
     table = ctx.run.read_table("interactions", columns=["rows", "dropped_unstable"])
@@ -305,8 +305,20 @@ def stage_interactions(ctx: Context) -> dict:
         "shards": len(items),
         "interactions": int(np.sum(table.column("rows").to_numpy())),
         "dropped": int(np.sum(table.column("dropped_unstable").to_numpy())),
+        # Why, for the shards this run wrote (non-finite, speed, energy: a blow-up; no_start: no
+        # collision-free capsule start was found).
+        "dropped_this_run": _count(o.result["reasons"] for o in outcomes if o.ok),
     }
     return _finish(ctx, "interactions", summary, planned=len(items), failed=failed)
+
+
+def _count(counts) -> dict[str, int]:
+    """The sum of several {reason: count} dicts."""
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, n in c.items():
+            out[k] = out.get(k, 0) + int(n)
+    return out
 
 
 def split_of(cfg: C.Config) -> dict[int, str]:
@@ -342,6 +354,7 @@ def stage_queries(ctx: Context) -> dict:
     splits = table.column("split").to_pylist()
     done = [o for o in outcomes if o.ok]
     dropped = {k: sum(o.result[k] for o in done) for k in ("unstable", "still", "no_start")}
+    dropped["unstable_reasons"] = _count(o.result["unstable_reasons"] for o in done)
     summary = {
         "queries": len(splits),
         "train": splits.count("train"),

@@ -119,8 +119,12 @@ class Worker:
         item_fault(sid)
         world = self.world(payload["batch"])
         rng = seeds.rng(self.run.seed, "interactions", sid)
-        arrays = collect_interactions(world, self.resolution, self.cfg, rng, payload["n"])
-        dropped = int(arrays.pop("n_unstable")) + int(arrays.pop("n_no_start"))
+        reasons: dict[str, int] = {}
+        arrays = collect_interactions(
+            world, self.resolution, self.cfg, rng, payload["n"], reasons=reasons
+        )
+        no_start = int(arrays.pop("n_no_start"))
+        dropped = int(arrays.pop("n_unstable")) + no_start
         n_traj, steps = arrays["actions"].shape[:2]
         rec = self.run.write_arrays("interactions", sid, arrays)
         row = {
@@ -133,7 +137,8 @@ class Worker:
             "wall_s": time.perf_counter() - t0,
         }
         self.run.write_rows("interactions", sid, [row])
-        return {"shard_id": sid, "rows": row["rows"], "dropped": dropped}
+        why = {**reasons, **({"no_start": no_start} if no_start else {})}
+        return {"shard_id": sid, "rows": row["rows"], "dropped": dropped, "reasons": why}
 
     def queries(self, payload: dict) -> dict:
         """One queries shard: the queries of a few trajectories, rolled in one batched world."""
@@ -155,6 +160,7 @@ class Worker:
             "shard_id": sid,
             "queries": len(rows),
             "unstable": sample.n_unstable,
+            "unstable_reasons": sample.unstable_reasons,
             "still": sample.n_still,
             "no_start": sample.n_no_start,
         }

@@ -54,4 +54,3 @@ def shutdown_taichi() -> None:
 
     ti.reset()
     _initialised = None
-
