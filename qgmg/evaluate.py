@@ -241,7 +241,8 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
     table = method_table(cost, time_)
     head = headline(cost, time_, cfg)
-    view = run.training_view().to_pylist()
+    view = run.training_view().to_pylist()  # the feasible labels
+    n_infeasible = run.rows("stage2") - len(view)
     labels = [r["query_class_label"] for r in view]
     target = class_frequencies([r["omega_star"] for r in view], labels)
     learned = _generator_frequencies(run, cfg, labels)
@@ -316,6 +317,13 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         "",
         "How often each segment is at full resolution in ω* (stage 2) and in generator samples, "
         "for the query classes (segments that move most) with the most training queries.",
+        "",
+        f"Labels: {len(view)} training queries with a feasible ω*"
+        + (
+            f" ({n_infeasible} infeasible: MPC at the prior did not beat doing nothing)."
+            if n_infeasible
+            else "."
+        ),
         "",
         "![resolution by class](plots/resolution_by_class.png) ![segments](plots/tree.png)",
         "",

@@ -106,7 +106,29 @@ def info_text(run: Any) -> str:
         ]
         lines.append("  ".join(cells).rstrip())
     lines += [f"unreadable: {msg}" for msg in unreadable]
+    flags = _flag_counts(run) if not unreadable else []
+    if flags:
+        lines += ["", "flags     " + "; ".join(flags)]
     return "\n".join(lines)
+
+
+def _flag_counts(run: Any) -> list[str]:
+    """``table.column: N true / M false`` for every boolean column with rows (e.g. stage 2's
+    ``feasible``: how many queries are labels; the evaluation's ``planned_alone``)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    out = []
+    for name in run.tables():
+        spec = run.schema.table(name)
+        cols = [c.name for c in spec.columns if pa.types.is_boolean(c.arrow_type)]
+        if not cols or not run.rows(name):
+            continue
+        table = run.read_table(name, columns=cols)
+        for c in cols:
+            true = int(pc.sum(table.column(c)).as_py() or 0)
+            out.append(f"{name}.{c}: {true} true / {table.num_rows - true} false")
+    return out
 
 
 def query_command(args: argparse.Namespace) -> int:
