@@ -214,6 +214,10 @@ class TrainConfig:
     stats_samples: int = num(2_000, 1, 10**7)  # training samples the normalisation stats use
     val_max_samples: int = num(4_000, 1, 10**7)  # validation samples scored each epoch at most
     eval_rollouts: int = num(64, 1, 10**6)  # held-out rollouts in the final error metrics
+    # Samples of one ω that a minibatch takes together (1: a plain shuffle). Every sample's loss
+    # needs the network on its graph's rest twin too; samples of one ω share it, so groups of 4
+    # cut a batch's rows from 2 graphs per sample to 1.25.
+    omega_group: int = num(1, 1, 4096)
 
 
 @dataclass(frozen=True)

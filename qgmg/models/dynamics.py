@@ -154,17 +154,29 @@ class DynamicsModel(nn.Module):
         """
         if rest is not None:
             return self.net_output(graph) - rest
-        r = rest_graph(graph.batch, self.graph_cfg.velocity_history)
+        return self.forward_twinned(graph, rest_graph(graph.batch, self.graph_cfg.velocity_history))
+
+    def forward_twinned(
+        self, graph: Graph, twins: Graph, twin_rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``forward(graph)`` with its rest twins given: one pass over both flat batches.
+
+        ``twins`` is a flat batch of rest graphs and ``twin_rows`` (N,) the row of ``twins``
+        that is each row's rest twin (None: ``twins`` is ``graph``'s own, row for row). Graphs
+        of the same ω share one rest twin, so training passes the twins of a batch's distinct
+        ω only: a batch with few distinct ω then costs little more than its own rows.
+        """
         n, ng = graph.nodes.shape[0], graph.batch.n_graphs
         both = self._net(
-            torch.cat([graph.nodes, r.nodes]),
-            torch.cat([graph.edges, r.edges]),
-            torch.cat([graph.senders, r.senders + n]),
-            torch.cat([graph.receivers, r.receivers + n]),
-            torch.cat([graph.globals, r.globals]),
-            torch.cat([graph.batch.node_graph, graph.batch.node_graph + ng]),
+            torch.cat([graph.nodes, twins.nodes]),
+            torch.cat([graph.edges, twins.edges]),
+            torch.cat([graph.senders, twins.senders + n]),
+            torch.cat([graph.receivers, twins.receivers + n]),
+            torch.cat([graph.globals, twins.globals]),
+            torch.cat([graph.batch.node_graph, twins.batch.node_graph + ng]),
         )
-        return both[:n] - both[n:]
+        rest = both[n:] if twin_rows is None else both[n:].index_select(0, twin_rows)
+        return both[:n] - rest
 
     def inference_copy(self, bf16: bool) -> DynamicsModel:
         """A copy for inference (eval mode), its network in bfloat16 if asked (the standardisers

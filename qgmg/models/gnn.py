@@ -14,8 +14,9 @@ CPU inference can switch them, once, to ``fused_linear``: oneDNN's linear+bias+R
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -91,7 +92,7 @@ class MLP(nn.Module):
     def forward(
         self,
         *parts: torch.Tensor | tuple[torch.Tensor, torch.Tensor | None],
-        bag: tuple[torch.Tensor, torch.Tensor] | None = None,
+        bag: GatherPlan | None = None,
     ) -> torch.Tensor:
         """Apply to one tensor, or to (tensor, gather index or None) parts of a concatenation.
 
@@ -106,7 +107,7 @@ class MLP(nn.Module):
             tables = [self.first[i](parts[i][0]) for i in gathered]
             if bag is None:
                 bag = gather_bag([parts[i][1] for i in gathered], [len(t) for t in tables])
-            y = F.embedding_bag(bag[0], torch.cat(tables), bag[1], mode="sum")
+            y = bag.sum(torch.cat(tables))
         elif gathered:
             i = gathered[0]
             y = self.first[i](parts[i][0]).index_select(0, parts[i][1])
@@ -125,8 +126,68 @@ class MLP(nn.Module):
         return self.norm(y) if self.norm is not None else y
 
 
-def gather_bag(indices: list[torch.Tensor], sizes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(flat indices, offsets) for ``embedding_bag`` summing row idx_k[j] of table k for each j.
+class _GatherSum(torch.autograd.Function):
+    """``embedding_bag`` sums whose backward is one sparse matmul with the transposed gather.
+
+    embedding_bag's own backward sorts the indices on every call and scatters row by row (~6x
+    the time of the forward on CPU); the gather's transpose, a CSR matrix built once per batch
+    and shared by every processor step, turns the backward into one ``sparse.mm``.
+    """
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, plan: GatherPlan) -> torch.Tensor:
+        ctx.plan = plan
+        return F.embedding_bag(plan.flat, table, plan.offsets, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        # Sums of up to a node's degree of rows: in float32 whatever the activations' dtype
+        # (MKL's sparse matmul has no bfloat16 kernel, and the sums keep their precision).
+        wide = grad.dtype if grad.dtype in (torch.float32, torch.float64) else torch.float32
+        out = torch.sparse.mm(ctx.plan.transpose(wide), grad.to(wide).contiguous())
+        return out.to(grad.dtype), None
+
+
+@dataclass(eq=False)
+class GatherPlan:
+    """Which table rows each bag sums: one index per stacked table per bag (``gather_bag``)."""
+
+    flat: torch.Tensor  # (bags * parts,) row of the stacked tables, bag by bag
+    offsets: torch.Tensor  # (bags,) start of each bag in ``flat``
+    rows: int  # rows of the stacked tables
+    parts: int  # indices per bag
+    _transposed: dict[torch.dtype, torch.Tensor] = field(default_factory=dict)
+
+    def sum(self, table: torch.Tensor) -> torch.Tensor:
+        """(bags, F): the sum of each bag's rows of ``table`` (rows, F)."""
+        if table.requires_grad and torch.is_grad_enabled():
+            return _GatherSum.apply(table, self)
+        return F.embedding_bag(self.flat, table, self.offsets, mode="sum")
+
+    def transpose(self, dtype: torch.dtype) -> torch.Tensor:
+        """The (rows, bags) CSR matrix with a one where a bag takes a row (built once)."""
+        csr = self._transposed.get(dtype)
+        if csr is None:
+            order = torch.argsort(self.flat, stable=True)
+            counts = torch.bincount(self.flat, minlength=self.rows)
+            crow = torch.zeros(self.rows + 1, dtype=torch.int64, device=self.flat.device)
+            torch.cumsum(counts, 0, out=crow[1:])
+            ones = torch.ones(len(order), dtype=dtype, device=order.device)
+            with warnings.catch_warnings():  # "CSR support is in beta": a one-time notice
+                warnings.simplefilter("ignore", UserWarning)
+                csr = torch.sparse_csr_tensor(
+                    crow,
+                    order // self.parts,
+                    ones,
+                    (self.rows, len(self.offsets)),
+                    check_invariants=False,
+                )
+            self._transposed[dtype] = csr
+        return csr
+
+
+def gather_bag(indices: list[torch.Tensor], sizes: list[int]) -> GatherPlan:
+    """The plan for summing row idx_k[j] of table k for each j (``GatherPlan.sum``).
 
     The tables are stacked in order (``sizes`` rows each), so table k's rows are offset by the
     sizes before it; bag j holds one index per table.
@@ -138,7 +199,7 @@ def gather_bag(indices: list[torch.Tensor], sizes: list[int]) -> tuple[torch.Ten
     flat = torch.stack([idx + s for idx, s in zip(indices, starts, strict=True)], 1).reshape(-1)
     rows = indices[0].shape[0]
     offsets = torch.arange(0, n * rows, n, device=flat.device, dtype=flat.dtype)
-    return flat, offsets
+    return GatherPlan(flat, offsets, starts[-1] + int(sizes[-1]), n)
 
 
 @dataclass
@@ -151,7 +212,7 @@ class Wiring:
 
     senders: torch.Tensor  # (E,)
     receivers: torch.Tensor  # (E,)
-    bag: tuple[torch.Tensor, torch.Tensor]  # gather plan of the edge MLP's gathered parts
+    bag: GatherPlan  # gather plan of the edge MLP's gathered parts
     node_graph: torch.Tensor | None = None  # (V,) graph of each node
     edge_graph: torch.Tensor | None = None  # (E,) graph of each edge (its receiver's)
     inv_count: torch.Tensor | None = None  # (G, 1) 1 / nodes of each graph (global update)

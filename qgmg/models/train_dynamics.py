@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from qgmg.config import Config
-from qgmg.graph import GraphBatch, GraphBuilder, make_graph, make_resolution
+from qgmg.graph import Graph, GraphBatch, GraphBuilder, make_graph, make_resolution, rest_graph
 from qgmg.models.dynamics import (
     DYNAMICS_FORMAT,
     DynamicsModel,
@@ -65,6 +65,30 @@ def random_walk_noise(
     return torch.from_numpy(nv.copy()), torch.from_numpy(nv.sum(1))
 
 
+def omega_batches(
+    ids: np.ndarray, group: int, groups_per_batch: int, rng: np.random.Generator
+) -> list[np.ndarray]:
+    """An epoch's minibatches (indices into ``ids``, each index once), drawn with ``rng``.
+
+    Samples are shuffled, then cut into groups of up to ``group`` samples of the same ω
+    (``ids``: an ω id per sample); the groups are shuffled and ``groups_per_batch`` of them
+    make a batch. A group shares one rest twin, so its samples' twins cost one graph; with
+    ``group`` 1 this is a plain shuffle in batches of ``groups_per_batch``.
+    """
+    perm = rng.permutation(len(ids))
+    if group == 1:
+        return [perm[i : i + groups_per_batch] for i in range(0, len(perm), groups_per_batch)]
+    order = perm[np.argsort(ids[perm], kind="stable")]  # by ω, shuffled within each ω
+    sid = ids[order]
+    new_run = np.r_[True, sid[1:] != sid[:-1]]
+    run_start = np.flatnonzero(new_run)[np.cumsum(new_run) - 1]
+    new_group = new_run | ((np.arange(len(sid)) - run_start) % group == 0)
+    groups = np.split(order, np.flatnonzero(new_group)[1:])
+    groups = [groups[i] for i in rng.permutation(len(groups))]
+    k = groups_per_batch
+    return [np.concatenate(groups[i : i + k]) for i in range(0, len(groups), k)]
+
+
 class DynamicsTask:
     """The dynamics model's side of ``training.fit``: data split, batches, loss, final figures."""
 
@@ -95,6 +119,15 @@ class DynamicsTask:
         if len(vs) > cfg.train.val_max_samples:
             vs = vs[rng.choice(len(vs), cfg.train.val_max_samples, replace=False)]
         self.val_samples = vs
+        # Samples of the same ω share a rest twin (DynamicsModel.forward_twinned): ids of the
+        # distinct ω, so a batch knows which of its graphs can share one.
+        k = data.omega.shape[2]
+        _, ids = np.unique(data.omega.reshape(-1, k), axis=0, return_inverse=True)
+        self.omega_id = ids.reshape(n, t)
+        self.group = min(cfg.train.omega_group, cfg.train.batch_graphs)
+        self.groups_per_batch = max(1, cfg.train.batch_graphs // self.group)
+        counts = np.bincount(self.omega_id[tuple(self.train_samples.T)])
+        self.n_groups = int(np.sum(-(-counts // self.group)))
         torch.manual_seed(cfg.seed)  # the initial weights
         self.module = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).to(self.device)
         self._fresh = True
@@ -121,11 +154,26 @@ class DynamicsTask:
         g = make_graph(batch, pos.to(dev), vel.to(dev), act.to(dev), *self.geometry)
         return g, acc.to(dev), batch.free
 
+    def twins(self, samples: np.ndarray, batch: GraphBatch) -> tuple[Graph, torch.Tensor]:
+        """The rest twins of the samples' distinct ω (on the device) and each row's twin row.
+
+        ``batch`` is the samples' flat batch; a graph's twin is the rest graph of its ω, whose
+        rows are laid out as its own (the same topology).
+        """
+        ids = self.omega_id[samples[:, 0], samples[:, 1]]
+        _, first, which = np.unique(ids, return_index=True, return_inverse=True)
+        rest = self.builder.batch(list(self.data.omega[samples[first, 0], samples[first, 1]]))
+        ng = batch.node_graph.cpu().numpy()
+        local = np.arange(batch.n_nodes) - batch.node_offsets[ng]
+        rows = torch.from_numpy(rest.node_offsets[which[ng]] + local).to(self.device)
+        return rest_graph(rest.to(self.device), self.cfg.graph.velocity_history), rows
+
     def loss(self, samples: np.ndarray, rng: np.random.Generator | None = None) -> torch.Tensor:
         """The one-step loss of a minibatch in normalised units (free object vertices)."""
         model = self.module
         g, acc, free = self.graph(samples, rng)
-        err = model(g)[free] - model.target_norm(acc[free])
+        twins, rows = self.twins(samples, g.batch)
+        err = model.forward_twinned(g, twins, rows)[free] - model.target_norm(acc[free])
         if self.cfg.train.loss == "l2":
             return (err**2).sum(1).mean()
         return err.norm(dim=1).mean()
@@ -152,8 +200,9 @@ class DynamicsTask:
         model.set_stats(node, edge, glob, target)
 
     def n_batches(self) -> int:
-        """Minibatches of ``train.batch_graphs`` samples per epoch."""
-        return math.ceil(len(self.train_samples) / self.cfg.train.batch_graphs)
+        """Minibatches per epoch: ``train.batch_graphs`` samples each (the last may hold fewer),
+        as groups of up to ``train.omega_group`` samples of one ω."""
+        return math.ceil(self.n_groups / self.groups_per_batch)
 
     def lr_at(self, epoch: int) -> float:
         """Cosine decay from ``train.lr`` to ``lr_final_frac`` of it at ``max_epochs``."""
@@ -165,10 +214,9 @@ class DynamicsTask:
         """The epoch's shuffled minibatches; its draws are seeded by (seed, epoch), so a resume
         draws what an uninterrupted run would have."""
         rng = np.random.default_rng([self.cfg.seed, 17, epoch - 1])
-        perm = self.train_samples[rng.permutation(len(self.train_samples))]
-        bs = self.cfg.train.batch_graphs
-        for i in range(self.n_batches()):
-            samples = perm[i * bs : (i + 1) * bs]
+        ids = self.omega_id[tuple(self.train_samples.T)]
+        for pick in omega_batches(ids, self.group, self.groups_per_batch, rng):
+            samples = self.train_samples[pick]
             yield self.loss(samples, rng), len(samples)
 
     def validate(self) -> float:

@@ -3,7 +3,7 @@
 A model's trainer is a ``Task``: it owns the data, the network, its own random draws and what a
 batch's loss is; ``fit`` owns everything else, the same way for every model:
 
-- Adam over ``task.module``'s parameters, the learning rate of each epoch from ``task.lr_at``,
+- Adam (fused) over ``task.module``'s parameters, the learning rate of each epoch from ``task.lr_at``,
   gradient clipping;
 - after each epoch the validation loss (the training loss when nothing is held out) decides
   the best epoch: an improvement must beat the best by the fraction ``min_improvement``, and
@@ -161,6 +161,16 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
+def adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam, its update fused into one kernel per step where this torch build has one for the
+    parameters' device (~5x faster than the per-parameter loop on a CPU, the same maths)."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, ValueError):  # no fused kernel for this device or dtype
+        return torch.optim.Adam(params, lr=lr)
+
+
 def check_resume(blob: dict[str, Any], task: Task, spec: LoopSpec, path: Path) -> None:
     """Raise ValueError unless ``last.pt`` at ``path`` is a run of this config on this data."""
     if not isinstance(blob.get("resume"), dict):
@@ -201,7 +211,7 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
     else:
         task.start()
     # After restore: a task may have rebuilt its module around the stored weights.
-    opt = torch.optim.Adam(task.module.parameters(), lr=spec.lr)
+    opt = adam(task.module.parameters(), spec.lr)
     if resumed:
         opt.load_state_dict(blob["resume"]["optimizer"])
     n_batches = task.n_batches()
