@@ -774,7 +774,9 @@ def test_qgmg_info_prints_what_the_run_holds(run, cli, capsys):
     path = run.path(next(r.path for r in run.shards("eval") if r.shard_id == "e1"))
     open(path, "r+b").write(b"XXXX")
     assert cli(["info", run.uri, "--verify"]) == 1
-    assert "BAD table eval/e1: checksum mismatch" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "BAD table eval/e1: checksum mismatch" in out
+    assert "eval: not counted" in out  # the summary still prints, the bad table named
 
 
 def test_qgmg_query_sql_and_table_modes(run, cli, capsys, tmp_path):

@@ -49,12 +49,14 @@ def info_command(args: argparse.Namespace) -> int:
     from qgmg.store.run import Run
 
     run = Run.open(args.run)
-    print(info_text(run))
     if not args.verify:
         if args.repair:
             raise UsageError("--repair needs --verify")
+        print(info_text(run))
         return 0
+    # Verify first: the summary then leaves out (and so never reads) the tables it found bad.
     report = run.verify(repair=args.repair)
+    print(info_text(run, skip={p.name for p in report.problems}))
     print(f"\nverify: {report.checked} shards checked, {len(report.problems)} bad")
     for p in report.problems:
         print(f"  BAD {p.kind} {p.name}/{p.shard_id}: {p.reason} ({p.path})")
@@ -67,8 +69,8 @@ def info_command(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def info_text(run: Any) -> str:
-    """The text of ``qgmg info`` for an open run."""
+def info_text(run: Any, skip: set[str] = frozenset()) -> str:
+    """The text of ``qgmg info`` for an open run (``skip``: tables not to read for counts)."""
     meta = run.meta
     git = meta.get("git") or {}
     commit = git.get("commit", "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
@@ -106,13 +108,13 @@ def info_text(run: Any) -> str:
         ]
         lines.append("  ".join(cells).rstrip())
     lines += [f"unreadable: {msg}" for msg in unreadable]
-    flags = _flag_counts(run) if not unreadable else []
+    flags = _flag_counts(run, skip) if not unreadable else []
     if flags:
         lines += ["", "flags     " + "; ".join(flags)]
     return "\n".join(lines)
 
 
-def _flag_counts(run: Any) -> list[str]:
+def _flag_counts(run: Any, skip: set[str]) -> list[str]:
     """``table.column: N true / M false`` for every boolean column with rows (e.g. stage 2's
     ``feasible``: how many queries are labels; the evaluation's ``planned_alone``)."""
     import pyarrow as pa
@@ -124,7 +126,14 @@ def _flag_counts(run: Any) -> list[str]:
         cols = [c.name for c in spec.columns if pa.types.is_boolean(c.arrow_type)]
         if not cols or not run.rows(name):
             continue
-        table = run.read_table(name, columns=cols)
+        if name in skip:
+            out.append(f"{name}: not counted (a bad shard)")
+            continue
+        try:
+            table = run.read_table(name, columns=cols)
+        except StoreError as e:  # a bad shard: verify names it; the counts are left out
+            out.append(f"{name}: not counted ({e})")
+            continue
         for c in cols:
             true = int(pc.sum(table.column(c)).as_py() or 0)
             out.append(f"{name}.{c}: {true} true / {table.num_rows - true} false")
