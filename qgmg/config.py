@@ -440,9 +440,13 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "interactions.n_interactions": 12_000,
         "interactions.steps_per_trajectory": 20,
         "interactions.shard_size": 1_000,
-        "train.max_epochs": 14,
-        "train.lr": 3e-3,
+        # Samples of one ω share their rest twin (train.omega_group): 4 per ω cut an epoch from
+        # ~33 s to ~24 s; with lr 1.5e-3, 12 epochs reach the validation loss 14 epochs at
+        # 3e-3 did (0.505 against 0.507 on one dataset), in half the CPU time.
+        "train.max_epochs": 12,
+        "train.lr": 1.5e-3,
         "train.batch_graphs": 32,
+        "train.omega_group": 4,
         "train.patience": 3,
         # Planning dominates the demo's time: a shorter horizon and 20-step episodes toward goals
         # 10-20 pushes away keep each stage-2 query to a few seconds of MPC per episode.

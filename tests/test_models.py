@@ -429,3 +429,57 @@ def test_dynamics_on_a_mixed_batch_equals_per_graph(tiny):
             alone = model(graph([om], [st]))
             piece = g.batch.split(together, objects_only=False)[i]
             torch.testing.assert_close(piece, alone, atol=1e-5, rtol=1e-5)
+
+
+def test_gather_sum_backward_equals_indexing_gradients():
+    # The gather plan's own backward (one sparse matmul) gives indexing's gradients (1e-5).
+    from qgmg.models.gnn import gather_bag
+
+    torch.manual_seed(0)
+    v, e, g = 50, 300, 4
+    s, r, eg = torch.randint(0, v, (e,)), torch.randint(0, v, (e,)), torch.randint(0, g, (e,))
+    a, b, c = (torch.randn(n, 6, requires_grad=True) for n in (v, v, g))
+    plan = gather_bag([s, r, eg], [v, v, g])
+    y = plan.sum(torch.cat([a, b, c]))
+    gy = torch.randn_like(y)
+    y.backward(gy)
+    ours = [t.grad.clone() for t in (a, b, c)]
+    for t in (a, b, c):
+        t.grad = None
+    plain = a[s] + b[r] + c[eg]
+    plain.backward(gy)
+    torch.testing.assert_close(y, plain, atol=1e-5, rtol=1e-5)
+    for got, t in zip(ours, (a, b, c), strict=True):
+        torch.testing.assert_close(got, t.grad, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():  # no gradient wanted: the plain embedding_bag path, same sums
+        torch.testing.assert_close(plan.sum(torch.cat([a, b, c])), plain)
+
+
+def test_shared_rest_twins_give_each_graphs_own_output(tiny):
+    # Samples of one ω share one rest twin in training (forward_twinned with twin rows): the
+    # outputs equal forward() with each graph's own twin (1e-5).
+    from qgmg.graph import GraphBuilder, make_graph, rest_graph
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree, seed=3)
+    builder = GraphBuilder(tree, res, cfg.graph, cfg.sim)
+    geo = (builder.axis, builder.half_length, builder.contact_radius)
+    a, b = np.ones(8, np.int8), np.array([0, 1, 1, 0, 1, 0, 0, 1], np.int8)
+    oms = [a, b, a, a]
+    states = [_state(tree, cfg, _near_branch(tree, cfg) + 0.01 * i, seed=i) for i in range(4)]
+    batch = builder.batch(oms)
+    rows = [builder.state_rows(builder.batch([o]), s) for o, s in zip(oms, states, strict=True)]
+    act = torch.tensor([[0.01, 0.0, 0.0]] * 4)
+    g = make_graph(
+        batch, torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows]), act, *geo
+    )
+    twins_batch = builder.batch([a, b])
+    which = np.array([0, 1, 0, 0])  # each graph's twin in twins_batch
+    ng = batch.node_graph.numpy()
+    local = np.arange(batch.n_nodes) - batch.node_offsets[ng]
+    twin_rows = torch.from_numpy(twins_batch.node_offsets[which[ng]] + local)
+    twins = rest_graph(twins_batch, cfg.graph.velocity_history)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            model.forward_twinned(g, twins, twin_rows), model(g), atol=1e-5, rtol=1e-5
+        )

@@ -10,7 +10,12 @@ from qgmg import config as C
 from qgmg.graph import make_resolution
 from qgmg.interactions import collect_interactions, plan_push, random_omegas
 from qgmg.models.interaction_data import InteractionSet, check_shard
-from qgmg.models.train_dynamics import DynamicsTask, random_walk_noise, train_dynamics
+from qgmg.models.train_dynamics import (
+    DynamicsTask,
+    omega_batches,
+    random_walk_noise,
+    train_dynamics,
+)
 
 # The learning test's data and model: the tiny tree, 16-step pushes, a 32-wide 2-step network.
 LEARN = [
@@ -23,8 +28,9 @@ LEARN = [
     "model.mp_steps=2",
     "model.noise_std=3e-5",
     "train.batch_graphs=64",
+    "train.omega_group=4",
     "train.lr=5e-3",
-    "train.max_epochs=10",
+    "train.max_epochs=6",
     "train.patience=10",
     "train.rollout_steps=10",
 ]
@@ -226,8 +232,8 @@ def test_training_on_cuda_matches_cpu(world, small_shard, tmp_path):
 
 @pytest.mark.slow
 def test_trained_model_beats_constant_velocity(world, tmp_path):
-    # ~90 s on one thread: 800 random pushes on the tiny tree (5 s), 10 epochs (85 s). Measured:
-    # one step 0.67x and 10 steps 0.67x the constant-velocity error.
+    # ~65 s on one thread: 800 random pushes on the tiny tree (14 s), 6 epochs (51 s). Measured
+    # with the wooden tree: one step 0.62x and 10 steps 0.61x the constant-velocity error.
     cfg, tree, res, w = world
     shard = collect_interactions(w, res, cfg, np.random.default_rng(0), 800)
     result = train_dynamics([shard], tree, cfg, tmp_path, progress=False)
@@ -236,3 +242,17 @@ def test_trained_model_beats_constant_velocity(world, tmp_path):
     # one step over every held-out sample, and 10-step rollouts from random held-out steps
     assert m["one_step_error_model"] <= 0.7 * m["one_step_error_constant_velocity"], m
     assert m["error_model"][-1] <= 0.7 * m["error_constant_velocity"][-1], m
+
+
+@pytest.mark.parametrize("group", [1, 3])
+def test_omega_batches_cover_every_sample_once_in_groups_of_one_omega(group):
+    ids = np.random.default_rng(0).integers(0, 7, 200)
+    batches = omega_batches(ids, group, 4, np.random.default_rng(1))
+    flat = np.concatenate(batches)
+    assert sorted(flat.tolist()) == list(range(200))  # every sample exactly once
+    assert all(len(b) <= 4 * group for b in batches)
+    if group > 1:  # a batch holds at most 4 distinct ω: its groups each share one
+        assert all(len(set(ids[b].tolist())) <= 4 for b in batches)
+        assert sum(len(set(ids[b].tolist())) for b in batches) < len(batches) * 4 * group
+    again = omega_batches(ids, group, 4, np.random.default_rng(1))
+    assert all((x == y).all() for x, y in zip(batches, again, strict=True))  # seeded

@@ -3,8 +3,8 @@
 A model's trainer is a ``Task``: it owns the data, the network, its own random draws and what a
 batch's loss is; ``fit`` owns everything else, the same way for every model:
 
-- Adam (fused) over ``task.module``'s parameters, the learning rate of each epoch from ``task.lr_at``,
-  gradient clipping;
+- Adam (fused where the device has the kernel) over ``task.module``'s parameters, the learning
+  rate of each epoch from ``task.lr_at``, gradient clipping;
 - after each epoch the validation loss (the training loss when nothing is held out) decides
   the best epoch: an improvement must beat the best by the fraction ``min_improvement``, and
   ``patience`` epochs without one stop the run early;
