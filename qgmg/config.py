@@ -453,16 +453,20 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.horizon": 8,
         "plan.samples": 32,
         "plan.episode_steps": 20,
+        # 4 + 4 x 2 MPPI iterations per episode instead of 5 + 4 x 3: 1.4x cheaper episodes,
+        # so 180 stage-2 queries and 100 test queries fit the demo.
+        "plan.iters_first": 4,
+        "plan.iters_after": 2,
         "plan.demo_push_steps": 16,
-        # 45 trajectories: the first 27 give ~48 training queries for the generator, the last 18
-        # ~31 held out. With 9 held-out pushes (18 queries) the cost gap's 95% interval was
-        # 22 mm wide and one or two whole-tree pushes decided it; 31 queries narrow it to 17 mm.
-        "queries.n_trajectories": 45,
+        # 140 trajectories: the first 89 give ~178 training queries (150+ feasible labels), the
+        # last 51 the 100 held-out test queries (the paper's count). With 31 test queries the
+        # cost gap's 95% interval was +-9 mm wide, as wide as the target.
+        "queries.n_trajectories": 140,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,
         "queries.t_window_min": 10,
         "queries.t_window_max": 20,
-        "queries.test_frac": 0.4,
+        "queries.test_frac": 0.36,
         # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
         # the tree than that cannot find contact at all, whatever the model.
         "queries.start_clearance_min": 0.005,
@@ -476,6 +480,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):
         # it would accept resolutions that barely improve on standing still.
         "stage2.eps_tol": 0.003,
+        # Queries where MPC at the prior does not beat doing nothing are no labels (ω* would
+        # slide to zeros on them): stored as infeasible, left out of the generator's data.
+        "stage2.require_progress": True,
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
@@ -486,7 +493,10 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.patience": 20,
         # Sampling time is planning time: 50 denoising steps take half of the paper's 100.
         "generator.diffusion_steps": 50,
-        "eval.n_test": 36,
+        "eval.n_test": 100,
+        # Planning times from 30 test queries per method planned alone (the minimum);
+        # the costs from all 100, planned in lockstep.
+        "eval.n_timed": 30,
         "eval.bootstrap": 1000,
     },
     # Tests: everything as small as still meaningful.
