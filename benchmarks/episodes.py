@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     torch.manual_seed(args.seed)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     model.target_norm.set(np.zeros(3), np.full(3, _UNTRAINED_ACCEL_STD))
     gnn = GNNDynamics(model, res, cfg.sim, tree, device="cpu")
     rng = np.random.default_rng(args.seed)

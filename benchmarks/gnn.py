@@ -70,7 +70,7 @@ def bench_preset(
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     torch.manual_seed(0)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).eval()
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history).eval()
     state = _rest_state(tree, cfg.sim)
     rows = []
     for dtype_name in ("fp32", "bf16"):

@@ -27,7 +27,7 @@ def _untrained_gnn(cfg: C.Config, tree, resolution, device: str):
     from qgmg.models.dynamics import DynamicsModel, GNNDynamics
 
     torch.manual_seed(cfg.seed)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     # Keep untrained accelerations at the 0.1 mm scale: the rollouts stay near the tree, so
     # contact edges (and so the work per step) look like a trained model's.
     model.target_norm.set(np.zeros(3), np.full(3, 1e-4))

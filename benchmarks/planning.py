@@ -55,7 +55,7 @@ def bench_preset(
     res = make_resolution(tree, cfg.graph)
     world = World(tree, cfg.sim, batch=1)
     torch.manual_seed(seed)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     model.target_norm.set(np.zeros(3), np.full(3, _UNTRAINED_ACCEL_STD))
     gnn = GNNDynamics(model, res, cfg.sim, tree, device=device)
     query = sample_push_query(world, cfg.plan, seed=seed)

@@ -33,7 +33,7 @@ def _setup(out: str, n_queries: int, preset: str):
     ctx = P.Context(cfg=cfg, run=run, log=lambda m: None)
     P.run_stages(ctx, ["queries"])
     torch.manual_seed(0)
-    model = DynamicsModel(cfg.model, cfg.graph, cfg.tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, cfg.tree.n_segments, cfg.sim.velocity_history)
     save_dynamics(run.path(DYNAMICS_CKPT), model, cfg)
     ids = P._query_ids(run, "train")[:n_queries]
     return cfg, run, ids

@@ -116,7 +116,9 @@ class SimConfig:
     capsule_axis: str = choice("x", "x", "y", "z")  # fixed orientation of the capsule's axis
     capsule_clearance: float = num(0.05, 0.0, 5.0)  # metres from the tree at the default reset
     max_action: float = num(0.02, 1e-4, 1.0)  # metres per control step, per axis clip
-    velocity_history: int = num(5, 1, 32)  # last N end-effector velocity commands (paper: 5)
+    # Velocity frames a state keeps (each particle's and the end-effector's last commands; paper:
+    # 5); the graph's vertex features are these frames.
+    velocity_history: int = num(5, 1, 32)
     # Blow-up detection (sticky per env, with a reason): non-finite values, a body point faster
     # than unstable_speed in any substep, or mechanical energy growing in one control step by
     # more than unstable_energy_gain times (energy at its start + work done on the tree) +
@@ -139,7 +141,7 @@ class GraphConfig:
     n_full_vertices: int = num(227, 8, 100_000)  # vertices at omega = 1^K (paper: 1317 -> 227)
     knn_k: int = num(4, 1, 64)  # first k of the k-NN grown until connected
     contact_radius: float = num(0.12, 0.0, 5.0)  # metres: effector-to-vertex edges within this
-    velocity_history: int = num(5, 1, 32)  # velocity frames per vertex feature
+    # The velocity frames per vertex feature are the state's: sim.velocity_history.
 
 
 @dataclass(frozen=True)
@@ -662,12 +664,6 @@ def _check_cross_fields(cfg: Config) -> None:
         raise ConfigError(
             f"plan.replan_every={cfg.plan.replan_every} must be <= plan.horizon="
             f"{cfg.plan.horizon}: MPC executes that many steps of each plan"
-        )
-    if cfg.sim.velocity_history != cfg.graph.velocity_history:
-        raise ConfigError(
-            f"sim.velocity_history={cfg.sim.velocity_history} and graph.velocity_history="
-            f"{cfg.graph.velocity_history} must agree: the graph's features are the state's "
-            "velocity history"
         )
 
 

@@ -200,7 +200,6 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
         (["queries.test_frac=0.0"], r"holds out 0 trajectories"),
         (["queries.test_frac=0.9"], r"n_trajectories=2 holds out 2 trajectories"),
         (["plan.horizon=3"], r"plan\.replan_every=4 must be <= plan\.horizon=3"),
-        (["graph.velocity_history=4"], r"sim\.velocity_history=5 and graph\.velocity_history=4"),
         (["interactions.start_gap_min=0.09"], "start_gap_min must be <= interactions.start_gap"),
         (["interactions.push_speed_min=0.6", "interactions.push_speed_max=0.5"], "push_speed_min"),
     ],
@@ -213,8 +212,6 @@ def test_fields_that_must_agree_are_checked_together(bad, match):
 def test_fields_that_agree_at_their_limits_pass():
     cfg = C.preset("tiny", ["plan.horizon=4", "plan.replan_every=4"])
     assert cfg.plan.replan_every == cfg.plan.horizon
-    both = ["sim.velocity_history=3", "graph.velocity_history=3"]
-    assert C.preset("tiny", both).graph.velocity_history == 3
     gaps = ["interactions.start_gap_min=0.05", "interactions.start_gap_max=0.05"]
     assert C.preset("tiny", gaps).interactions.start_gap_min == 0.05
 

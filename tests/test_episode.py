@@ -155,7 +155,7 @@ def test_gnn_closed_loop_runs_end_to_end(setup):
 
     cfg, tree, res, world, _ = setup
     torch.manual_seed(0)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     gnn = GNNDynamics(model, res, cfg.sim, tree, device="cpu")
     plan = C.preset("tiny").plan
     q = sample_push_query(world, plan, seed=2)
@@ -221,7 +221,9 @@ def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
 
     cfg = C.preset("tiny")  # an untrained checkpoint is enough to drive the --model path
     k = cfg.tree.n_segments
-    ckpt = save_dynamics(tmp_path / "m.pt", DynamicsModel(cfg.model, cfg.graph, k), cfg)
+    ckpt = save_dynamics(
+        tmp_path / "m.pt", DynamicsModel(cfg.model, cfg.graph, k, cfg.sim.velocity_history), cfg
+    )
     out.unlink()
     args = parser.parse_args([*argv, "--model", str(ckpt), "--omega", "0" * k])
     assert args.func(args) == 0
@@ -248,7 +250,12 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
     cfg, tree, res, world, _ = setup
     plan = C.preset("tiny").plan
     torch.manual_seed(0)
-    gnn = GNNDynamics(DynamicsModel(cfg.model, cfg.graph, tree.n_segments), res, cfg.sim, tree)
+    gnn = GNNDynamics(
+        DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history),
+        res,
+        cfg.sim,
+        tree,
+    )
     k = tree.n_segments
     rng = np.random.default_rng(5)
     queries = [sample_push_query(world, plan, seed=s) for s in (1, 2, 3, 4)]

@@ -151,7 +151,7 @@ def test_features_follow_the_state(setup):
     om = np.array([1, 0, 1, 1, 0, 1, 0, 1])
     g = builder.build(state, om, action=np.array([[0.01, -0.02, 0.005]]))
     t = builder.topology(om)
-    v, h, k = t.n_vertices, cfg.graph.velocity_history, tree.n_segments
+    v, h, k = t.n_vertices, cfg.sim.velocity_history, tree.n_segments
     assert g.nodes.shape == (v + 1, builder.node_in) and g.edges.shape[1] == EDGE_FEATURES
     np.testing.assert_array_equal(g.particles[:v].numpy(), t.particles)
     assert g.particles[v] == -1

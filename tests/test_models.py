@@ -181,7 +181,7 @@ def _dyn_model(cfg, tree, seed=0):
     from qgmg.models.dynamics import DynamicsModel
 
     torch.manual_seed(seed)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).eval()
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history).eval()
     model.target_norm.set(torch.zeros(3), torch.full((3,), 1e-3))  # small, sane accelerations
     return model
 
@@ -341,6 +341,12 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
         load_dynamics(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="config sections"):
         save_dynamics(tmp_path / "x.pt", model, _override(cfg, "model.latent=8"))
+    # The model's history is the state's: a config with another one is refused, not padded.
+    with pytest.raises(ValueError, match=r"cfg\.sim\.velocity_history=3, the model's history 5"):
+        save_dynamics(tmp_path / "x.pt", model, _override(cfg, "sim.velocity_history=3"))
+    short = _override(cfg, "sim.velocity_history=3").sim
+    with pytest.raises(ValueError, match=r"sim\.velocity_history=3: the model reads 5"):
+        GNNDynamics(model, res, short, tree, device="cpu")
     future = dict(blob, format_version=99)
     torch.save(future, tmp_path / "future.pt")
     with pytest.raises(ValueError, match="format_version 99; this code reads 2"):

@@ -130,7 +130,7 @@ def tiny_gnn(cfg, tree, resolution, **kw):
     from qgmg.models.dynamics import DynamicsModel, GNNDynamics
 
     torch.manual_seed(0)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     # Untrained: keep predicted accelerations at the 0.1 mm scale so rollouts stay near the tree.
     model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
     return GNNDynamics(model, resolution, cfg.sim, tree, device="cpu", **kw)

@@ -214,7 +214,7 @@ def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
     world = World(tree, cfg.sim, batch=1)
     query = sample_queries(world, cfg, 0, [0, 1]).queries[0]
     torch.manual_seed(0)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments)
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
     dyn = GNNDynamics(model, make_resolution(tree, cfg.graph), cfg.sim, tree, device="cpu")
 

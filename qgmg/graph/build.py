@@ -220,7 +220,7 @@ class GraphBuilder:
         self.resolution = resolution
         self.graph_cfg = graph_cfg
         self.sim_cfg = sim_cfg
-        self.history = graph_cfg.velocity_history
+        self.history = int(sim_cfg.velocity_history)  # the state's frames are the features'
         self.dt = float(sim_cfg.dt)
         self.axis = capsule_axis(sim_cfg)
         self.half_length = float(sim_cfg.capsule_half_length)

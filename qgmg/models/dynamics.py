@@ -108,17 +108,21 @@ class RunningStats:
 class DynamicsModel(nn.Module):
     """The Encode-Process-Decode core with input/target normalisation for graph dynamics."""
 
-    def __init__(self, model_cfg: ModelConfig, graph_cfg: GraphConfig, n_segments: int) -> None:
+    def __init__(
+        self, model_cfg: ModelConfig, graph_cfg: GraphConfig, n_segments: int, history: int
+    ) -> None:
+        """``history``: velocity frames per vertex, the state's (``sim.velocity_history``)."""
         super().__init__()
         self.model_cfg = model_cfg
         self.graph_cfg = graph_cfg
         self.n_segments = int(n_segments)
-        node_in = node_feature_size(self.n_segments, graph_cfg.velocity_history)
+        self.history = int(history)
+        node_in = node_feature_size(self.n_segments, self.history)
         eps = model_cfg.norm_eps
         self.node_norm = Standardiser(node_in, eps)
         self.edge_norm = Standardiser(EDGE_FEATURES, eps)
         self.target_norm = Standardiser(3, eps)
-        glob_in = global_feature_size(graph_cfg.velocity_history)
+        glob_in = global_feature_size(self.history)
         self.global_norm = Standardiser(glob_in, eps)
         self.net = EncodeProcessDecode.from_config(model_cfg, node_in, EDGE_FEATURES, 3, glob_in)
 
@@ -141,7 +145,7 @@ class DynamicsModel(nn.Module):
 
     def rest_output(self, batch: GraphBatch) -> torch.Tensor:
         """The network's output (N, 3) on ``batch`` at rest (cache it per batch at inference)."""
-        return self.net_output(rest_graph(batch, self.graph_cfg.velocity_history))
+        return self.net_output(rest_graph(batch, self.history))
 
     def forward(self, graph: Graph, rest: torch.Tensor | None = None) -> torch.Tensor:
         """Accelerations (N, 3) in units of the target scale, anchored at equilibrium.
@@ -154,7 +158,7 @@ class DynamicsModel(nn.Module):
         """
         if rest is not None:
             return self.net_output(graph) - rest
-        r = rest_graph(graph.batch, self.graph_cfg.velocity_history)
+        r = rest_graph(graph.batch, self.history)
         n, ng = graph.nodes.shape[0], graph.batch.n_graphs
         both = self._net(
             torch.cat([graph.nodes, r.nodes]),
@@ -200,6 +204,11 @@ def save_dynamics(
     """Write a dynamics checkpoint (``qgmg.models.checkpoint``); ``cfg`` is the full config."""
     if cfg.model != model.model_cfg or cfg.graph != model.graph_cfg:
         raise ValueError("cfg.model / cfg.graph differ from the model's own config sections")
+    if cfg.sim.velocity_history != model.history:
+        raise ValueError(
+            f"cfg.sim.velocity_history={cfg.sim.velocity_history}, the model's history "
+            f"{model.history}: they must agree"
+        )
     payload = {"n_segments": model.n_segments}
     return save_checkpoint(path, DYNAMICS_FORMAT, cfg, model.state_dict(), payload, meta, resume)
 
@@ -207,7 +216,8 @@ def save_dynamics(
 def dynamics_from_checkpoint(blob: dict[str, Any]) -> DynamicsModel:
     """The model (eval mode, CPU) held by a checkpoint dict from ``read_checkpoint``."""
     cfg = checkpoint_config(blob)
-    model = DynamicsModel(cfg.model, cfg.graph, int(blob["model"]["n_segments"]))
+    n_segments = int(blob["model"]["n_segments"])
+    model = DynamicsModel(cfg.model, cfg.graph, n_segments, cfg.sim.velocity_history)
     model.load_state_dict(blob["state_dict"])
     return model.eval()
 
@@ -270,6 +280,11 @@ class GNNDynamics:
         # An inference copy, its kernels chosen once: fused oneDNN linear layers on the CPU.
         self.model = model.inference_copy(self.bf16).to(self.device)
         self.fused = self.model.net.use_fused_kernels(self.device.type == "cpu")
+        if sim_cfg.velocity_history != model.history:
+            raise ValueError(
+                f"sim.velocity_history={sim_cfg.velocity_history}: the model reads {model.history} "
+                "velocity frames per vertex"
+            )
         self.builder = GraphBuilder(tree, resolution, model.graph_cfg, sim_cfg)
         self.resolution = resolution
         self.chunk = int(model.model_cfg.chunk_graphs if chunk_graphs is None else chunk_graphs)

@@ -96,7 +96,9 @@ class DynamicsTask:
             vs = vs[rng.choice(len(vs), cfg.train.val_max_samples, replace=False)]
         self.val_samples = vs
         torch.manual_seed(cfg.seed)  # the initial weights
-        self.module = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).to(self.device)
+        self.module = DynamicsModel(
+            cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history
+        ).to(self.device)
         self._fresh = True
 
     # ---- batches ---------------------------------------------------------------------------
@@ -227,7 +229,7 @@ def train_dynamics(
     if callable(shards):
         shards = shards()
     data = InteractionSet.from_shards(
-        shards, tree.n_particles, cfg.graph.velocity_history, cfg.sim.dt
+        shards, tree.n_particles, cfg.sim.velocity_history, cfg.sim.dt
     )
     if data.omega.shape[2] != tree.n_segments:
         raise ValueError(
