@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     gnn = GNNDynamics(model, res, cfg.sim, tree, device="cpu")
     rng = np.random.default_rng(args.seed)
     one = World(tree, cfg.sim, batch=1)
-    queries = [sample_push_query(one, cfg.plan, seed=args.seed + i) for i in range(args.episodes)]
+    queries = [sample_push_query(one, cfg, seed=args.seed + i) for i in range(args.episodes)]
     omegas = stage2_like_omegas(tree.n_segments, args.episodes, rng)
     specs = [
         EpisodeSpec(q.s1, q.goal, om, seed=args.seed + i)

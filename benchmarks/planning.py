@@ -58,7 +58,7 @@ def bench_preset(
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     model.target_norm.set(np.zeros(3), np.full(3, _UNTRAINED_ACCEL_STD))
     gnn = GNNDynamics(model, res, cfg.sim, tree, device=device)
-    query = sample_push_query(world, cfg.plan, seed=seed)
+    query = sample_push_query(world, cfg, seed=seed)
     rows = []
     for label, omega in omegas(tree.n_segments).items():
         warm = torch.zeros(cfg.plan.samples, cfg.plan.horizon, 3)

@@ -172,28 +172,7 @@ class InteractionsConfig:
     n_interactions: int = num(600_000, 1, 10**9)  # paper: 600K
     steps_per_trajectory: int = num(40, 1, 10_000)
     shard_size: int = num(2_000, 1, 10**7)  # interactions per Zarr shard
-    # A trajectory (like the paper's query sampler): pick a free target particle and a random
-    # direction, start the capsule start_gap (m, surface to target) behind it, clear of the tree,
-    # approach, then push on (turned by up to push_turn_deg) at a random speed.
-    start_gap_min: float = num(0.005, 0.0, 1.0)
-    start_gap_max: float = num(0.08, 0.0, 1.0)
-    start_clearance: float = num(0.003, 0.0, 1.0)  # every particle this far outside the capsule
-    max_start_tries: int = num(200, 1, 100_000)
-    approach_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
-    # Push speed, fraction of sim.max_action per step (0.1-1: 2-20 mm per step). MPPI's plans
-    # move 10-26 mm per step (max_action per axis, plus noise), so the data must reach that far:
-    # with 0.5 at most the model was queried well outside what it saw. Whipping branches drop
-    # 15% of such pushes as unstable, against 12% at 0.5.
-    push_speed_min: float = num(0.1, 0.0, 1.0)
-    push_speed_max: float = num(1.0, 0.0, 1.0)
-    push_turn_deg: float = num(45.0, 0.0, 90.0)
-    # With this probability the capsule backs off from a random step on, so the data also shows
-    # branches swinging back (what MPC sees after it releases a branch).
-    release_prob: float = num(0.5, 0.0, 1.0)
-    release_after_min: float = num(0.4, 0.0, 1.0)  # earliest release, fraction of the steps
-    # Per-step Gaussian jitter of the displacement (m, per axis): MPPI's samples are noisy
-    # around their mean (plan.noise_var = 3.6e-5 m^2, std 6 mm), so the model must see such.
-    action_noise: float = num(0.004, 0.0, 1.0)
+    # The pushes themselves: push.interactions.
 
 
 @dataclass(frozen=True)
@@ -239,10 +218,8 @@ class PlanConfig:
     resample_omega: bool = False  # with a model generator: resample omega at every replan
     episode_steps: int = num(80, 1, 10_000)  # closed-loop steps per episode
     # The self-contained query of `qgmg show-episode` and the planning tests: a push of
-    # demo_push_steps from a capsule placed demo_clearance (m) off a random tree particle.
+    # demo_push_steps actions (the push itself: push.demo).
     demo_push_steps: int = num(40, 1, 10_000)
-    demo_clearance: float = num(0.02, 0.0, 1.0)
-    demo_push_speed: float = num(0.5, 0.01, 1.0)  # fraction of sim.max_action per step
 
 
 @dataclass(frozen=True)
@@ -255,20 +232,99 @@ class QueriesConfig:
     t_window_min: int = num(24, 1, 10_000)
     t_window_max: int = num(72, 1, 10_000)
     test_frac: float = num(0.1, 0.0, 0.9)  # held out from both trainers for evaluation
-    # A trajectory: pick a free target particle and a direction, start the capsule this far
-    # (m, surface to target) behind the target, approach along the direction, then push on.
-    start_clearance_min: float = num(0.01, 0.0, 1.0)
-    start_clearance_max: float = num(0.08, 0.0, 1.0)
-    approach_speed: float = num(1.0, 0.0, 1.0)  # fraction of sim.max_action per step
-    # Push depth past the target (m), spread over the rest of the trajectory so every cut-off
-    # sees a different goal; the per-step displacement is clipped to sim.max_action.
-    push_distance_min: float = num(0.05, 0.0, 10.0)
-    push_distance_max: float = num(0.3, 0.0, 10.0)
-    push_turn_deg: float = num(30.0, 0.0, 90.0)  # the push direction turns by up to this
-    max_start_tries: int = num(200, 1, 100_000)  # target/direction draws for a clear start
+    # The pushes the queries are cut from: push.queries.
     # Query class: the segments whose mean particle displacement s1 -> sG exceeds this
     # fraction of the largest segment's.
     class_frac: float = num(0.5, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class PushConfig:
+    """One kind of random push (qgmg.sim.push.sample_push): a free target particle and a
+    direction; the capsule starts a gap (m, surface to target) behind the target, clear of the
+    tree and above the ground, approaches, then pushes on (turned by up to turn_deg) at a drawn
+    pace, may back off, and every step may be jittered. A range with min = max draws nothing."""
+
+    gap_min: float = num(0.01, 0.0, 1.0)
+    gap_max: float = num(0.08, 0.0, 1.0)
+    clearance: float = num(0.005, 0.0, 1.0)  # m: every particle this far outside the capsule
+    max_tries: int = num(200, 1, 100_000)  # target/direction draws for a clear start
+    across_axis: bool = False  # the direction is perpendicular to the capsule's axis
+    end_above_ground: bool = False  # the path's end above the ground too, not only its start
+    # Approach: cover the gap at this fraction of sim.max_action per step (at least one step, at
+    # most half of them); 0 = no approach, the push itself closes the gap.
+    approach_speed: float = num(1.0, 0.0, 1.0)
+    turn_deg: float = num(0.0, 0.0, 90.0)  # the push turns from the approach by up to this
+    # The push's pace: "speed" U(speed_min, speed_max) of sim.max_action per step, or "depth"
+    # U(depth_min, depth_max) metres spread over the push's steps (at most max_action a step).
+    pace: str = choice("speed", "speed", "depth")
+    speed_min: float = num(0.5, 0.0, 1.0)
+    speed_max: float = num(0.5, 0.0, 1.0)
+    depth_min: float = num(0.05, 0.0, 10.0)
+    depth_max: float = num(0.3, 0.0, 10.0)
+    # With this probability the capsule backs off, from a random step no earlier than
+    # release_after_min of the steps, at a random fraction of the push's speed.
+    release_prob: float = num(0.0, 0.0, 1.0)
+    release_after_min: float = num(0.4, 0.0, 1.0)
+    noise: float = num(0.0, 0.0, 1.0)  # Gaussian jitter of every step (m, per axis)
+
+
+def _push(**values: Any) -> Any:
+    return field(default_factory=lambda: PushConfig(**values))
+
+
+@dataclass(frozen=True)
+class PushesConfig:
+    """The random pushes of the three samplers, one PushConfig each (push.queries.gap_min=...)."""
+
+    # Dynamics training data (qgmg.interactions). Push speed 0.1-1 of max_action (2-20 mm per
+    # step): MPPI's plans move 10-26 mm per step (max_action per axis, plus noise), so the data
+    # must reach that far (with 0.5 at most the model was queried well outside what it saw;
+    # whipping branches drop 15% of such pushes as unstable, against 12% at 0.5). Half the pushes
+    # back off so the data shows branches swinging back (what MPC sees after it releases one);
+    # the jitter is MPPI's: its samples are noisy around their mean (plan.noise_var = 3.6e-5 m^2,
+    # std 6 mm), so the model must see such.
+    interactions: PushConfig = _push(
+        gap_min=0.005,
+        gap_max=0.08,
+        clearance=0.003,
+        approach_speed=0.5,
+        turn_deg=45.0,
+        pace="speed",
+        speed_min=0.1,
+        speed_max=1.0,
+        release_prob=0.5,
+        release_after_min=0.4,
+        noise=0.004,
+    )
+    # Planning queries (qgmg.queries, the paper's "Planning query generation"): a push depth past
+    # the target spread over the rest of the trajectory, so every cut-off sees a different goal,
+    # and a path that ends above the ground. A particle closer than half the smallest gap makes
+    # the start unclear.
+    queries: PushConfig = _push(
+        gap_min=0.01,
+        gap_max=0.08,
+        clearance=0.005,
+        approach_speed=1.0,
+        turn_deg=30.0,
+        pace="depth",
+        depth_min=0.05,
+        depth_max=0.3,
+        end_above_ground=True,
+    )
+    # The self-contained query of `qgmg show-episode` and the planning tests: a straight push
+    # across the capsule's axis (its side pushes) at half the action bound, from 2 cm off.
+    demo: PushConfig = _push(
+        gap_min=0.02,
+        gap_max=0.02,
+        clearance=0.0,
+        approach_speed=0.0,
+        turn_deg=0.0,
+        pace="speed",
+        speed_min=0.5,
+        speed_max=0.5,
+        across_axis=True,
+    )
 
 
 @dataclass(frozen=True)
@@ -408,6 +464,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     queries: QueriesConfig = field(default_factory=QueriesConfig)
+    push: PushesConfig = field(default_factory=PushesConfig)
     stage1: Stage1Config = field(default_factory=Stage1Config)
     stage2: Stage2Config = field(default_factory=Stage2Config)
     generator: GeneratorConfig = field(default_factory=GeneratorConfig)
@@ -459,11 +516,12 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "queries.test_frac": 0.4,
         # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
         # the tree than that cannot find contact at all, whatever the model.
-        "queries.start_clearance_min": 0.005,
-        "queries.start_clearance_max": 0.03,
+        "push.queries.gap_min": 0.005,
+        "push.queries.gap_max": 0.03,
+        "push.queries.clearance": 0.0025,  # half the smallest gap, as in the paper preset
         # Goals a 20-step local episode can reach: 30 cm pushes (the paper's, over 80 steps) moved
         # the whole tree ~25 cm, which every method missed alike.
-        "queries.push_distance_max": 0.2,
+        "push.queries.depth_max": 0.2,
         "stage1.max_generations": 6,
         "stage2.max_iterations": 4,
         "stage2.i_grace": 2,
@@ -525,6 +583,90 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 PRESETS: tuple[str, ...] = tuple(_PRESET_OVERRIDES)
+
+# Keys that moved to the one push section: old key -> (new key, scale) pairs. A config file or
+# checkpoint written before is read in the new keys (``from_dict``); an override that names an
+# old key is told where it went (``_lookup``).
+_MOVED: dict[str, tuple[tuple[str, float | None], ...]] = {
+    **{
+        f"interactions.{old}": ((f"push.interactions.{new}", None),)
+        for old, new in (
+            ("start_gap_min", "gap_min"),
+            ("start_gap_max", "gap_max"),
+            ("start_clearance", "clearance"),
+            ("max_start_tries", "max_tries"),
+            ("approach_speed", "approach_speed"),
+            ("push_speed_min", "speed_min"),
+            ("push_speed_max", "speed_max"),
+            ("push_turn_deg", "turn_deg"),
+            ("release_prob", "release_prob"),
+            ("release_after_min", "release_after_min"),
+            ("action_noise", "noise"),
+        )
+    },
+    **{
+        f"queries.{old}": ((f"push.queries.{new}", None),)
+        for old, new in (
+            ("start_clearance_max", "gap_max"),
+            ("approach_speed", "approach_speed"),
+            ("push_distance_min", "depth_min"),
+            ("push_distance_max", "depth_max"),
+            ("push_turn_deg", "turn_deg"),
+            ("max_start_tries", "max_tries"),
+        )
+    },
+    # The queries' clear-start margin was half their smallest gap.
+    "queries.start_clearance_min": (
+        ("push.queries.gap_min", None),
+        ("push.queries.clearance", 0.5),
+    ),
+    "plan.demo_clearance": (("push.demo.gap_min", None), ("push.demo.gap_max", None)),
+    "plan.demo_push_speed": (("push.demo.speed_min", None), ("push.demo.speed_max", None)),
+    # The graph's features are the state's velocity history: the sim's key is the one.
+    "graph.velocity_history": (("sim.velocity_history", None),),
+}
+
+
+def _moved_hint(old: str) -> str:
+    """What to set instead of a key that moved."""
+    parts = []
+    for new, scale in _MOVED[old]:
+        parts.append(new if scale is None else f"{new} (it was {scale} times {old})")
+    return f"set {' and '.join(parts)} instead"
+
+
+def _migrate(data: dict[str, Any]) -> dict[str, Any]:
+    """``from_dict`` data with every moved key in its new place (a copy; the rest untouched).
+
+    A moved key given beside its new key with another value is a ConfigError.
+    """
+    out = dict(data)
+    for old, targets in _MOVED.items():
+        sec, key = old.split(".")
+        if not isinstance(out.get(sec), dict) or key not in out[sec]:
+            continue
+        out[sec] = {k: v for k, v in out[sec].items() if k != key}
+        value = data[sec][key]
+        for new, scale in targets:
+            moved = value if scale is None or isinstance(value, bool) else scale * value
+            _put(out, new, moved, f"{old}={value!r}")
+    return out
+
+
+def _put(data: dict[str, Any], key: str, value: Any, was: str) -> None:
+    """Set dotted ``key`` in nested ``data``, copying the objects on the way."""
+    *path, name = key.split(".")
+    node = data
+    for part in path:
+        child = node.get(part, {})
+        if not isinstance(child, dict):
+            return  # a section that is not an object: from_dict names it
+        node[part] = node = dict(child)
+    if name in node and node[name] != value:
+        raise ConfigError(f"{was} (an earlier name of {key}) and {key}={node[name]!r} disagree")
+    node[name] = value
+
+
 # The fields of Config that are sections (objects of keys), not single values like seed.
 _SECTIONS = frozenset(
     f.name for f in dataclasses.fields(Config) if f.default_factory is not dataclasses.MISSING
@@ -575,12 +717,9 @@ def from_dict(data: dict[str, Any], base: str = "paper") -> Config:
     if not isinstance(data, dict):
         raise ConfigError(f"expected an object of config sections, got {type(data).__name__}")
     flat: dict[str, Any] = {}
-    for key, value in data.items():
+    for key, value in _migrate(data).items():
         if key in _SECTIONS:
-            if not isinstance(value, dict):
-                raise ConfigError(f"{key}={value!r}: {key} is a section; expected an object")
-            for sub, v in value.items():
-                flat[f"{key}.{sub}"] = v
+            _flatten(getattr(Config(), key), key, value, flat)
         elif isinstance(value, dict):
             _lookup(Config(), key)  # an unknown key: its error lists the sections
             raise ConfigError(f"{key}={value!r}: {key} is a single value, not an object")
@@ -636,10 +775,6 @@ def _check_cross_fields(cfg: Config) -> None:
     if cfg.queries.t_window_max > cfg.queries.trajectory_steps:
         raise ConfigError("queries.t_window_max must be <= queries.trajectory_steps")
     q = cfg.queries
-    if q.start_clearance_min > q.start_clearance_max:
-        raise ConfigError("queries.start_clearance_min must be <= queries.start_clearance_max")
-    if q.push_distance_min > q.push_distance_max:
-        raise ConfigError("queries.push_distance_min must be <= queries.push_distance_max")
     if q.queries_per_trajectory > q.t_window_max - q.t_window_min + 1:
         raise ConfigError(
             "queries.queries_per_trajectory must be <= the number of cut-offs "
@@ -655,11 +790,15 @@ def _check_cross_fields(cfg: Config) -> None:
             f"queries.test_frac={q.test_frac} of queries.n_trajectories={n} holds out {n_test} "
             "trajectories: the split needs at least one test and one training trajectory"
         )
-    i = cfg.interactions
-    if i.start_gap_min > i.start_gap_max:
-        raise ConfigError("interactions.start_gap_min must be <= interactions.start_gap_max")
-    if i.push_speed_min > i.push_speed_max:
-        raise ConfigError("interactions.push_speed_min must be <= interactions.push_speed_max")
+    for use in dataclasses.fields(cfg.push):
+        push = getattr(cfg.push, use.name)
+        for lo, hi in (
+            ("gap_min", "gap_max"),
+            ("speed_min", "speed_max"),
+            ("depth_min", "depth_max"),
+        ):
+            if getattr(push, lo) > getattr(push, hi):
+                raise ConfigError(f"push.{use.name}.{lo} must be <= push.{use.name}.{hi}")
     if cfg.plan.replan_every > cfg.plan.horizon:
         raise ConfigError(
             f"plan.replan_every={cfg.plan.replan_every} must be <= plan.horizon="
@@ -672,14 +811,27 @@ def _check_cross_fields(cfg: Config) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _fields(cfg: Config):
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
+def _fields(owner: Any, prefix: str = ""):
+    """(dotted section name, section, field) of every single value, sections within sections too."""
+    for f in dataclasses.fields(owner):
+        value = getattr(owner, f.name)
         if dataclasses.is_dataclass(value):
-            for sf in dataclasses.fields(value):
-                yield f.name, value, sf
+            yield from _fields(value, f"{prefix}{f.name}.")
         else:
-            yield "", cfg, f
+            yield prefix.rstrip("."), owner, f
+
+
+def _flatten(default: Any, prefix: str, value: Any, flat: dict[str, Any]) -> None:
+    """A section's object in ``from_dict`` data as dotted keys into ``flat`` (objects of its
+    sub-sections too; any other value is left to ``_lookup`` and ``_check`` to judge)."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{prefix}={value!r}: {prefix} is a section; expected an object")
+    for sub, v in value.items():
+        inner = getattr(default, sub, None) if isinstance(sub, str) else None
+        if dataclasses.is_dataclass(inner):
+            _flatten(inner, f"{prefix}.{sub}", v, flat)
+        else:
+            flat[f"{prefix}.{sub}"] = v
 
 
 def _field_type(owner: Any, f: dataclasses.Field) -> type:
@@ -688,28 +840,38 @@ def _field_type(owner: Any, f: dataclasses.Field) -> type:
 
 
 def _lookup(cfg: Config, key: str) -> tuple[Any, dataclasses.Field]:
+    """The section (or the Config) holding ``key`` and its field; ConfigError if there is none."""
     parts = key.split(".")
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
-    head = parts[0]
-    if head in fields and head not in _SECTIONS:  # a top-level value such as seed
-        if len(parts) == 1:
-            return cfg, fields[head]
-        raise ConfigError(
-            f"unknown config key {key!r}: {head} is a single value, not a section ({head}=VALUE)"
-        )
-    if head in _SECTIONS and len(parts) == 1:
-        first = dataclasses.fields(getattr(cfg, head))[0].name
-        raise ConfigError(
-            f"config key {key!r} is a section: set one of its keys, e.g. {head}.{first}=VALUE"
-        )
-    if len(parts) != 2 or head not in fields:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(f"unknown config key {key!r}; sections are: {known}")
-    sec = getattr(cfg, parts[0])
-    names = {f.name: f for f in dataclasses.fields(sec)}
-    if parts[1] not in names:
-        raise ConfigError(f"unknown config key {key!r}; {parts[0]} has: {', '.join(sorted(names))}")
-    return sec, names[parts[1]]
+    owner: Any = cfg
+    for i, part in enumerate(parts):
+        here = ".".join(parts[: i + 1])
+        fields = {f.name: f for f in dataclasses.fields(owner)}
+        if part not in fields:
+            if key in _MOVED:
+                raise ConfigError(f"config key {key!r} is gone: {_moved_hint(key)}")
+            if owner is cfg:
+                known = ", ".join(sorted(fields))
+                raise ConfigError(f"unknown config key {key!r}; sections are: {known}")
+            where = ".".join(parts[:i])
+            raise ConfigError(
+                f"unknown config key {key!r}; {where} has: {', '.join(sorted(fields))}"
+            )
+        value = getattr(owner, part)
+        if i == len(parts) - 1:
+            if dataclasses.is_dataclass(value):
+                first = dataclasses.fields(value)[0].name
+                raise ConfigError(
+                    f"config key {key!r} is a section: set one of its keys, "
+                    f"e.g. {here}.{first}=VALUE"
+                )
+            return owner, fields[part]
+        if not dataclasses.is_dataclass(value):
+            raise ConfigError(
+                f"unknown config key {key!r}: {here} is a single value, not a section "
+                f"({here}=VALUE)"
+            )
+        owner = value
+    raise ConfigError(f"unknown config key {key!r}")  # not reached: the loop returns or raises
 
 
 def _parse(cfg: Config, key: str, raw: str) -> Any:
@@ -763,20 +925,33 @@ def _base(name: Any) -> Config:
 
 
 def _apply(cfg: Config, pairs: dict[str, Any]) -> Config:
-    by_section: dict[str, dict[str, Any]] = {}
-    top: dict[str, Any] = {}
+    changes: dict[str, Any] = {}  # nested: {section: {sub-section: {key: value}}}
     for key, value in pairs.items():
-        owner, f = _lookup(cfg, key)
-        if isinstance(f.default, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if owner is cfg:
-            top[f.name] = value
-        else:
-            by_section.setdefault(key.split(".")[0], {})[f.name] = value
-    changes = dict(top)
-    for sec_name, vals in by_section.items():
-        changes[sec_name] = dataclasses.replace(getattr(cfg, sec_name), **vals)
-    return validate(dataclasses.replace(cfg, **changes))
+        _, f = _lookup(cfg, key)
+        *path, name = key.split(".")
+        node = changes
+        for part in path:
+            node = node.setdefault(part, {})
+        node[name] = _coerce(f, value)
+    return validate(_replace(cfg, changes))
+
+
+def _replace(owner: Any, changes: dict[str, Any]) -> Any:
+    """``owner`` with ``changes`` applied, sections within sections replaced in turn."""
+    return dataclasses.replace(
+        owner,
+        **{
+            k: _replace(getattr(owner, k), v) if dataclasses.is_dataclass(getattr(owner, k)) else v
+            for k, v in changes.items()
+        },
+    )
+
+
+def _coerce(f: dataclasses.Field, value: Any) -> Any:
+    # JSON and dict overrides write 1 for 1.0: a float field keeps a float.
+    if isinstance(f.default, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
 
 
 DEFAULT_PRESET = "local"  # what a command runs without --preset: 2 CPU cores, minutes
@@ -825,19 +1000,25 @@ def section(name: str, values: dict[str, Any]) -> Any:
     default = getattr(Config(), name, None)
     if not dataclasses.is_dataclass(default):
         raise ConfigError(f"unknown config section {name!r}")
+    return _section(default, name, values)
+
+
+def _section(default: Any, name: str, values: Any) -> Any:
     if not isinstance(values, dict):
         raise ConfigError(f"config section {name!r} must be an object, got {values!r}")
     names = {f.name: f for f in dataclasses.fields(default)}
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"unknown config key {name}.{unknown[0]}; {name} has: {', '.join(names)}")
-    coerced = {
-        k: float(v)
-        if isinstance(names[k].default, float) and isinstance(v, int) and not isinstance(v, bool)
-        else v
-        for k, v in values.items()
-    }
-    sec = dataclasses.replace(default, **coerced)
+    changes = {}
+    for k, v in values.items():
+        inner = getattr(default, k)
+        if dataclasses.is_dataclass(inner):
+            changes[k] = _section(inner, f"{name}.{k}", v)
+        else:
+            changes[k] = _coerce(names[k], v)
+    sec = dataclasses.replace(default, **changes)
     for f in dataclasses.fields(sec):
-        _check(f"{name}.{f.name}", f, getattr(sec, f.name))
+        if not dataclasses.is_dataclass(getattr(sec, f.name)):
+            _check(f"{name}.{f.name}", f, getattr(sec, f.name))
     return sec

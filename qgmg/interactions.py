@@ -1,9 +1,10 @@
 """Random interactions (s_t, a_t, s_t+1, ω) from a batched World, for dynamics training.
 
-A trajectory, like the paper's query sampler, picks a free target particle and a random direction,
-starts the capsule a small gap behind the target clear of the whole tree, approaches, and pushes
-on in a turned direction at a random speed; with some probability it backs off from a random step
-on so the branch swings back; every step gets Gaussian jitter like MPPI's samples. A shard stores
+A trajectory is a random push (``qgmg.sim.push``, ``config.push.interactions``): like the paper's
+query sampler it picks a free target particle and a random direction, starts the capsule a small
+gap behind the target clear of the whole tree, approaches, and pushes on in a turned direction at
+a random speed; with some probability it backs off from a random step on so the branch swings
+back; every step gets Gaussian jitter like MPPI's samples. A shard stores
 whole trajectories (consecutive states, so velocity histories are real) of only the particles that
 can ever be a vertex (``Resolution.candidates``), plus a random ω per sample. Envs that go unstable
 are dropped and counted.
@@ -15,45 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from qgmg.config import Config, InteractionsConfig, SimConfig
+from qgmg.config import Config
 from qgmg.graph import Resolution
 from qgmg.models.interaction_data import KEYS
-from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z, standoff, turn, unit
-
-
-def plan_push(
-    tree: Any, sim: SimConfig, icfg: InteractionsConfig, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """A clear capsule start (3,) and the trajectory's actions (T, 3); None if no clear start."""
-    rest = np.asarray(tree.rest, dtype=np.float64)
-    free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
-    if free.size == 0:
-        raise ValueError("the tree has no free (unpinned) particle to push")
-    axis = axis_vector(sim.capsule_axis)
-    half, radius, amax = sim.capsule_half_length, sim.capsule_radius, sim.max_action
-    steps = icfg.steps_per_trajectory
-    for _ in range(icfg.max_start_tries):
-        target = rest[int(rng.choice(free))]
-        d = unit(rng.standard_normal(3))
-        gap = rng.uniform(icfg.start_gap_min, icfg.start_gap_max)
-        start = target - standoff(d, axis, half, radius + gap) * d
-        clear = capsule_distance(rest, start, axis, half).min()
-        if lowest_z(start, axis, half, radius) < 0 or clear < radius + icfg.start_clearance:
-            continue
-        speed = icfg.approach_speed * amax
-        n_app = int(np.clip(np.ceil(gap / speed), 1, max(steps // 2, 1)))
-        push = turn(d, icfg.push_turn_deg, rng)
-        n_push = steps - n_app
-        p_speed = rng.uniform(icfg.push_speed_min, icfg.push_speed_max) * amax
-        acts = np.concatenate(
-            [np.tile(d * gap / n_app, (n_app, 1)), np.tile(push * p_speed, (n_push, 1))]
-        )
-        if n_push > 1 and rng.uniform() < icfg.release_prob:
-            t0 = int(rng.integers(max(n_app, int(icfg.release_after_min * steps)), steps))
-            acts[t0:] = -push * p_speed * rng.uniform(0.0, 1.0)
-        acts += rng.normal(0.0, icfg.action_noise, size=acts.shape)
-        return start.astype(np.float32), np.clip(acts, -amax, amax).astype(np.float32)
-    return None
+from qgmg.sim.push import sample_push
 
 
 def random_omegas(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
@@ -84,7 +50,7 @@ def collect_interactions(
     """
     if n_trajectories < 1:
         raise ValueError(f"n_trajectories must be >= 1, got {n_trajectories}")
-    icfg, sim = cfg.interactions, world.cfg
+    icfg, sim, push_cfg = cfg.interactions, world.cfg, cfg.push.interactions
     tree = world.tree
     if resolution.n_segments != tree.n_segments:
         raise ValueError(
@@ -99,15 +65,16 @@ def collect_interactions(
     while done < n_trajectories:
         want = min(b, n_trajectories - done)
         done += want
-        plans = [plan_push(tree, sim, icfg, rng) for _ in range(want)]
-        n_no_start += sum(p is None for p in plans)
-        plans = [p for p in plans if p is not None]
+        drawn = [sample_push(tree, sim, push_cfg, steps, rng) for _ in range(want)]
+        n_no_start += sum(p is None for p in drawn)
+        plans = [p for p in drawn if p is not None]
         want = len(plans)
         if want == 0:
             continue
         # Envs beyond this round's trajectories idle at the first start; their data is dropped.
-        starts = np.stack([p[0] for p in plans] + [plans[0][0]] * (b - want))
-        acts = np.stack([p[1] for p in plans] + [np.zeros((steps, 3), np.float32)] * (b - want))
+        starts = np.stack([p.start for p in plans] + [plans[0].start] * (b - want))
+        idle = [np.zeros((steps, 3), np.float32)] * (b - want)
+        acts = np.stack([p.actions for p in plans] + idle)
         world.reset(starts)
         s0 = world.get_state()
         pos = np.empty((b, steps + 1, parts.size, 3), np.float32)

@@ -1,9 +1,10 @@
 """Planning queries (s_1, s_G, actions) cut from random end-effector pushes (paper: "Planning query
 generation").
 
-A trajectory picks a free target particle and a direction, starts the capsule clear of the whole
-tree a small gap behind the target, approaches along the direction and then pushes on (turned by
-a random angle) at a pace that spreads the push depth over the rest of the trajectory. Several
+A trajectory is a random push (``qgmg.sim.push``, ``config.push.queries``): it picks a free target
+particle and a direction, starts the capsule clear of the whole tree a small gap behind the
+target, approaches along the direction and then pushes on (turned by a random angle) at a pace
+that spreads the push depth over the rest of the trajectory. Several
 queries come from one trajectory: s_1 is the state at step 0 (tree at rest, capsule at its start),
 s_G the state after T_window actions, with those actions. Trajectories whose world goes unstable
 and queries whose goal barely moves are dropped and counted.
@@ -22,7 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from qgmg.config import Config
-from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z, standoff, turn, unit
+from qgmg.sim.capsule import axis_vector, capsule_distance
+from qgmg.sim.push import sample_push
 
 if TYPE_CHECKING:
     from qgmg.sim.state import State
@@ -54,7 +56,7 @@ class QuerySample:
     n_trajectories: int = 0  # trajectories attempted
     n_unstable: int = 0  # trajectories dropped: the world went unstable before the last cut-off
     n_still: int = 0  # queries dropped: no particle moved more than plan.delta by the cut-off
-    n_no_start: int = 0  # trajectories dropped: no collision-free start in max_start_tries
+    n_no_start: int = 0  # trajectories dropped: no clear start in push.queries.max_tries
     # n_unstable by reason (qgmg.sim.world.UNSTABLE_REASONS: nonfinite, speed, energy)
     unstable_reasons: dict[str, int] = field(default_factory=dict)
 
@@ -76,7 +78,7 @@ class TrajectoryPlan:
     trajectory_id: int
     target: int
     start: np.ndarray  # (3,) capsule centre at step 0
-    actions: np.ndarray  # (trajectory_steps, 3) float32
+    actions: np.ndarray  # (queries.trajectory_steps, 3) float32
     windows: tuple[int, ...]  # sorted distinct cut-offs
 
 
@@ -109,52 +111,24 @@ def plan_trajectory(
 ) -> TrajectoryPlan | None:
     """Draw one trajectory's target, start, actions and cut-offs; None if no clear start exists.
 
-    A start is clear when every particle is more than half the minimum clearance outside the
-    capsule and the capsule stays above the ground (z = 0) at the start and at the path's end.
+    The push is ``config.push.queries``: clear when every particle is at least its clearance
+    outside the capsule and the capsule is above the ground (z = 0) at the start and at the
+    path's end. The cut-offs come after it from the same Generator.
     """
-    q, sim = cfg.queries, cfg.sim
+    q = cfg.queries
     rng = trajectory_rng(seed, trajectory_id)
-    axis = axis_vector(sim.capsule_axis)
-    half, radius = float(sim.capsule_half_length), float(sim.capsule_radius)
-    rest = np.asarray(tree.rest, dtype=np.float64)
-    free = np.flatnonzero(~np.asarray(tree.pinned, dtype=bool))
-    if free.size == 0:
-        raise ValueError("plan_trajectory: the tree has no free (unpinned) particle to push")
-    steps = int(q.trajectory_steps)
-    step_max = float(sim.max_action)
-    for _ in range(q.max_start_tries):
-        target = int(rng.choice(free))
-        d = unit(rng.standard_normal(3))
-        gap = rng.uniform(q.start_clearance_min, q.start_clearance_max)
-        start = rest[target] - standoff(d, axis, half, radius + gap) * d
-        clear = capsule_distance(rest, start, axis, half).min() - radius
-        if clear <= 0.5 * q.start_clearance_min or lowest_z(start, axis, half, radius) < 0:
-            continue
-        # Approach: cover the gap at approach_speed (at least one step, at most half the steps).
-        a_speed = max(q.approach_speed * step_max, 1e-9)
-        n_app = int(np.clip(np.ceil(gap / a_speed), 1, max(steps // 2, 1)))
-        push_dir = turn(d, q.push_turn_deg, rng)
-        depth = rng.uniform(q.push_distance_min, q.push_distance_max)
-        n_push = steps - n_app
-        p_speed = min(depth / max(n_push, 1), step_max)
-        acts = np.concatenate(
-            [np.tile(d * (gap / n_app), (n_app, 1)), np.tile(push_dir * p_speed, (n_push, 1))]
-        )
-        # Per-axis bound: |component| <= speed <= max_action by construction; clip guards rounding.
-        acts = np.clip(acts, -step_max, step_max).astype(np.float32)
-        end = start + acts.astype(np.float64).sum(0)
-        if lowest_z(end, axis, half, radius) < 0:
-            continue
-        span = np.arange(q.t_window_min, q.t_window_max + 1)
-        windows = np.sort(rng.choice(span, size=q.queries_per_trajectory, replace=False))
-        return TrajectoryPlan(
-            trajectory_id=int(trajectory_id),
-            target=target,
-            start=start.astype(np.float32),
-            actions=acts,
-            windows=tuple(int(w) for w in windows),
-        )
-    return None
+    push = sample_push(tree, cfg.sim, cfg.push.queries, int(q.trajectory_steps), rng)
+    if push is None:
+        return None
+    span = np.arange(q.t_window_min, q.t_window_max + 1)
+    windows = np.sort(rng.choice(span, size=q.queries_per_trajectory, replace=False))
+    return TrajectoryPlan(
+        trajectory_id=int(trajectory_id),
+        target=push.target,
+        start=push.start,
+        actions=push.actions,
+        windows=tuple(int(w) for w in windows),
+    )
 
 
 def query_class(

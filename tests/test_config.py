@@ -1,6 +1,7 @@
 """Config presets, overrides, validation and JSON round trips."""
 
 import dataclasses
+import json
 
 import pytest
 
@@ -200,8 +201,11 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
         (["queries.test_frac=0.0"], r"holds out 0 trajectories"),
         (["queries.test_frac=0.9"], r"n_trajectories=2 holds out 2 trajectories"),
         (["plan.horizon=3"], r"plan\.replan_every=4 must be <= plan\.horizon=3"),
-        (["interactions.start_gap_min=0.09"], "start_gap_min must be <= interactions.start_gap"),
-        (["interactions.push_speed_min=0.6", "interactions.push_speed_max=0.5"], "push_speed_min"),
+        (["push.interactions.gap_min=0.09"], r"push\.interactions\.gap_min must be <= push\.in"),
+        (["push.queries.gap_min=0.09"], r"push\.queries\.gap_min must be <= push\.queries\.gap"),
+        (["push.demo.gap_max=0.01"], r"push\.demo\.gap_min must be <= push\.demo\.gap_max"),
+        (["push.interactions.speed_min=0.6", "push.interactions.speed_max=0.5"], "speed_min"),
+        (["push.queries.depth_min=0.4"], r"push\.queries\.depth_min must be <= push\.queries\.de"),
     ],
 )
 def test_fields_that_must_agree_are_checked_together(bad, match):
@@ -212,8 +216,10 @@ def test_fields_that_must_agree_are_checked_together(bad, match):
 def test_fields_that_agree_at_their_limits_pass():
     cfg = C.preset("tiny", ["plan.horizon=4", "plan.replan_every=4"])
     assert cfg.plan.replan_every == cfg.plan.horizon
-    gaps = ["interactions.start_gap_min=0.05", "interactions.start_gap_max=0.05"]
-    assert C.preset("tiny", gaps).interactions.start_gap_min == 0.05
+    gaps = ["push.interactions.gap_min=0.05", "push.interactions.gap_max=0.05"]
+    assert C.preset("tiny", gaps).push.interactions.gap_min == 0.05
+    depths = {"push.queries.depth_min": 0.2, "push.queries.depth_max": 0.2}
+    assert C.preset("tiny", depths).push.queries.depth_max == 0.2
 
 
 @pytest.mark.parametrize("name", C.PRESETS)
@@ -225,3 +231,115 @@ def test_validate_holds_out_the_trajectories_the_split_holds_out(name):
         split = list(split_of(cfg).values())
         assert split.count("test") == C.n_test_trajectories(cfg.queries) >= 1
         assert split.count("train") >= 1
+
+
+# --------------------------------------------------------------------------------------------
+# The push section: one PushConfig per sampler, keys three deep; the keys it replaced
+# --------------------------------------------------------------------------------------------
+
+
+def test_push_keys_are_three_deep_and_checked_like_any_other():
+    cfg = C.preset("tiny", ["push.queries.gap_max=0.05", "push.demo.across_axis=false"])
+    assert cfg.push.queries.gap_max == 0.05 and cfg.push.demo.across_axis is False
+    assert cfg.push.interactions == C.preset("tiny").push.interactions  # the others untouched
+    assert C.preset("tiny", {"push.queries.max_tries": 3}).push.queries.max_tries == 3
+    assert isinstance(C.preset("tiny", {"push.demo.gap_max": 1}).push.demo.gap_max, float)
+    for bad, words in [
+        ("push.queries.gap_max=2", ["push.queries.gap_max=2.0 is out of range", "[0.0, 1.0]"]),
+        ("push.queries.pace=fast", ["push.queries.pace='fast'", "speed, depth"]),
+        ("push.queries.nope=1", ["push.queries.nope", "push.queries has:", "gap_min"]),
+        ("push.nope.gap_min=1", ["push.nope.gap_min", "push has: demo, interactions, queries"]),
+        ("push.queries=1", ["'push.queries' is a section", "push.queries.gap_min=VALUE"]),
+        ("push=1", ["'push' is a section", "push.interactions=VALUE"]),
+        ("push.queries.gap_min.x=1", ["push.queries.gap_min is a single value", "not a section"]),
+    ]:
+        with pytest.raises(C.ConfigError) as err:
+            C.preset("tiny", [bad])
+        for w in words:
+            assert w in str(err.value), (bad, str(err.value))
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("interactions.start_gap_min", "push.interactions.gap_min"),
+        ("interactions.start_clearance", "push.interactions.clearance"),
+        ("interactions.push_speed_max", "push.interactions.speed_max"),
+        ("interactions.action_noise", "push.interactions.noise"),
+        ("interactions.max_start_tries", "push.interactions.max_tries"),
+        ("queries.start_clearance_min", "push.queries.gap_min and push.queries.clearance"),
+        ("queries.push_distance_max", "push.queries.depth_max"),
+        ("queries.approach_speed", "push.queries.approach_speed"),
+        ("queries.push_turn_deg", "push.queries.turn_deg"),
+        ("plan.demo_clearance", "push.demo.gap_min and push.demo.gap_max"),
+        ("plan.demo_push_speed", "push.demo.speed_min and push.demo.speed_max"),
+        ("graph.velocity_history", "sim.velocity_history"),
+    ],
+)
+def test_an_override_of_a_moved_key_names_its_new_key(old, new):
+    with pytest.raises(C.ConfigError, match=rf"config key '{old}' is gone: set {new}"):
+        C.preset("tiny", [f"{old}=1"])
+    with pytest.raises(C.ConfigError, match=rf"'{old}' is gone"):
+        C.preset("tiny", {old: 1})
+
+
+# The push and velocity-history keys as the previous layout wrote them (the local preset's
+# values), e.g. in a checkpoint's config: they read as today's keys.
+OLD_LAYOUT = {
+    "preset": "local",
+    "graph": {"velocity_history": 5},
+    "interactions": {
+        "start_gap_min": 0.005,
+        "start_gap_max": 0.08,
+        "start_clearance": 0.003,
+        "max_start_tries": 200,
+        "approach_speed": 0.5,
+        "push_speed_min": 0.1,
+        "push_speed_max": 1.0,
+        "push_turn_deg": 45.0,
+        "release_prob": 0.5,
+        "release_after_min": 0.4,
+        "action_noise": 0.004,
+    },
+    "plan": {"demo_clearance": 0.02, "demo_push_speed": 0.5},
+    "queries": {
+        "start_clearance_min": 0.005,
+        "start_clearance_max": 0.03,
+        "approach_speed": 1.0,
+        "push_distance_min": 0.05,
+        "push_distance_max": 0.2,
+        "push_turn_deg": 30.0,
+        "max_start_tries": 200,
+    },
+}
+
+
+def test_a_config_file_in_the_previous_layout_reads_as_the_same_config(tmp_path):
+    assert C.from_dict(OLD_LAYOUT) == C.preset("local")
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({**OLD_LAYOUT, "queries": {"start_clearance_min": 0.02}}))
+    moved = C.load(path).push.queries
+    assert (moved.gap_min, moved.clearance) == (0.02, 0.01)  # the margin was half the gap
+    path.write_text(json.dumps({"preset": "tiny", "graph": {"velocity_history": 3}}))
+    assert C.load(path).sim.velocity_history == 3
+    clash = {"preset": "tiny", "interactions": {"action_noise": 0.1}}
+    clash["push"] = {"interactions": {"noise": 0.2}}
+    with pytest.raises(C.ConfigError, match=r"interactions\.action_noise=0\.1 .* disagree"):
+        C.from_dict(clash)
+    with pytest.raises(C.ConfigError, match="sim.velocity_history"):
+        C.from_dict({"sim": {"velocity_history": 5}, "graph": {"velocity_history": 4}})
+
+
+def test_a_nested_section_round_trips_and_checks_alone():
+    cfg = C.preset("tiny", ["push.demo.noise=0.001"])
+    assert C.from_dict(json.loads(C.dumps(cfg))) == cfg
+    push = C.section("push", {"demo": {"gap_max": 0.03}})
+    assert push.demo.gap_max == 0.03 and push.queries == C.PushesConfig().queries
+    with pytest.raises(C.ConfigError, match=r"push\.demo\.gap_max=2\.0 is out of range"):
+        C.section("push", {"demo": {"gap_max": 2}})
+    with pytest.raises(C.ConfigError, match=r"unknown config key push\.demo\.nope"):
+        C.section("push", {"demo": {"nope": 1}})
+    with pytest.raises(C.ConfigError, match=r"'push\.demo' must be an object"):
+        C.section("push", {"demo": 3})
+    with pytest.raises(C.ConfigError, match=r"push\.demo=3: push\.demo is a section"):
+        C.from_dict({"push": {"demo": 3}})

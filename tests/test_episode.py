@@ -44,7 +44,7 @@ def test_oracle_rollout_is_the_true_physics(setup):
     from qgmg.planning.push_query import sample_push_query
 
     cfg, tree, res, world, oracle = setup
-    q = sample_push_query(world, cfg.plan, seed=11)
+    q = sample_push_query(world, cfg, seed=11)
     omega = np.array([1, 0] * (tree.n_segments // 2), dtype=np.int8)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.02, 0.02, size=(cfg.plan.samples, 3, 3)).astype(np.float32)
@@ -63,7 +63,7 @@ def test_oracle_rejects_bad_input(setup):
     from qgmg.planning.push_query import sample_push_query
 
     cfg, tree, _, world, oracle = setup
-    q = sample_push_query(world, cfg.plan, seed=0)
+    q = sample_push_query(world, cfg, seed=0)
     good = torch.zeros(cfg.plan.samples, 2, 3)
     with pytest.raises(ValueError, match="K"):
         oracle.rollout(q.s1, np.ones(tree.n_segments + 1, dtype=np.int8), good)
@@ -83,7 +83,7 @@ def test_oracle_closed_loop_halves_the_cost_of_doing_nothing(setup):
     steps, every = cfg.plan.episode_steps, cfg.plan.replan_every
     ratios = []
     for seed in range(5):
-        q = sample_push_query(world, cfg.plan, seed=seed)
+        q = sample_push_query(world, cfg, seed=seed)
         r = run_episode(world, oracle, q.s1, q.goal, _full(tree), cfg.plan, seed=seed)
         assert not r.unstable
         assert r.actions.shape == (steps, 3)
@@ -107,7 +107,7 @@ def test_episode_deterministic_and_generator_counted(setup):
 
     cfg, tree, _, world, oracle = setup
     short = C.override(cfg, ["plan.episode_steps=6"]).plan
-    q = sample_push_query(world, short, seed=5)
+    q = sample_push_query(world, cfg, seed=5)
     a = run_episode(world, oracle, q.s1, q.goal, _full(tree), short, seed=1)
     b = run_episode(world, oracle, q.s1, q.goal, _full(tree), short, seed=1)
     assert np.array_equal(a.actions, b.actions)
@@ -134,7 +134,7 @@ def test_run_episode_rejects_bad_arguments(setup):
     from qgmg.planning.push_query import sample_push_query
 
     cfg, tree, _, world, oracle = setup
-    q = sample_push_query(world, cfg.plan, seed=0)
+    q = sample_push_query(world, cfg, seed=0)
     with pytest.raises(ValueError, match=rf"K={tree.n_segments}"):
         run_episode(world, oracle, q.s1, q.goal, np.ones(3, np.int8), cfg.plan, seed=0)
     with pytest.raises(ValueError, match="not both"):
@@ -158,7 +158,7 @@ def test_gnn_closed_loop_runs_end_to_end(setup):
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     gnn = GNNDynamics(model, res, cfg.sim, tree, device="cpu")
     plan = C.preset("tiny").plan
-    q = sample_push_query(world, plan, seed=2)
+    q = sample_push_query(world, C.preset("tiny"), seed=2)
     for omega in (_full(tree), np.zeros(tree.n_segments, dtype=np.int8)):
         r = run_episode(world, gnn, q.s1, q.goal, omega, plan, seed=0)
         assert r.actions.shape == (plan.episode_steps, 3)
@@ -175,7 +175,7 @@ def test_episode_picture_draws_the_episode_it_was_given(setup, tmp_path):
 
     cfg, tree, _, world, oracle = setup
     plan = C.override(cfg, ["plan.episode_steps=6"]).plan
-    q = sample_push_query(world, plan, seed=3)
+    q = sample_push_query(world, cfg, seed=3)
     r = run_episode(world, oracle, q.s1, q.goal, _full(tree), plan, seed=0)
     goal = q.goal.pos[0]
     moved = moved_mask(q.s1.pos[0], goal, plan.delta)
@@ -258,7 +258,7 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
     )
     k = tree.n_segments
     rng = np.random.default_rng(5)
-    queries = [sample_push_query(world, plan, seed=s) for s in (1, 2, 3, 4)]
+    queries = [sample_push_query(world, C.preset("tiny"), seed=s) for s in (1, 2, 3, 4)]
     omegas = [np.ones(k, np.int8), np.zeros(k, np.int8), rng.integers(0, 2, k).astype(np.int8)]
 
     def pick(state, goal):  # a generator: omega from the start (its own per-episode state)

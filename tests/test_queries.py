@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -115,24 +114,26 @@ def test_deterministic_and_independent_of_batching(sample, world1, world2, cfg):
 
 def test_still_goals_are_dropped_and_counted(world1, cfg):
     # A capsule that starts far off and never travels far enough never touches the tree.
-    q = dataclasses.replace(
-        cfg.queries,
-        start_clearance_min=0.3,
-        start_clearance_max=0.3,
-        approach_speed=0.01,
-        push_distance_min=0.0,
-        push_distance_max=0.0,
+    still_cfg = C.override(
+        cfg,
+        {
+            "push.queries.gap_min": 0.3,
+            "push.queries.gap_max": 0.3,
+            "push.queries.clearance": 0.15,
+            "push.queries.approach_speed": 0.01,
+            "push.queries.depth_min": 0.0,
+            "push.queries.depth_max": 0.0,
+        },
     )
-    still_cfg = dataclasses.replace(cfg, queries=q)
     out = sample_queries(world1, still_cfg, SEED, [0, 1])
-    assert out.queries == [] and out.n_still == 2 * q.queries_per_trajectory
+    assert out.queries == [] and out.n_still == 2 * cfg.queries.queries_per_trajectory
 
 
 def test_unstable_trajectories_are_dropped_and_counted(taichi, tree, cfg):
     from qgmg.sim.world import World
 
     # Any motion faster than 1 mm/s counts as unstable: every pushed trajectory is dropped.
-    touchy = C.override(cfg, {"sim.unstable_speed": 0.1, "queries.push_distance_min": 0.2})
+    touchy = C.override(cfg, {"sim.unstable_speed": 0.1, "push.queries.depth_min": 0.2})
     world = World(tree, touchy.sim, batch=2)
     out = sample_queries(world, touchy, SEED, [0, 1])
     assert out.n_unstable == 2 and out.queries == []

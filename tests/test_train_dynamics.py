@@ -8,17 +8,18 @@ import torch
 
 from qgmg import config as C
 from qgmg.graph import make_resolution
-from qgmg.interactions import collect_interactions, plan_push, random_omegas
+from qgmg.interactions import collect_interactions, random_omegas
 from qgmg.models.interaction_data import InteractionSet, check_shard
 from qgmg.models.train_dynamics import DynamicsTask, random_walk_noise, train_dynamics
+from qgmg.sim.push import sample_push
 
 # The learning test's data and model: the tiny tree, 16-step pushes, a 32-wide 2-step network.
 LEARN = [
     "interactions.steps_per_trajectory=16",
     # The learning check's own data, fixed apart from the defaults (which now push faster and
     # noisier to cover MPPI's moves): slower, smoother pushes on the tiny tree.
-    "interactions.push_speed_max=0.5",
-    "interactions.action_noise=0.002",
+    "push.interactions.speed_max=0.5",
+    "push.interactions.noise=0.002",
     "model.latent=32",
     "model.mp_steps=2",
     "model.noise_std=3e-5",
@@ -77,11 +78,12 @@ def test_pushes_start_clear_of_the_tree(world):
     rng = np.random.default_rng(0)
     axis = np.array([1.0, 0.0, 0.0])
     for _ in range(20):
-        start, acts = plan_push(tree, cfg.sim, cfg.interactions, rng)
+        push = sample_push(tree, cfg.sim, cfg.push.interactions, 16, rng)
+        start, acts = push.start, push.actions
         clear = capsule_distance(
             tree.rest.astype(np.float64), start, axis, cfg.sim.capsule_half_length
         )
-        assert clear.min() >= cfg.sim.capsule_radius + cfg.interactions.start_clearance - 1e-6
+        assert clear.min() >= cfg.sim.capsule_radius + cfg.push.interactions.clearance - 1e-6
         assert acts.shape == (16, 3) and np.abs(acts).max() <= cfg.sim.max_action
     om = random_omegas(rng, 2000, 8)
     counts = om.sum(1)
@@ -94,10 +96,11 @@ def test_training_rows_equal_buildgraph_of_the_true_state(world):
     cfg, tree, res, w = world
     rng = np.random.default_rng(7)
     shard = collect_interactions(w, res, cfg, np.random.default_rng(7), 4)
-    plans = [plan_push(tree, cfg.sim, cfg.interactions, rng) for _ in range(4)]
-    w.reset(np.stack([p[0] for p in plans] + [plans[0][0]] * 28))
+    steps = cfg.interactions.steps_per_trajectory
+    plans = [sample_push(tree, cfg.sim, cfg.push.interactions, steps, rng) for _ in range(4)]
+    w.reset(np.stack([p.start for p in plans] + [plans[0].start] * 28))
     acts = np.zeros((32, 16, 3), np.float32)
-    acts[:4] = np.stack([p[1] for p in plans])
+    acts[:4] = np.stack([p.actions for p in plans])
     states = [w.get_state()]
     for t in range(16):
         w.step(acts[:, t])

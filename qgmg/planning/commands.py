@@ -87,7 +87,7 @@ def show_episode(args: argparse.Namespace) -> int:
     omega = parse_omega(args.omega, tree.n_segments)
     resolution = make_resolution(tree, cfg.graph)
     world = World(tree, cfg.sim, batch=1)
-    query = sample_push_query(world, cfg.plan, seed=args.seed, steps=args.push_steps)
+    query = sample_push_query(world, cfg, seed=args.seed, steps=args.push_steps)
     if kind == "gnn":
         from qgmg.models.dynamics import GNNDynamics
 

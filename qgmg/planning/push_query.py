@@ -1,23 +1,24 @@
 """A self-contained planning query for the episode picture and the planning tests.
 
-A straight push of the capsule toward a random free tree particle, from a collision-free start
-just off it; the goal is the state at the end of the push. (The dataset's query sampler, with
-T_window cuts and query classes, is the queries part; this is the smallest query that exercises
-closed-loop planning.)
+A straight push of the capsule (``config.push.demo``: across its axis, at a fixed speed) toward
+a random free tree particle, from a collision-free start just off it; the goal is the state at
+the end of the push. (The dataset's query sampler, with T_window cuts and query classes, is the
+queries part; this is the smallest query that exercises closed-loop planning.)
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from qgmg.planning.cost import moved_mask
-from qgmg.sim.capsule import axis_vector, capsule_distance
+from qgmg.sim.push import sample_push
 
 if TYPE_CHECKING:
-    from qgmg.config import PlanConfig
+    from qgmg.config import Config
     from qgmg.sim.state import State
     from qgmg.sim.world import World
 
@@ -33,46 +34,39 @@ class PushQuery:
     tries: int  # samples drawn until one was collision-free, stable and moved something
 
 
-def sample_push_query(
-    world: World, plan_cfg: PlanConfig, seed: int, steps: int | None = None, max_tries: int = 200
-) -> PushQuery:
+def sample_push_query(world: World, cfg: Config, seed: int, steps: int | None = None) -> PushQuery:
     """Push the capsule of a B=1 ``world`` toward a random free particle for ``steps`` steps
-    (default ``plan_cfg.demo_push_steps``) at ``demo_push_speed`` of the action bound."""
+    (default ``cfg.plan.demo_push_steps``) as ``cfg.push.demo`` draws it; at most its
+    ``max_tries`` draws in all, clear, stable and moving a particle past ``cfg.plan.delta``."""
     if world.batch != 1:
         raise ValueError(f"sample_push_query needs a world of batch 1, got {world.batch}")
-    steps = int(plan_cfg.demo_push_steps if steps is None else steps)
+    steps = int(cfg.plan.demo_push_steps if steps is None else steps)
     if steps < 1:
         raise ValueError(f"sample_push_query: steps must be >= 1, got {steps}")
-    cfg, tree = world.cfg, world.tree
-    rest = np.asarray(tree.rest, dtype=np.float64)
-    axis = axis_vector(cfg.capsule_axis)
-    free = np.flatnonzero(~np.asarray(tree.pinned))
+    push_cfg, delta = cfg.push.demo, cfg.plan.delta
     rng = np.random.default_rng(seed)
-    speed = plan_cfg.demo_push_speed * cfg.max_action
-    for tries in range(1, max_tries + 1):
-        target = int(rng.choice(free))
-        # Push across the capsule's axis (its side does the pushing), in a random direction.
-        d = rng.normal(size=3)
-        d -= (d @ axis) * axis
-        d /= np.linalg.norm(d)
-        start = rest[target] - d * (cfg.capsule_radius + plan_cfg.demo_clearance)
-        if capsule_distance(rest, start, axis, cfg.capsule_half_length).min() <= cfg.capsule_radius:
-            continue
-        world.reset(start[None].astype(np.float32))
+    tries = 0
+    while tries < push_cfg.max_tries:
+        # The draws left are what the sampler may take: a push dropped below counts as a try.
+        left = dataclasses.replace(push_cfg, max_tries=push_cfg.max_tries - tries)
+        push = sample_push(world.tree, world.cfg, left, steps, rng)
+        if push is None:
+            break
+        tries += push.tries
+        world.reset(push.start[None])
         s1 = world.get_state()
-        action = (d * speed).astype(np.float32)[None]
         unstable = False
-        for _ in range(steps):
-            unstable = bool(world.step(action)[0])
+        for action in push.actions:
+            unstable = bool(world.step(action[None])[0])  # sticky: the last says whether ever
         if unstable:
             continue
         goal = world.get_state()
         try:
-            moved_mask(s1.pos[0], goal.pos[0], plan_cfg.delta)
+            moved_mask(s1.pos[0], goal.pos[0], delta)
         except ValueError:
             continue
-        return PushQuery(s1, goal, np.repeat(action, steps, axis=0), target, tries)
+        return PushQuery(s1, goal, push.actions, push.target, tries)
     raise ValueError(
         f"sample_push_query: no collision-free, stable push that moves a particle past "
-        f"delta={plan_cfg.delta} m in {max_tries} tries (seed {seed})"
+        f"delta={delta} m in {push_cfg.max_tries} tries (seed {seed})"
     )
