@@ -181,7 +181,7 @@ def _dyn_model(cfg, tree, seed=0):
     from qgmg.models.dynamics import DynamicsModel
 
     torch.manual_seed(seed)
-    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).eval()
+    model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history).eval()
     model.target_norm.set(torch.zeros(3), torch.full((3,), 1e-3))  # small, sane accelerations
     return model
 
@@ -341,6 +341,12 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, tmp_path):
         load_dynamics(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="config sections"):
         save_dynamics(tmp_path / "x.pt", model, _override(cfg, "model.latent=8"))
+    # The model's history is the state's: a config with another one is refused, not padded.
+    with pytest.raises(ValueError, match=r"cfg\.sim\.velocity_history=3, the model's history 5"):
+        save_dynamics(tmp_path / "x.pt", model, _override(cfg, "sim.velocity_history=3"))
+    short = _override(cfg, "sim.velocity_history=3").sim
+    with pytest.raises(ValueError, match=r"sim\.velocity_history=3: the model reads 5"):
+        GNNDynamics(model, res, short, tree, device="cpu")
     future = dict(blob, format_version=99)
     torch.save(future, tmp_path / "future.pt")
     with pytest.raises(ValueError, match="format_version 99; this code reads 2"):
@@ -478,7 +484,7 @@ def test_shared_rest_twins_give_each_graphs_own_output(tiny):
     ng = batch.node_graph.numpy()
     local = np.arange(batch.n_nodes) - batch.node_offsets[ng]
     twin_rows = torch.from_numpy(twins_batch.node_offsets[which[ng]] + local)
-    twins = rest_graph(twins_batch, cfg.graph.velocity_history)
+    twins = rest_graph(twins_batch, cfg.sim.velocity_history)
     with torch.no_grad():
         torch.testing.assert_close(
             model.forward_twinned(g, twins, twin_rows), model(g), atol=1e-5, rtol=1e-5

@@ -129,7 +129,9 @@ class DynamicsTask:
         counts = np.bincount(self.omega_id[tuple(self.train_samples.T)])
         self.n_groups = int(np.sum(-(-counts // self.group)))
         torch.manual_seed(cfg.seed)  # the initial weights
-        self.module = DynamicsModel(cfg.model, cfg.graph, tree.n_segments).to(self.device)
+        self.module = DynamicsModel(
+            cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history
+        ).to(self.device)
         self._fresh = True
 
     # ---- batches ---------------------------------------------------------------------------
@@ -166,7 +168,7 @@ class DynamicsTask:
         ng = batch.node_graph.cpu().numpy()
         local = np.arange(batch.n_nodes) - batch.node_offsets[ng]
         rows = torch.from_numpy(rest.node_offsets[which[ng]] + local).to(self.device)
-        return rest_graph(rest.to(self.device), self.cfg.graph.velocity_history), rows
+        return rest_graph(rest.to(self.device), self.cfg.sim.velocity_history), rows
 
     def loss(self, samples: np.ndarray, rng: np.random.Generator | None = None) -> torch.Tensor:
         """The one-step loss of a minibatch in normalised units (free object vertices)."""
@@ -275,7 +277,7 @@ def train_dynamics(
     if callable(shards):
         shards = shards()
     data = InteractionSet.from_shards(
-        shards, tree.n_particles, cfg.graph.velocity_history, cfg.sim.dt
+        shards, tree.n_particles, cfg.sim.velocity_history, cfg.sim.dt
     )
     if data.omega.shape[2] != tree.n_segments:
         raise ValueError(
