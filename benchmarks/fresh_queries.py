@@ -18,8 +18,8 @@ import json
 import sys
 import time
 
+from benchmarks.workers import run_on_workers
 from qgmg import config as C
-from qgmg import orchestrate as O
 from qgmg.evaluate import headline, method_table, paired
 from qgmg.pipeline import METHODS as ALL_METHODS
 from qgmg.pipeline import episode_groups, fixed_omegas
@@ -67,12 +67,6 @@ def main(argv: list[str] | None = None) -> dict:
     omegas = fixed_omegas(run, cfg.tree.n_segments)
     groups = episode_groups(methods, omegas)  # methods with one omega share an episode
 
-    import ray
-
-    from qgmg.workers import Worker
-
-    owned = not ray.is_initialized()  # a caller's own Ray connection is left as it was
-    O.init_ray("local", num_cpus=args.workers, object_store_gib=cfg.ray.object_store_gib)
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
     timed = cfg.eval.n_timed if args.timed is None else args.timed
@@ -84,23 +78,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for i, tid in enumerate(ids)
     ]
-    pool = O.make_pool(
-        O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=args.workers)
-    )
-    try:
-        outcomes = O.fan_out(
-            pool,
-            "fresh_queries",
-            items,
-            max_in_flight=args.workers,
-            timeout_s=cfg.ray.task_timeout_s,
-            max_retries=cfg.ray.max_retries,
-            progress=O.Progress(len(items), "fresh queries"),
-        )
-    finally:
-        O.close_pool(pool)
-        if owned:  # before printing: the workers' log lines would follow the JSON
-            ray.shutdown()
+    outcomes = run_on_workers(cfg, run.uri, "fresh_queries", items, args.workers)
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         print(f"{o.item_id}: {o.error}", file=sys.stderr)

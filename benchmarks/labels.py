@@ -26,8 +26,8 @@ import time
 
 import numpy as np
 
+from benchmarks.workers import run_on_workers
 from qgmg import config as C
-from qgmg import orchestrate as O
 from qgmg.evaluate import bootstrap_ci
 from qgmg.store import Run
 
@@ -82,12 +82,6 @@ def main(argv: list[str] | None = None) -> dict:
             drops[lost] += 1
     ids = sorted(stars)[: max(args.queries, 1)]
 
-    import ray
-
-    from qgmg.workers import Worker
-
-    owned = not ray.is_initialized()
-    O.init_ray("local", num_cpus=args.workers, object_store_gib=cfg.ray.object_store_gib)
     t0 = time.perf_counter()
     per = max(1, cfg.ray.lockstep_episodes // (2 * args.seeds))  # queries per item
     items = [
@@ -101,24 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for i in range(0, len(ids), per)
     ]
-    pool = O.make_pool(
-        O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=args.workers)
-    )
-    try:
-        outcomes = O.fan_out(
-            pool,
-            "audit",
-            items,
-            max_in_flight=args.workers,
-            timeout_s=cfg.ray.task_timeout_s,
-            max_retries=cfg.ray.max_retries,
-            progress=O.Progress(len(items), "label audit"),
-        )
-    finally:
-        for actor in pool:
-            ray.kill(actor)
-        if owned:
-            ray.shutdown()
+    outcomes = run_on_workers(cfg, run.uri, "audit", items, args.workers)
     rows = [r for o in outcomes if o.ok for r in o.result]
     mean: dict[tuple[str, str], list[float]] = {}
     for r in rows:
