@@ -283,6 +283,13 @@ class Stage1Config:
     w_dyn: float = num(0.005, 0.0, 100.0)
     max_generations: int = num(30, 1, 100_000)
     threshold: float = num(0.5, 0.0, 1.0)  # continuous omega >= threshold -> full resolution
+    # Hold the segment the capsule starts nearest at full resolution in every candidate and in
+    # the prior. Stage 1 scores open-loop accuracy at the trajectory's end, which a coarse
+    # contact segment often barely changes, yet closed-loop MPC needs it to find the contact;
+    # stage 2 can only remove segments, so a prior without it can never get it back (the label
+    # audit found it lost in stage 1's prior for 33 of 122 local labels). Off in the paper's
+    # procedure.
+    keep_contact: bool = False
     # Graphs per forward in the population rollout; 0 = the whole population as one flat batch
     # (a generation's distinct omegas are at most popsize graphs, smaller than most chunks).
     batch_graphs: int = num(0, 0, 100_000)
@@ -475,6 +482,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # the whole tree ~25 cm, which every method missed alike.
         "queries.push_distance_max": 0.2,
         "stage1.max_generations": 6,
+        "stage1.keep_contact": True,
         "stage2.max_iterations": 4,
         "stage2.i_grace": 2,
         # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):

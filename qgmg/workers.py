@@ -172,7 +172,13 @@ class Worker:
         qid = payload["query_id"]
         item_fault(qid)
         query = records.query_from(self.run.load_query(qid))
-        res = stage1(query, self.dynamics(), self.cfg, seeds.derive(self.run.seed, "stage1", qid))
+        keep = None
+        if self.cfg.stage1.keep_contact:
+            from qgmg.queries import contact_omega
+
+            keep = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
+        seed = seeds.derive(self.run.seed, "stage1", qid)
+        res = stage1(query, self.dynamics(), self.cfg, seed, keep)
         self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
         return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
 

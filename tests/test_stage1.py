@@ -76,6 +76,21 @@ def test_l1_drives_unneeded_segments_to_zero():
     assert np.all(res.omega_continuous[free] < 0.5)
 
 
+def test_kept_segments_are_in_every_candidate_and_the_prior():
+    # Where no segment matters the L1 term collapses everything, except what is kept: that
+    # stays at full resolution in every scored omega and in the prior.
+    keep = np.zeros(K, np.int8)
+    keep[5] = 1
+    free = cmaes_omega(CountingCost(lambda o: 0.0), K, paper_cfg(), seed=0)
+    assert free.omega_prior.tolist() == [0] * K
+    cost = CountingCost(lambda o: 0.0)
+    res = cmaes_omega(cost, K, paper_cfg(), seed=0, keep=keep)
+    assert (np.concatenate(cost.calls)[:, 5] == 1).all()
+    assert res.omega_prior.tolist() == keep.tolist()
+    with pytest.raises(ValueError, match="keep must be"):
+        cmaes_omega(cost, K, paper_cfg(), seed=0, keep=np.ones(3, np.int8))
+
+
 def test_seeded_and_leaves_global_numpy_alone():
     def fn(o):
         return float(np.sum(o * (np.arange(K) % 3)))

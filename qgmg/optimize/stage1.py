@@ -66,8 +66,13 @@ def _check_cfg(cfg: Stage1Config, k: int) -> None:
         raise ValueError(f"stage1.mean0 must lie in the bounds [0, 1], got {cfg.mean0}")
 
 
-def cmaes_omega(cost: BatchedCost, k: int, cfg: Stage1Config, seed: int) -> Stage1Result:
+def cmaes_omega(
+    cost: BatchedCost, k: int, cfg: Stage1Config, seed: int, keep: np.ndarray | None = None
+) -> Stage1Result:
     """Minimise cost(binarize(omega)) + w_dyn |omega|_1 over [0,1]^K with CMA-ES.
+
+    ``keep`` (K,) 0/1: segments every scored resolution and the prior hold at full resolution
+    (the search is over the others).
 
     ``cost`` is called at most once per generation with the population's distinct, not yet
     scored binary resolutions. Seeded: CMA-ES draws from its own numpy Generator, never from the
@@ -76,6 +81,9 @@ def cmaes_omega(cost: BatchedCost, k: int, cfg: Stage1Config, seed: int) -> Stag
     import cma
 
     _check_cfg(cfg, k)
+    keep = np.zeros(k, np.int8) if keep is None else np.asarray(keep, np.int8).reshape(-1)
+    if keep.shape != (k,) or not np.isin(keep, (0, 1)).all():
+        raise ValueError(f"stage 1: keep must be a (K,) = ({k},) 0/1 vector, got {keep.tolist()}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     opts = {
@@ -102,7 +110,7 @@ def cmaes_omega(cost: BatchedCost, k: int, cfg: Stage1Config, seed: int) -> Stag
         asked = es.ask()
         # BoundTransform already keeps candidates in [0,1]; the clip only guards rounding.
         xs = np.clip(np.asarray(asked, dtype=np.float64), 0.0, 1.0)
-        bins = binarize(xs, cfg.threshold)
+        bins = binarize(xs, cfg.threshold) | keep
         keys = [b.tobytes() for b in bins]
         new: dict[bytes, np.ndarray] = {}
         for key, b in zip(keys, bins, strict=True):
@@ -128,7 +136,7 @@ def cmaes_omega(cost: BatchedCost, k: int, cfg: Stage1Config, seed: int) -> Stag
         if es.stop():
             break
     return Stage1Result(
-        omega_prior=binarize(best_x, cfg.threshold),
+        omega_prior=binarize(best_x, cfg.threshold) | keep,
         omega_continuous=best_x,
         best_objective=best_f,
         best_cost=best_c,
@@ -193,7 +201,10 @@ def make_dynamics_cost(
     return cost
 
 
-def stage1(query: Query, dynamics: Dynamics, cfg: Config, seed: int) -> Stage1Result:
-    """Stage 1 for one query: CMA-ES over omega, each generation one ``rollout_omegas`` call."""
+def stage1(
+    query: Query, dynamics: Dynamics, cfg: Config, seed: int, keep: np.ndarray | None = None
+) -> Stage1Result:
+    """Stage 1 for one query: CMA-ES over omega, each generation one ``rollout_omegas`` call;
+    ``keep``: segments held at full resolution throughout (``stage1.keep_contact``)."""
     cost = make_dynamics_cost(query, dynamics, cfg.plan.delta, cfg.stage1.batch_graphs)
-    return cmaes_omega(cost, dynamics.resolution.n_segments, cfg.stage1, seed)
+    return cmaes_omega(cost, dynamics.resolution.n_segments, cfg.stage1, seed, keep)
