@@ -519,8 +519,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.horizon": 8,
         "plan.samples": 32,
         "plan.episode_steps": 20,
-        # 4 + 4 x 2 MPPI iterations per episode instead of 5 + 4 x 3: 1.4x cheaper episodes,
-        # so 180 stage-2 queries and 100 test queries fit the demo.
+        # 4 + 4 x 2 MPPI iterations per episode instead of 5 + 4 x 3: 1.4x cheaper episodes for
+        # the demo's 178 stage-2 and 100 test queries (still ~31 min on 2 cores, see README).
         "plan.iters_first": 4,
         "plan.iters_after": 2,
         "plan.demo_push_steps": 16,
@@ -554,10 +554,10 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.latent": 48,
         "generator.mp_steps": 3,
         "generator.lr": 1e-3,
-        # ~0.3 s per epoch on ~45 queries; 40 epochs stopped at the cap with the validation loss
-        # still falling (best 0.43 at epoch 38); with room it stops early near epoch 100 (0.30).
+        # ~1 s per epoch on ~140 labels (it stopped early at epoch 45, best at 25); with ~45
+        # labels 40 epochs stopped at the cap with the validation loss still falling.
         "generator.max_epochs": 150,
-        "generator.batch": 16,  # ~45 training queries: batches of 64 would give 1 step per epoch
+        "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
         "generator.patience": 20,
         # Sampling time is planning time: 50 denoising steps take half of the paper's 100.
         "generator.diffusion_steps": 50,
