@@ -122,6 +122,24 @@ def _trunk_top(tree) -> int:
     return int(trunk[np.argmax(tree.rest[trunk, 2])])
 
 
+def _material_row(preset: str, seed: int, excite: str, substeps: int, iters: int, r) -> dict:
+    """One ``sim_material`` line from a release ``r``."""
+    return {
+        "bench": "sim_material",
+        "preset": preset,
+        "seed": seed,
+        "excite": excite,
+        "substeps": substeps,
+        "iterations": iters,
+        "freq_hz": round(r.fit.freq_hz, 4),
+        "damping_ratio": round(r.fit.damping_ratio, 4),
+        "residual_mm": round(1e3 * r.residual, 3),
+        "pushed_mm": round(1e3 * r.pushed, 1),
+        "fit_rms_mm": round(1e3 * r.fit.rms, 2),
+        "unstable": r.unstable,
+    }
+
+
 def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 8), seed=0):
     """sim_material rows (one release each), sim_invariance rows and sim_modal rows."""
     from qgmg import config as C
@@ -147,42 +165,16 @@ def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 
                 t = time.perf_counter()
                 r = release(tree, cfg.sim, particle=_trunk_top(tree))
                 freqs.setdefault(preset, []).append(r.fit.freq_hz)
-                rows.append(
-                    {
-                        "bench": "sim_material",
-                        "preset": preset,
-                        "seed": seed,
-                        "excite": "trunk_top",
-                        "substeps": sub,
-                        "iterations": it,
-                        "freq_hz": round(r.fit.freq_hz, 4),
-                        "damping_ratio": round(r.fit.damping_ratio, 4),
-                        "residual_mm": round(1e3 * r.residual, 3),
-                        "pushed_mm": round(1e3 * r.pushed, 1),
-                        "fit_rms_mm": round(1e3 * r.fit.rms, 2),
-                        "unstable": r.unstable,
-                        "wall_s": round(time.perf_counter() - t, 2),
-                    }
-                )
+                row = _material_row(preset, seed, "trunk_top", sub, it, r)
+                rows.append({**row, "wall_s": round(time.perf_counter() - t, 2)})
 
         # the issue's first protocol, at the preset's own setting: a main branch's tip carries
         # its own modes besides the tree's sway, so one damped sine describes it less well
         r = release(tree, base.sim)
         rows.append(
-            {
-                "bench": "sim_material",
-                "preset": preset,
-                "seed": seed,
-                "excite": "main_branch_tip",
-                "substeps": base.sim.substeps,
-                "iterations": base.sim.solver_iterations,
-                "freq_hz": round(r.fit.freq_hz, 4),
-                "damping_ratio": round(r.fit.damping_ratio, 4),
-                "residual_mm": round(1e3 * r.residual, 3),
-                "pushed_mm": round(1e3 * r.pushed, 1),
-                "fit_rms_mm": round(1e3 * r.fit.rms, 2),
-                "unstable": r.unstable,
-            }
+            _material_row(
+                preset, seed, "main_branch_tip", base.sim.substeps, base.sim.solver_iterations, r
+            )
         )
 
     def spread(f):

@@ -10,30 +10,18 @@ import os
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from servers import free_ports
 
 from qgmg.commands import submit_command
 from qgmg.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def _free_ports(n: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
 
 
 def _kill_cluster(temp_dir: Path) -> None:
@@ -76,10 +64,10 @@ def head(tmp_path_factory):
     """A Ray head with a dashboard (job server) on 127.0.0.1, on free ports, with 2 CPUs; yields
     its address, the environment to talk to it in, and that environment's home folder."""
     temp = Path("/tmp") / f"qgmg-raytest-{os.getpid()}"  # short: Ray's socket paths are limited
-    gcs, dash, client, mgr, obj, agent = named = _free_ports(6)
+    gcs, dash, client, mgr, obj, agent = named = free_ports(6)
     # Ray's worker ports are a window of 200: it must hold none of the named ports above.
     w0 = next(
-        w for w in _free_ports(20) if w + 200 <= 65535 and not any(w < p <= w + 200 for p in named)
+        w for w in free_ports(20) if w + 200 <= 65535 and not any(w < p <= w + 200 for p in named)
     )
     env, home = fresh_machine_env(tmp_path_factory.mktemp("machine"))
     cmd = [

@@ -19,7 +19,7 @@ pytest.importorskip("botocore")
 pytest.importorskip("moto")
 
 from servers import S3Server  # noqa: E402
-from test_store import SCHEMA, sample_arrays, sample_rows  # noqa: E402
+from test_store import CRASH_SCRIPT, SCHEMA, sample_arrays, sample_rows  # noqa: E402
 
 from qgmg import config as C  # noqa: E402
 from qgmg.faults import CRASH_ENV, CRASH_EXIT  # noqa: E402
@@ -156,28 +156,13 @@ def test_a_rewrite_replaces_the_shard_and_deletes_the_old_data(s3, run):
     assert run.remove("models/a") and not run.exists("models/a") and run.exists("models/ab.pt")
 
 
-_CRASH_SCRIPT = textwrap.dedent(
-    """
-    import sys
-    sys.path.insert(0, {tests!r})
-    from test_store import sample_arrays, sample_rows
-    from qgmg.store import Run
-    run = Run.open({uri!r})
-    if {kind!r} == "table":
-        run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims, seed=9))
-    else:
-        run.write_arrays("trajectories", "t0", sample_arrays("trajectories", run.dims, seed=9))
-    """
-)
-
-
 @pytest.mark.parametrize("kind", ["table", "arrays"])
 def test_a_crash_between_data_and_record_leaves_no_visible_shard_and_a_rerun_heals(s3, run, kind):
     name, sid = ("eval", "e0") if kind == "table" else ("trajectories", "t0")
     old = sample_rows("eval", 3, run.dims) if kind == "table" else None
     if old is not None:  # a committed shard that a crashed rewrite must leave intact
         run.write_rows("eval", "e0", old)
-    code = _CRASH_SCRIPT.format(tests=TESTS, uri=run.uri, kind=kind)
+    code = CRASH_SCRIPT.format(tests=TESTS, uri=run.uri, kind=kind)
     env = {**os.environ, CRASH_ENV: "before_record"}
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
     assert proc.returncode == CRASH_EXIT, proc.stderr.decode()[-2000:]

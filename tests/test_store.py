@@ -536,7 +536,7 @@ def test_resume_skips_exactly_the_committed_shards(run):
 # crashes and concurrency (real processes)
 # --------------------------------------------------------------------------------------------
 
-_CRASH_SCRIPT = textwrap.dedent(
+CRASH_SCRIPT = textwrap.dedent(
     """
     import sys, numpy as np
     sys.path.insert(0, {tests!r})
@@ -559,7 +559,7 @@ def test_killed_writer_leaves_no_visible_partial_data(run, kind):
         old = sample_rows("eval", 3, run.dims)
         run.write_rows("eval", "e0", old)
     for point in ("before_rename", "before_record"):
-        code = _CRASH_SCRIPT.format(tests=os.path.dirname(__file__), uri=run.uri, kind=kind)
+        code = CRASH_SCRIPT.format(tests=os.path.dirname(__file__), uri=run.uri, kind=kind)
         env = {**os.environ, CRASH_ENV: point}
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
         assert proc.returncode == CRASH_EXIT, proc.stderr.decode()[-2000:]

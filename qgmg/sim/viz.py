@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,10 +81,7 @@ def plot_tree(tree: Tree, path: str | Path, title: str | None = None) -> Path:
         or f"tree seed {tree.seed}: {tree.n_particles} particles, {tree.n_segments} segments, "
         f"spacing {tree.spacing * 100:.1f} cm"
     )
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 @dataclass
@@ -204,10 +202,7 @@ def plot_push(tree: Tree, cfg: SimConfig, run: PushRun, path: str | Path) -> Pat
         f"(residual {1000 * run.residual:.2f} mm){', UNSTABLE' if run.unstable else ''}",
         fontsize=10,
     )
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 @dataclass
@@ -277,3 +272,11 @@ def demo_world(cfg: Config, out_dir: str | Path) -> dict:
         "push_residual_m": run.residual,
         "unstable": run.unstable,
     }
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` and close it; the path written."""
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
