@@ -128,8 +128,8 @@ def store_open(uri: str, cfg: dict, n: int) -> dict[str, float]:
         before = _open(uri, n)
         out.update(open_noindex_s=before["open_s"], info_noindex_s=before["info_s"])
     t = time.perf_counter()
-    with run.lock():  # the holder compacts the index as it lets go
-        pass
+    with run.lock():  # the index is written by the lock's holder
+        run.compact()
     out["compact_s"] = time.perf_counter() - t
     out.update(_open(uri, n))
     return out

@@ -7,15 +7,13 @@ test's own that RAY_AUTH_TOKEN_PATH names. None of them may write to the home di
 
 import json
 import os
-import secrets
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from servers import free_ports
+from servers import free_ports, kill_processes_mentioning, ray_token
 
 from qgmg.commands import submit_command
 from qgmg.errors import UsageError
@@ -24,37 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
-def _kill_cluster(temp_dir: Path) -> None:
-    """Stop only the Ray processes of this test's head (``ray stop`` would stop every Ray here)."""
-    me = str(temp_dir)
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if me in cmd:
-            try:
-                os.kill(int(pid), signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-
-
 def fresh_machine_env(root: Path) -> tuple[dict[str, str], Path]:
     """This process's environment as on a machine that never ran Ray: HOME an empty folder
     under ``root``, no RAY_* variable but RAY_AUTH_TOKEN_PATH, naming a new token under ``root``.
     Returns the environment and the home folder."""
     home = root / "home"
     home.mkdir()
-    token = root / "auth_token"
-    token.write_text(secrets.token_hex(32))  # what `ray get-auth-token --generate` writes
-    token.chmod(0o600)
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
     env.update(
-        HOME=str(home),
-        RAY_AUTH_TOKEN_PATH=str(token),
-        PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
+        ray_token(root), HOME=str(home), PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"
     )
     return env, home
 
@@ -91,13 +67,13 @@ def head(tmp_path_factory):
     ]
     started = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     if started.returncode != 0:
-        _kill_cluster(temp)
+        kill_processes_mentioning(str(temp))  # only this head's processes
         pytest.fail(f"ray start --head failed ({started.returncode}):\n{started.stderr[-3000:]}")
     address = f"http://127.0.0.1:{dash}"
     try:
         yield address, env, home
     finally:
-        _kill_cluster(temp)
+        kill_processes_mentioning(str(temp))  # only this head's processes
         shutil.rmtree(temp, ignore_errors=True)
 
 

@@ -126,7 +126,8 @@ class DynamicsTask:
         self.omega_id = ids.reshape(n, t)
         self.group = min(cfg.train.omega_group, cfg.train.batch_graphs)
         self.groups_per_batch = max(1, cfg.train.batch_graphs // self.group)
-        counts = np.bincount(self.omega_id[tuple(self.train_samples.T)])
+        self.train_omega_id = self.omega_id[tuple(self.train_samples.T)]  # every epoch's groups
+        counts = np.bincount(self.train_omega_id)
         self.n_groups = int(np.sum(-(-counts // self.group)))
         torch.manual_seed(cfg.seed)  # the initial weights
         self.module = DynamicsModel(
@@ -216,8 +217,8 @@ class DynamicsTask:
         """The epoch's shuffled minibatches; its draws are seeded by (seed, epoch), so a resume
         draws what an uninterrupted run would have."""
         rng = np.random.default_rng([self.cfg.seed, 17, epoch - 1])
-        ids = self.omega_id[tuple(self.train_samples.T)]
-        for pick in omega_batches(ids, self.group, self.groups_per_batch, rng):
+        groups = omega_batches(self.train_omega_id, self.group, self.groups_per_batch, rng)
+        for pick in groups:
             samples = self.train_samples[pick]
             yield self.loss(samples, rng), len(samples)
 

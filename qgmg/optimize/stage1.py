@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from qgmg.config import Stage1Config
+from qgmg.graph import check_omega
 
 if TYPE_CHECKING:
     from qgmg.config import Config
@@ -81,9 +82,10 @@ def cmaes_omega(
     import cma
 
     _check_cfg(cfg, k)
-    keep = np.zeros(k, np.int8) if keep is None else np.asarray(keep, np.int8).reshape(-1)
-    if keep.shape != (k,) or not np.isin(keep, (0, 1)).all():
-        raise ValueError(f"stage 1: keep must be a (K,) = ({k},) 0/1 vector, got {keep.tolist()}")
+    try:
+        keep = np.zeros(k, np.int8) if keep is None else check_omega(keep, k)
+    except ValueError as e:
+        raise ValueError(f"stage 1: keep must be a resolution like omega ({e})") from None
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     opts = {
