@@ -154,7 +154,10 @@ class ModelConfig:
     # Random-walk noise on the input velocity history in training (std of the newest frame, metres
     # per control step; learning-to-simulate). Small next to typical per-step velocities (~2 mm).
     noise_std: float = num(3e-5, 0.0, 1.0)
-    bf16: bool = True  # inference network in bfloat16 (weights cast once; ~2.7x at paper size)
+    # Inference network in bfloat16 (weights cast once; ~2.7x at paper size with AMX) where the
+    # hardware runs bf16 natively (AMX, AVX512-BF16, CUDA); float32 on other CPUs, where bf16 is
+    # emulated and measured 18x slower (``qgmg.models.dynamics.native_bf16``).
+    bf16: bool = True
     # Inference chunk, in full-resolution graphs per forward (smaller graphs get proportionally
     # more): big enough to amortise per-op overhead, small enough for the edge tensors to stay in
     # cache (paper size, bf16, 1 thread: 16 -> 418 ms per 64 graphs, 8 -> 510, 32 -> 464).

@@ -116,8 +116,10 @@ def test_flops_grow_linearly_with_graph_size():
 def test_fused_inference_path_matches_the_plain_path(dtype):
     from qgmg.models import gnn
 
-    if not gnn.fused_linear_available():
-        pytest.skip("this torch build has no oneDNN fused linear")
+    if not gnn.fused_linear_available(dtype):
+        # the choice falls back to the plain kernel here rather than failing at the first call
+        assert not _net(global_in=2).to(dtype).use_fused_kernels()
+        pytest.skip(f"this torch build or CPU has no oneDNN fused linear in {dtype}")
     rng = np.random.default_rng(4)
     plain = _net(global_in=2).to(dtype)
     fused = _net(global_in=2).to(dtype)
@@ -273,6 +275,29 @@ def test_bf16_rollout_stays_close_to_fp32(tiny):
     assert diff < 0.05 * motion
 
 
+def test_model_bf16_means_bf16_only_where_the_cpu_runs_it_natively(tiny, monkeypatch):
+    from qgmg.models import dynamics
+
+    cfg, tree, res = tiny
+    model = _dyn_model(cfg, tree)
+    assert model.model_cfg.bf16
+    cases = [({"avx2", "fma"}, False), ({"avx2", "amx_bf16"}, True), ({"avx512_bf16"}, True)]
+    for flags, native in cases:
+        monkeypatch.setattr(dynamics, "cpu_flags", lambda flags=flags: frozenset(flags))
+        dyn = dynamics.GNNDynamics(model, res, cfg.sim, tree, device="cpu")
+        assert dyn.bf16 is native
+        dtype = next(dyn.model.net.parameters()).dtype
+        assert dtype == (torch.bfloat16 if native else torch.float32)
+        # an explicit request is obeyed whatever the CPU
+        assert dynamics.GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=True).bf16
+    from qgmg import config as C
+
+    off = C.override(cfg, ["model.bf16=false"])
+    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"amx_bf16"}))
+    model_off = _dyn_model(off, tree)
+    assert not dynamics.GNNDynamics(model_off, res, off.sim, tree, device="cpu").bf16
+
+
 def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
     from qgmg.models import gnn
     from qgmg.models.dynamics import GNNDynamics
@@ -280,7 +305,7 @@ def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
     cfg, tree, res = tiny
     model = _dyn_model(cfg, tree)
     dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=True)
-    assert dyn.fused == gnn.fused_linear_available()
+    assert dyn.fused == gnn.fused_linear_available(torch.bfloat16)
     kernel = gnn.fused_linear if dyn.fused else gnn.plain_linear
     assert all(m.linear is kernel for m in dyn.model.modules() if isinstance(m, gnn.MLP))
     # The caller's model is left as it was: float32, plain kernels, so it can still train.

@@ -272,6 +272,24 @@ def step(
 _MIXED_CACHE = 64
 
 
+def cpu_flags() -> frozenset[str]:
+    """This machine's CPU feature flags (Linux /proc/cpuinfo; empty where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return frozenset(next((ln for ln in fh if ln.startswith("flags")), "").split()[2:])
+    except OSError:
+        return frozenset()
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` runs bfloat16 matmuls natively: CUDA with bf16 support, or a CPU with
+    AMX or AVX512-BF16. Elsewhere bf16 is emulated: on an AVX2 CPU a 4096x128 @ 128x128
+    linear+ReLU measured 18x slower than in float32."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    return device.type == "cpu" and bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
+
+
 class GNNDynamics:
     """The learned dynamics behind the Dynamics interface (``rollout``, ``rollout_omegas``)."""
 
@@ -288,7 +306,11 @@ class GNNDynamics:
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
-        self.bf16 = model.model_cfg.bf16 if bf16 is None else bool(bf16)
+        # model.bf16 asks for bfloat16 where the hardware runs it natively, float32 elsewhere;
+        # an explicit bf16 argument is obeyed as given (the bf16 benchmarks compare both).
+        if bf16 is None:
+            bf16 = model.model_cfg.bf16 and native_bf16(self.device)
+        self.bf16 = bool(bf16)
         # An inference copy, its kernels chosen once: fused oneDNN linear layers on the CPU.
         self.model = model.inference_copy(self.bf16).to(self.device)
         self.fused = self.model.net.use_fused_kernels(self.device.type == "cpu")

@@ -45,11 +45,13 @@ def fused_linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
 
 
 @functools.cache
-def fused_linear_available() -> bool:
-    """Whether this torch build has oneDNN's fused linear (probed on first use, then cached)."""
+def fused_linear_available(dtype: torch.dtype = torch.float32) -> bool:
+    """Whether this torch build and CPU run oneDNN's fused linear in ``dtype`` (probed once per
+    dtype): in bfloat16 it needs a CPU with bf16 instructions, and refuses elsewhere."""
     try:
-        x = torch.ones(2, 2)
-        torch.ops.mkldnn._linear_pointwise(x, torch.eye(2), torch.zeros(2), "relu", [], "")
+        x = torch.ones(2, 2, dtype=dtype)
+        eye, zero = torch.eye(2, dtype=dtype), torch.zeros(2, dtype=dtype)
+        torch.ops.mkldnn._linear_pointwise(x, eye, zero, "relu", [], "")
         return True
     except (AttributeError, RuntimeError):
         return False
@@ -357,9 +359,9 @@ class EncodeProcessDecode(nn.Module):
 
     def use_fused_kernels(self, on: bool = True) -> bool:
         """Choose the hidden layers' kernel once: oneDNN's fused linear where ``on`` and this
-        torch build has it (CPU inference only: no backward), else the plain one. Returns
-        whether the fused kernel is now in use."""
-        fused = bool(on) and fused_linear_available()
+        torch build and CPU have it for the weights' dtype (CPU inference only: no backward),
+        else the plain one. Returns whether the fused kernel is now in use."""
+        fused = bool(on) and fused_linear_available(next(self.parameters()).dtype)
         for m in self.modules():
             if isinstance(m, MLP):
                 m.linear = fused_linear if fused else plain_linear

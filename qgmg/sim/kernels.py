@@ -22,11 +22,11 @@ VE = ti.types.ndarray(dtype=ti.math.vec3, ndim=2)  # (B, H + 1) capsule centre, 
 M6A = ti.types.ndarray(dtype=M6, ndim=3)
 V6A2 = ti.types.ndarray(dtype=V6, ndim=2)
 V6A3 = ti.types.ndarray(dtype=V6, ndim=3)
-V6A4 = ti.types.ndarray(dtype=V6, ndim=4)
 
 # static per free body (sf: F x N_SF floats, si: F x 3 ints)
-SF_M, SF_I, SF_JA, SF_JB, SF_KP, SF_KR = 0, 1, 10, 13, 16, 25
-SF_MID, SF_DIR, SF_HALF, SF_RC, SF_REACH, N_SF = 34, 37, 40, 41, 42, 43
+# joint stiffness: axis, then positional across / along it, rotational across / along it
+SF_M, SF_I, SF_JA, SF_JB, SF_AX, SF_K = 0, 1, 10, 13, 16, 19
+SF_MID, SF_DIR, SF_HALF, SF_RC, SF_REACH, N_SF = 23, 26, 29, 30, 31, 32
 SI_SLICE, SI_PAR, SI_PF = 0, 1, 2
 # static per slice (ss: S x N_SS floats; ssi: (S + 1) x 2 ints: particle pointer, pinned)
 SS_C, SS_FRAME, SS_MEAN, SS_IINV, N_SS = 0, 3, 12, 15, 24
@@ -225,29 +225,55 @@ def _nonfinite(v) -> ti.i32:
 
 
 @ti.func
-def _inv6(m):
-    """Inverse of a symmetric positive definite 6x6 matrix (Cholesky)."""
+def _chol_inv(m):
+    """L^-1 for the Cholesky factor L (lower) of a symmetric positive definite 6x6 matrix m;
+    lower triangular, its zeros are constants the compiler drops from every product below."""
     lo = ti.Matrix.zero(ti.f32, 6, 6)
+    rd = ti.Vector.zero(ti.f32, 6)  # 1 / L[j, j]
     for j in ti.static(range(6)):
         s = m[j, j]
         for k in ti.static(range(j)):
             s -= lo[j, k] * lo[j, k]
-        d = ti.sqrt(s)
-        lo[j, j] = d
+        rd[j] = 1.0 / ti.sqrt(s)
+        lo[j, j] = s * rd[j]
         for i in ti.static(range(j + 1, 6)):
             t = m[i, j]
             for k in ti.static(range(j)):
                 t -= lo[i, k] * lo[j, k]
-            lo[i, j] = t / d
+            lo[i, j] = t * rd[j]
     li = ti.Matrix.zero(ti.f32, 6, 6)
     for j in ti.static(range(6)):
-        li[j, j] = 1.0 / lo[j, j]
+        li[j, j] = rd[j]
         for i in ti.static(range(j + 1, 6)):
             t = 0.0
             for k in ti.static(range(j, i)):
                 t -= lo[i, k] * li[k, j]
-            li[i, j] = t / lo[i, i]
-    return li.transpose() @ li
+            li[i, j] = t * rd[i]
+    return li
+
+
+@ti.func
+def _lmul(li, v):
+    """li @ v for a lower-triangular li (its upper zeros never read)."""
+    out = ti.Vector.zero(ti.f32, 6)
+    for i in ti.static(range(6)):
+        acc = 0.0
+        for k in ti.static(range(i + 1)):
+            acc += li[i, k] * v[k]
+        out[i] = acc
+    return out
+
+
+@ti.func
+def _ltmul(li, v):
+    """li^T @ v for a lower-triangular li."""
+    out = ti.Vector.zero(ti.f32, 6)
+    for i in ti.static(range(6)):
+        acc = 0.0
+        for k in ti.static(range(i, 6)):
+            acc += li[k, i] * v[k]
+        out[i] = acc
+    return out
 
 
 @ti.func
@@ -278,6 +304,18 @@ def _blocks(xx, xt, tx, tt):
     return m
 
 
+@ti.func
+def _lower(mats: ti.template(), b, f, m, add: ti.template()):
+    """Store (add=0) or add (add=1) the lower triangle of m into mats[b, f, 0]: the diagonal
+    blocks are symmetric, and nothing reads their upper triangles."""
+    for r in ti.static(range(6)):
+        for cc in ti.static(range(r + 1)):
+            if ti.static(add):
+                mats[b, f, 0][r, cc] += m[r, cc]
+            else:
+                mats[b, f, 0][r, cc] = m[r, cc]
+
+
 # --------------------------------------------------------------------------------------------
 # pieces of a step (one env b, serially)
 # --------------------------------------------------------------------------------------------
@@ -296,6 +334,15 @@ def _set_q(body: ti.template(), b, s, q):
 @ti.func
 def _rm(body: ti.template(), b, s):
     return _d33(body, b, s, BD_RM)
+
+
+@ti.func
+def _kmul(sf: ti.template(), f, o, v):
+    """Joint f's stiffness times v (rest frame): positional at o = 0, rotational at o = 2; each is
+    "across" (1 - t t^T) + "along" t t^T about the joint axis t."""
+    t = _g3(sf, f, SF_AX)
+    across = sf[f, SF_K + o]
+    return across * v + ((sf[f, SF_K + o + 1] - across) * t.dot(v)) * t
 
 
 @ti.func
@@ -326,7 +373,7 @@ def _energy(b, nf, sf: ti.template(), si: ti.template(), body: ti.template()):
         wl = rr.transpose() @ _d3(body, b, s, BD_W)
         e += 0.5 * sf[f, SF_M] * v.dot(v) + 0.5 * wl.dot(_g33(sf, f, SF_I) @ wl)
         cp, th = _strain(b, f, sf, si, body)
-        e += 0.5 * cp.dot(_g33(sf, f, SF_KP) @ cp) + 0.5 * th.dot(_g33(sf, f, SF_KR) @ th)
+        e += 0.5 * cp.dot(_kmul(sf, f, 0, cp)) + 0.5 * th.dot(_kmul(sf, f, 2, th))
     return e
 
 
@@ -453,8 +500,10 @@ def _factor(
     body: ti.template(),
     mats: ti.template(),
 ):
-    """Assemble the Gauss-Newton matrix at the current pose and factor it leaves first:
-    mats[., ., 0] = D^-1 of the eliminated block, 1 = D^-1 H[f, parent], 2 = H[f, parent]."""
+    """Assemble the Gauss-Newton matrix at the current pose and factor it leaves first, as
+    H = L L^T over the tree: mats[., ., 0] = L_f^-1 of the eliminated diagonal block
+    D_f = L_f L_f^T, mats[., ., 1] = X_f = L_f^-1 H[f, parent] (so L's block below L_f is X_f^T).
+    Cholesky factors, not inverses: a third fewer operations, in the step's costliest loop."""
     h = fp[P_H]
     h2 = h * h
     c = 1.0 + fp[P_BH]
@@ -463,49 +512,56 @@ def _factor(
     for f in range(nf):
         rs = _rm(body, b, si[f, SI_SLICE]) + eye
         iw = rs @ _g33(sf, f, SF_I) @ rs.transpose() / h2
-        mats[b, f, 0] = _blocks(eye * (sf[f, SF_M] / h2), zero3, zero3, iw)
+        _lower(mats, b, f, _blocks(eye * (sf[f, SF_M] / h2), zero3, zero3, iw), 0)
     for k in range(nf):
         f = nf - 1 - k
         p = si[f, SI_PAR]
         pf = si[f, SI_PF]
+        o = ti.Matrix.zero(ti.f32, 6, 6)  # H[f, parent]
         if p >= 0:
             s = si[f, SI_SLICE]
             qs, qp = _d4(body, b, s, BD_Q), _d4(body, b, p, BD_Q)
             rs = _rm(body, b, s) + eye
             rp = _rm(body, b, p) + eye
-            kp = rp @ _g33(sf, f, SF_KP) @ rp.transpose()
-            # the relative rotation to first order is enough for the matrix
+            # kp = Rp K_pos Rp^T; kr = T^T K_rot T with T = (1 - [th]x / 2) Rp^T, the relative
+            # rotation th to first order (enough for the matrix). Both from the axial form
+            # (see _kmul): T^T T = (1 + |th|^2 / 4) - phi phi^T / 4 with phi = Rp th, and
+            # T^T t = Rp (t + th x t / 2).
+            ax = _g3(sf, f, SF_AX)
+            k0, k1 = c * sf[f, SF_K], c * sf[f, SF_K + 1]
+            k2, k3 = c * sf[f, SF_K + 2], c * sf[f, SF_K + 3]
+            aw = rp @ ax
+            kp = k0 * eye + (k1 - k0) * aw.outer_product(aw)
             dq = _qmul(_qconj(qp), qs)
             th = 2.0 * ti.Vector([dq[1], dq[2], dq[3]])
             if dq[0] < 0:
                 th = -th
-            t = (eye - 0.5 * _cross_m(th)) @ rp.transpose()
-            kr = t.transpose() @ _g33(sf, f, SF_KR) @ t
+            phi = rp @ th
+            gt = rp @ (ax + 0.5 * th.cross(ax))
+            kr = k2 * ((1.0 + 0.25 * th.dot(th)) * eye - 0.25 * phi.outer_product(phi))
+            kr += (k3 - k2) * gt.outer_product(gt)
             ca = _cross_m(rs @ _g3(sf, f, SF_JA))
             cb = _cross_m(rp @ _g3(sf, f, SF_JB))
             ka, kb = kp @ ca, kp @ cb
-            # positional rows: child J = [I, -[A]x], parent J = [-I, [B]x]
-            mats[b, f, 0] += c * _blocks(kp, -ka, ca @ kp, kr - ca @ ka)
+            # positional rows: child J = [I, -[A]x], parent J = [-I, [B]x]; the diagonal blocks
+            # are symmetric and only their lower triangles are kept (the compiler drops the rest)
+            _lower(mats, b, f, _blocks(kp, -ka, ca @ kp, kr - ca @ ka), 1)
             if pf >= 0:
-                mats[b, pf, 0] += c * _blocks(kp, -kb, cb @ kp, kr - cb @ kb)
-                mats[b, f, 2] = c * _blocks(-kp, kb, -(ca @ kp), ca @ kb - kr)
-        d_inv = _inv6(mats[b, f, 0])
-        mats[b, f, 0] = d_inv
+                _lower(mats, b, pf, _blocks(kp, -kb, cb @ kp, kr - cb @ kb), 1)
+                o = _blocks(-kp, kb, -(ca @ kp), ca @ kb - kr)
+        li = _chol_inv(mats[b, f, 0])
+        _lower(mats, b, f, li, 0)
         if pf >= 0:
-            o = mats[b, f, 2]
-            lf = d_inv @ o
-            mats[b, f, 1] = lf
-            # D_p -= O^T D^-1 O, symmetric: the upper triangle, mirrored
-            up = ti.Matrix.zero(ti.f32, 6, 6)
+            x = ti.Matrix.zero(ti.f32, 6, 6)
             for r in ti.static(range(6)):
-                for c in ti.static(range(r, 6)):
+                for cc in ti.static(range(6)):
                     acc = 0.0
-                    for m in ti.static(range(6)):
-                        acc += o[m, r] * lf[m, c]
-                    up[r, c] = acc
-                    if ti.static(c != r):
-                        up[c, r] = acc
-            mats[b, pf, 0] -= up
+                    for m in ti.static(range(r + 1)):
+                        acc += li[r, m] * o[m, cc]
+                    x[r, cc] = acc
+            mats[b, f, 1] = x
+            # D_p -= H[f, p]^T D_f^-1 H[f, p] = X^T X
+            _lower(mats, b, pf, -(x.transpose() @ x), 1)
 
 
 @ti.func
@@ -539,9 +595,9 @@ def _gradient(
             cp, th = _strain(b, f, sf, si, body)
             rs = _rm(body, b, s) + eye
             rp = _rm(body, b, p) + eye
-            fw = rp @ (_g33(sf, f, SF_KP) @ (cp + bh * (cp - _d3(fs, b, f, FS_C0))))
+            fw = rp @ _kmul(sf, f, 0, cp + bh * (cp - _d3(fs, b, f, FS_C0)))
             cw = rp @ cp
-            tau = _g33(sf, f, SF_KR) @ (th + bh * (th - _d3(fs, b, f, FS_T0)))
+            tau = _kmul(sf, f, 2, th + bh * (th - _d3(fs, b, f, FS_T0)))
             tw = rp @ (tau + 0.5 * th.cross(tau))
             arm_a = rs @ _g3(sf, f, SF_JA)
             arm_b = rp @ _g3(sf, f, SF_JB)
@@ -601,22 +657,22 @@ def _contact_solve(
     cpb: ti.template(),
     cpv: ti.template(),
 ):
-    """Between the forward and back halves of the solve: each contact's column of the factored
-    inverse along its path to the root, the gaps after the elastic step, projected Gauss-Seidel
-    for the new forces, and their response added into the eliminated right-hand side."""
+    """Between the forward and back halves of the solve: each contact's column of L^-1 J^T
+    along its path to the root, the gaps after the elastic step, projected Gauss-Seidel for the
+    new forces (W = J H^-1 J^T = (L^-1 J^T)^T (L^-1 J^T)), and their response added into the
+    forward-substituted right-hand side."""
     for k in range(n_c):
         z = cjac[b, k]
         f = cint[b, k, 0]
         n = 0
         while f >= 0:
-            y = mats[b, f, 0] @ z
+            y = _lmul(mats[b, f, 0], z)
             cpb[b, k, n] = f
-            cpv[b, k, n, 0] = z
-            cpv[b, k, n, 1] = y
+            cpv[b, k, n] = y
             n += 1
             pf = si[f, SI_PF]
             if pf >= 0:
-                z = -(mats[b, f, 2].transpose() @ y)
+                z = -(mats[b, f, 1].transpose() @ y)
             f = pf
         cint[b, k, 1] = n
     for k in range(n_c):
@@ -628,18 +684,18 @@ def _contact_solve(
             d2 = vecs[b, f, 1]
             if j > 0:
                 d2 -= mats[b, f, 1] @ d
-            d = d2
+            d = _ltmul(mats[b, f, 0], d2)
         cf[b, k, CF_GAP] += cjac[b, k].dot(d)
         for m in range(n_c):
             # W_km: over the bodies both paths share (both run toward the root, indices
-            # decreasing), z_k . D^-1 z_m
+            # decreasing)
             i, j = 0, 0
             acc = 0.0
             nk, nm = cint[b, k, 1], cint[b, m, 1]
             while i < nk and j < nm:
                 fk, fm = cpb[b, k, i], cpb[b, m, j]
                 if fk == fm:
-                    acc += cpv[b, k, i, 0].dot(cpv[b, m, j, 1])
+                    acc += cpv[b, k, i].dot(cpv[b, m, j])
                     i += 1
                     j += 1
                 elif fk > fm:
@@ -660,7 +716,7 @@ def _contact_solve(
         fs[b, cint[b, k, 0], FS_LAM] += dl
         for j in range(cint[b, k, 1]):
             f = cpb[b, k, j]
-            vecs[b, f, 1] += dl * cpv[b, k, j, 1]
+            vecs[b, f, 1] += dl * cpv[b, k, j]
 
 
 # --------------------------------------------------------------------------------------------
@@ -693,7 +749,7 @@ def step_kernel(
     cjac: V6A2,
     cw: F3,
     cpb: I3,
-    cpv: V6A4,
+    cpv: V6A3,
 ):
     """One control step of every env (see ``qgmg.sim.world``)."""
     h = fp[P_H]
@@ -765,11 +821,11 @@ def step_kernel(
                             vecs[b, f, 0] = -vecs[b, f, 0]
                         for k in range(nf):
                             f = nf - 1 - k
-                            y = mats[b, f, 0] @ vecs[b, f, 0]
+                            y = _lmul(mats[b, f, 0], vecs[b, f, 0])
                             vecs[b, f, 1] = y
                             pf = si[f, SI_PF]
                             if pf >= 0:
-                                vecs[b, pf, 0] -= mats[b, f, 2].transpose() @ y
+                                vecs[b, pf, 0] -= mats[b, f, 1].transpose() @ y
                         if n_c > 0:
                             _contact_solve(
                                 b, n_c, ip, si, fs, mats, vecs, cint, cf, cjac, cw, cpb, cpv
@@ -780,6 +836,7 @@ def step_kernel(
                             pf = si[f, SI_PF]
                             if pf >= 0:
                                 d -= mats[b, f, 1] @ vecs[b, pf, 2]
+                            d = _ltmul(mats[b, f, 0], d)
                             vecs[b, f, 2] = d
                             turn = ti.max(turn, _bot(d).norm())
                         # step-length control, then every body moved

@@ -48,6 +48,10 @@ class Rods:
     joint_parent: np.ndarray  # (N, 3) joint point - parent centre (rest)
     k_pos: np.ndarray  # (N, 3, 3) positional joint stiffness (N/m), rest frame
     k_rot: np.ndarray  # (N, 3, 3) rotational joint stiffness (N m/rad), rest frame
+    joint_axis: np.ndarray  # (N, 3) unit axis the joint stiffnesses are symmetric about (rest)
+    # (N, 4) the same stiffnesses as scalars: positional across, along, rotational across, along
+    # the joint axis (k_pos = across (1 - t t^T) + along t t^T; the kernels use this form)
+    k_axial: np.ndarray
 
     @property
     def n_bodies(self) -> int:
@@ -162,11 +166,18 @@ def build_rods(tree: Tree, cfg: SimConfig) -> Rods:
     second_c, second_p = np.pi * r_c**4 / 4.0, np.pi * r_p**4 / 4.0
     root = parent < 0
 
-    def stiff(across: np.ndarray, along: np.ndarray) -> np.ndarray:
-        return _axial(j_axis, np.where(root, 0.0, across), np.where(root, 0.0, along))
-
-    k_pos = stiff(series(g * area_c, g * area_p), series(e * area_c, e * area_p))
-    k_rot = stiff(series(e * second_c, e * second_p), series(2 * g * second_c, 2 * g * second_p))
+    k_axial = np.stack(
+        [
+            series(g * area_c, g * area_p),
+            series(e * area_c, e * area_p),
+            series(e * second_c, e * second_p),
+            series(2 * g * second_c, 2 * g * second_p),
+        ],
+        axis=1,
+    )
+    k_axial[root] = 0.0
+    k_pos = _axial(j_axis, k_axial[:, 0], k_axial[:, 1])
+    k_rot = _axial(j_axis, k_axial[:, 2], k_axial[:, 3])
 
     # contact pieces: from the joint with the parent to the joint with the child on the same
     # branch (or the last slice's centre at a branch's tip), so they join end to end
@@ -201,4 +212,6 @@ def build_rods(tree: Tree, cfg: SimConfig) -> Rods:
         joint_parent=joint_parent,
         k_pos=k_pos,
         k_rot=k_rot,
+        joint_axis=j_axis,
+        k_axial=k_axial,
     )

@@ -188,8 +188,8 @@ class World:
                 rods.inertia[fi],
                 rods.joint_child[fi],
                 rods.joint_parent[fi],
-                rods.k_pos[fi],
-                rods.k_rot[fi],
+                rods.joint_axis[fi],
+                rods.k_axial[fi],
                 lay.seg_mid,
                 lay.seg_dir,
                 lay.seg_half,
@@ -217,14 +217,14 @@ class World:
         scratch = [
             ti.ndarray(ti.f32, shape=(b, s_n, K.N_BD)),
             ti.ndarray(ti.f32, shape=(b, f_n, K.N_FS)),
-            ti.ndarray(K.M6, shape=(b, f_n, 3)),
+            ti.ndarray(K.M6, shape=(b, f_n, 2)),
             ti.ndarray(K.V6, shape=(b, f_n, 3)),
             ti.ndarray(ti.i32, shape=(b, c_n, 2)),
             ti.ndarray(ti.f32, shape=(b, c_n, K.N_CF)),
             ti.ndarray(K.V6, shape=(b, c_n)),
             ti.ndarray(ti.f32, shape=(b, c_n, c_n)),
             ti.ndarray(ti.i32, shape=(b, c_n, d_n)),
-            ti.ndarray(K.V6, shape=(b, c_n, d_n, 2)),
+            ti.ndarray(K.V6, shape=(b, c_n, d_n)),
         ]
         self._args = [
             self._nd(self._fp),
