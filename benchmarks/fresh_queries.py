@@ -26,6 +26,8 @@ from qgmg.pipeline import episode_groups, fixed_omegas
 from qgmg.store import Run
 
 METHODS = ("full", "minimal", "mode", "generator", "contact")
+# What --set may change: how planning uses the trained models, not what they are.
+PLANNING_KEYS = ("generator.votes", "generator.keep_contact", "plan.resample_omega")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -42,11 +44,23 @@ def main(argv: list[str] | None = None) -> dict:
         help="queries planned alone for their planning times (default: the run's eval.n_timed); "
         "the first trajectories' queries, the rest in lockstep",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"plan with another value of one of {', '.join(PLANNING_KEYS)} (repeatable): the "
+        "run's models, used another way",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
 
     run = Run.open(args.run)
     cfg = C.from_dict(run.config)
+    bad = [s for s in args.set if s.split("=", 1)[0].strip() not in PLANNING_KEYS]
+    if bad:
+        raise SystemExit(f"--set {bad[0]!r}: expected KEY=VALUE with KEY one of {PLANNING_KEYS}")
+    cfg = C.override(cfg, args.set)
     n_own = cfg.queries.n_trajectories
     first = n_own if args.first is None else args.first
     if first < n_own:
@@ -91,6 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
         "trajectories": [first, first + args.trajectories],
         "n_queries": len({r["query_id"] for r in rows}),
         "failed_trajectories": len(failed),
+        "set": list(args.set),
         "methods": {
             r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
             for r in method_table(cost, time_)

@@ -411,6 +411,12 @@ class GeneratorConfig:
     patience: int = num(10, 1, 1000)  # epochs without a new best validation loss before stopping
     val_repeats: int = num(4, 1, 1000)  # fixed (t, ε) draws per held-out query in the val loss
     plot_every: int = num(10, 1, 100_000)  # epochs between loss-curve redraws (and at the end)
+    # At planning time: omega is the per-segment majority of this many samples (ties go to full
+    # resolution), drawn in one batch and counted as planning time; the paper draws one.
+    votes: int = num(1, 1, 1000)
+    # At planning time, the segment nearest the capsule is always at full resolution, as
+    # stage1.keep_contact keeps it in every label's prior (paper: off).
+    keep_contact: bool = False
 
 
 @dataclass(frozen=True)

@@ -252,13 +252,16 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
         _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
 
+    g = cfg.generator
+    how = "one sample" if g.votes == 1 else f"the per-segment majority of {g.votes} samples"
+    how += ", with the segment nearest the capsule kept" if g.keep_contact else ""
     lines = [
         f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",
         "",
         f"{len({r['query_id'] for r in rows})} held-out test queries, closed-loop MPC with each "
         "method (paper Fig. 4). Planning time counts all of MPPI, graph encoding and, for "
-        "`generator`, sampling ω. `contact` (not in the paper) keeps only the segment nearest the "
-        "capsule at s1 at full resolution.",
+        f"`generator`, sampling ω ({how}). `contact` (not in the paper) keeps only the segment "
+        "nearest the capsule at s1 at full resolution.",
         "",
         "| method | episodes | final cost, mean (std) m | planned alone "
         "| planning time, mean (std) s |",

@@ -246,12 +246,14 @@ class Worker:
         qid = query.query_id
         mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)
         if method == "generator":
-            gen = self.generator()
+            gen, gcfg = self.generator(), self.cfg.generator
             gen_seed = seeds.derive(self.run.seed, "eval-generator", qid)
 
             def sample(state, goal) -> np.ndarray:
-                omegas, _s = gen.sample(state, goal, 1, seed=gen_seed)
-                return omegas[0]
+                keep = None
+                if gcfg.keep_contact:
+                    keep = contact_omega(self.tree, self.cfg, state.pos[0], state.ee_pos[0])
+                return gen.plan_omega(state, goal, gcfg.votes, keep, seed=gen_seed)
 
             return EpisodeSpec(query.s1, query.sg, None, mpc_seed, generator=sample)
         if method == "contact":  # chosen from this query's start, like the generator

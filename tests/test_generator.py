@@ -181,6 +181,19 @@ def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
     assert (samples == omega).all() and seconds > 0
 
 
+def test_majority_of_samples_keeps_what_half_of_them_keep_and_what_it_must():
+    from qgmg.models.generator import majority
+
+    samples = np.array([[1, 0, 1, 0, 0], [1, 1, 0, 0, 0], [1, 0, 0, 0, 0], [0, 1, 1, 0, 0]])
+    assert majority(samples).tolist() == [1, 1, 1, 0, 0]  # 3/4, 2/4 and 2/4 (ties: full)
+    assert majority(samples[:1]).tolist() == samples[0].tolist()  # one sample is itself
+    keep = np.array([0, 0, 0, 0, 1], np.int8)
+    assert majority(samples, keep).tolist() == [1, 1, 1, 0, 1]
+    assert majority(samples).dtype == np.int8
+    with pytest.raises(ValueError, match=r"\(n >= 1, K\)"):
+        majority(np.zeros((0, 5)))
+
+
 def test_timestep_embedding_is_distinct_per_step():
     emb = timestep_embedding(torch.arange(1, 101), 32)
     assert emb.shape == (100, 32)
@@ -324,6 +337,22 @@ def test_generator_reads_where_the_effector_starts(tree, tmp_path):
     )
     exact = (samples[:, 0] == om[n:]).all(1).mean()
     assert exact >= 0.8, f"exact-match {exact:.3f} from the effector's position alone"
+
+
+def test_the_planners_omega_is_the_majority_of_its_samples_plus_what_it_keeps(trained):
+    from qgmg.models.generator import majority
+
+    cfg, data, out, result = trained
+    gen, ee = result.model, _ee(data, 0)
+    one, _ = gen.sample(data.s1[0], data.sg[0], 1, seed=7, **ee)
+    assert np.array_equal(gen.plan_omega(data.s1[0], data.sg[0], 1, seed=7, **ee), one[0])
+    five, _ = gen.sample(data.s1[0], data.sg[0], 5, seed=7, **ee)
+    voted = gen.plan_omega(data.s1[0], data.sg[0], 5, seed=7, **ee)
+    assert np.array_equal(voted, majority(five))
+    keep = np.zeros(gen.n_segments, np.int8)
+    keep[np.argmin(voted)] = 1  # a segment the vote left out
+    kept = gen.plan_omega(data.s1[0], data.sg[0], 5, keep, seed=7, **ee)
+    assert np.array_equal(kept, voted | keep) and kept.sum() == voted.sum() + (voted.min() == 0)
 
 
 def test_checkpoint_round_trip(tree, trained):

@@ -56,6 +56,18 @@ def _upgrade_v3(blob: dict[str, Any]) -> dict[str, Any]:
 GENERATOR_FORMAT = Format("qgmg.generator", 4, DATA_SCHEMA_VERSION, upgrade={3: _upgrade_v3})
 
 
+def majority(omegas: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+    """One ω (K,) int8 from n samples (n, K): each segment at full resolution where at least half
+    of the samples have it, and wherever ``keep`` (K,) is set."""
+    omegas = np.asarray(omegas)
+    if omegas.ndim != 2 or omegas.shape[0] < 1:
+        raise ValueError(f"majority takes samples (n >= 1, K), got shape {omegas.shape}")
+    omega = (2 * omegas.astype(np.int64).sum(0) >= omegas.shape[0]).astype(np.int8)
+    if keep is not None:
+        omega |= np.asarray(keep, np.int8).reshape(omega.shape)
+    return omega
+
+
 class EpsilonTheta(nn.Module):
     """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, a scalar per vertex, segment means."""
 
@@ -182,6 +194,23 @@ class ModelGenerator:
             )
         omegas = self.sample_positions(positions, n, seed)
         return omegas[0], time.perf_counter() - start
+
+    def plan_omega(
+        self,
+        s1: Any,
+        sg: Any,
+        votes: int = 1,
+        keep: Any = None,
+        *,
+        ee1: Any = None,
+        eeg: Any = None,
+        seed: int | None = None,
+    ) -> np.ndarray:
+        """The ω (K,) int8 a planner uses for one query (arguments as ``sample``): the
+        per-segment majority of ``votes`` samples, with the segments set in ``keep`` (K,) at full
+        resolution."""
+        omegas, _s = self.sample(s1, sg, votes, ee1=ee1, eeg=eeg, seed=seed)
+        return majority(omegas, keep)
 
     def to(self, device: torch.device | str) -> ModelGenerator:
         """Move the network and the batch index tensors to ``device`` (returns self); an

@@ -26,8 +26,15 @@ from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
 from qgmg.models.query_graph import QueryLayout, QueryScales
 from qgmg.models.training import LoopSpec, TrainResult, fit, resolve_device
 
-# Config keys a resume may change (they do not shape the model or its training draws).
-RESUMABLE = ("generator.max_epochs", "generator.patience", "generator.plot_every")
+# Config keys a resume may change: how long to train, and how planning uses the samples (they
+# do not shape the model or its training draws).
+RESUMABLE = (
+    "generator.max_epochs",
+    "generator.patience",
+    "generator.plot_every",
+    "generator.votes",
+    "generator.keep_contact",
+)
 
 
 @dataclass
