@@ -552,6 +552,11 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "push.queries.depth_max": 0.2,
         "stage1.max_generations": 6,
         "stage1.keep_contact": True,
+        # The labels keep the segment the capsule starts beside (stage1.keep_contact); planning
+        # keeps it too. On 59 fresh queries of the final demo run's models: generator - contact
+        # +6.2 -> +2.6 mm, cost gap +4.5 -> +0.8 mm, speedup 2.27 -> 2.07x. Majority votes over 5
+        # samples on top cost more planning time (1.94x) for no lower cost (+1.3 mm gap).
+        "generator.keep_contact": True,
         "stage2.max_iterations": 4,
         "stage2.i_grace": 2,
         # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):

@@ -205,6 +205,14 @@ def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(bu
     for twin in ("full", "minimal"):  # the same omega plans the same episode
         if omegas["mode"] == omegas[twin]:
             assert res["methods"]["mode"] == res["methods"][twin]
+    # The run's models planned another way; settings that would change the models are refused.
+    with pytest.raises(SystemExit, match="generator.votes"):
+        main(["--run", str(out), "--set", "model.latent=8"])
+    sets = ["--set", "generator.votes=3", "--set", "generator.keep_contact=true"]
+    other = main(["--run", str(out), "--trajectories", "1", "--methods", "full,generator", *sets])
+    assert other["set"] == ["generator.votes=3", "generator.keep_contact=true"]
+    assert set(other["methods"]) == {"full", "generator"}
+    assert np.isfinite(other["cost_gap"])
 
 
 def _manifest_times(out: Path) -> dict[str, float]:
