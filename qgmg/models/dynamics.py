@@ -10,6 +10,7 @@ stage 1 the graphs of N omegas, of different sizes, stacked into one flat batch.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 from collections.abc import Sequence
@@ -272,6 +273,7 @@ def step(
 _MIXED_CACHE = 64
 
 
+@functools.cache
 def cpu_flags() -> frozenset[str]:
     """This machine's CPU feature flags (Linux /proc/cpuinfo; empty where it cannot be read)."""
     try:

@@ -253,25 +253,17 @@ def _chol_inv(m):
 
 
 @ti.func
-def _lmul(li, v):
-    """li @ v for a lower-triangular li (its upper zeros never read)."""
+def _tri(li, v, transposed: ti.template()):
+    """li @ v, or li^T @ v if ``transposed``, for a lower-triangular li (its upper zeros never
+    read)."""
     out = ti.Vector.zero(ti.f32, 6)
     for i in ti.static(range(6)):
         acc = 0.0
-        for k in ti.static(range(i + 1)):
-            acc += li[i, k] * v[k]
-        out[i] = acc
-    return out
-
-
-@ti.func
-def _ltmul(li, v):
-    """li^T @ v for a lower-triangular li."""
-    out = ti.Vector.zero(ti.f32, 6)
-    for i in ti.static(range(6)):
-        acc = 0.0
-        for k in ti.static(range(i, 6)):
-            acc += li[k, i] * v[k]
+        for k in ti.static(range(6)):
+            if ti.static(transposed and k >= i):
+                acc += li[k, i] * v[k]
+            if ti.static(not transposed and k <= i):
+                acc += li[i, k] * v[k]
         out[i] = acc
     return out
 
@@ -666,7 +658,7 @@ def _contact_solve(
         f = cint[b, k, 0]
         n = 0
         while f >= 0:
-            y = _lmul(mats[b, f, 0], z)
+            y = _tri(mats[b, f, 0], z, False)
             cpb[b, k, n] = f
             cpv[b, k, n] = y
             n += 1
@@ -684,7 +676,7 @@ def _contact_solve(
             d2 = vecs[b, f, 1]
             if j > 0:
                 d2 -= mats[b, f, 1] @ d
-            d = _ltmul(mats[b, f, 0], d2)
+            d = _tri(mats[b, f, 0], d2, True)
         cf[b, k, CF_GAP] += cjac[b, k].dot(d)
         for m in range(n_c):
             # W_km: over the bodies both paths share (both run toward the root, indices
@@ -821,7 +813,7 @@ def step_kernel(
                             vecs[b, f, 0] = -vecs[b, f, 0]
                         for k in range(nf):
                             f = nf - 1 - k
-                            y = _lmul(mats[b, f, 0], vecs[b, f, 0])
+                            y = _tri(mats[b, f, 0], vecs[b, f, 0], False)
                             vecs[b, f, 1] = y
                             pf = si[f, SI_PF]
                             if pf >= 0:
@@ -836,7 +828,7 @@ def step_kernel(
                             pf = si[f, SI_PF]
                             if pf >= 0:
                                 d -= mats[b, f, 1] @ vecs[b, pf, 2]
-                            d = _ltmul(mats[b, f, 0], d)
+                            d = _tri(mats[b, f, 0], d, True)
                             vecs[b, f, 2] = d
                             turn = ti.max(turn, _bot(d).norm())
                         # step-length control, then every body moved
