@@ -27,7 +27,12 @@ from qgmg.store import Run
 
 METHODS = ("full", "minimal", "mode", "generator", "contact")
 # What --set may change: how planning uses the trained models, not what they are.
-PLANNING_KEYS = ("generator.votes", "generator.keep_contact", "plan.resample_omega")
+PLANNING_KEYS = (
+    "generator.votes",
+    "generator.keep_contact",
+    "generator.sample_steps",
+    "plan.resample_omega",
+)
 
 
 def main(argv: list[str] | None = None) -> dict:

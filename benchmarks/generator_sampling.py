@@ -1,8 +1,9 @@
-"""Time ω sampling of the diffusion model generator (all T denoising steps) on this machine.
+"""Time ω sampling of the diffusion model generator (the preset's reverse chain) on this machine.
 
 Sampling cost does not depend on the weights, so an untrained generator of the preset's sizes is
 timed. Prints seconds per ``sample`` call (graph building included) for one query and n samples,
-and for a flat batch of Q queries, at the given torch thread count.
+and for a flat batch of Q queries, at the given torch thread count. The chain is
+``generator.sample_steps`` respaced steps of the T trained ones (0: all T), as planning samples.
 
     .venv/bin/python benchmarks/generator_sampling.py --preset local --threads 1
 """
@@ -42,11 +43,13 @@ def main() -> None:
     scales = QueryScales.fit(layout, layout.query_positions(s1, sg, **ee))
     gen = ModelGenerator.create(layout, scales, cfg, device=args.device, seed=0, inference=True)
     g = cfg.generator
+    chain = len(gen.chain()[1])
     print(
         f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
         f"{layout.n_nodes} nodes, {len(layout.edges()[0]) + 4 * layout.effector_k} edges) "
         f"K={layout.n_segments} "
-        f"latent={g.latent} mp_steps={g.mp_steps} T={g.diffusion_steps} threads={args.threads} "
+        f"latent={g.latent} mp_steps={g.mp_steps} T={g.diffusion_steps} sampled={chain} "
+        f"threads={args.threads} "
         f"device={args.device}"
     )
     gen.sample(s1, sg, 1, seed=0, **ee)  # warm-up (allocator, first-call overheads)
@@ -55,7 +58,7 @@ def main() -> None:
         med = statistics.median(times)
         print(
             f"  1 query x n={n:<3d}: {med * 1e3:8.1f} ms per sample() call "
-            f"({med / g.diffusion_steps * 1e3:.2f} ms per denoising step)"
+            f"({med / chain * 1e3:.2f} ms per denoising step)"
         )
     q = args.queries
     s1q, sgq = np.repeat(s1[None], q, 0), np.repeat(sg[None], q, 0)

@@ -394,6 +394,9 @@ class GeneratorConfig:
     """Diffusion model generator (paper: DDPM, cosine schedule, T = 100, batches of 64)."""
 
     diffusion_steps: int = num(100, 1, 10_000)
+    # Reverse steps when sampling at planning time, spaced over the trained chain (Nichol &
+    # Dhariwal's respacing); 0 = every one of diffusion_steps, as the paper samples.
+    sample_steps: int = num(0, 0, 10_000)
     cosine_s: float = num(0.008, 0.0, 1.0)
     beta_max: float = num(0.999, 0.0, 1.0)
     batch: int = num(64, 1, 100_000)
@@ -533,15 +536,16 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.iters_first": 4,
         "plan.iters_after": 2,
         "plan.demo_push_steps": 16,
-        # 140 trajectories: the first 89 give ~178 training queries (150+ feasible labels), the
-        # last 51 the 100 held-out test queries (the paper's count). With 31 test queries the
-        # cost gap's 95% interval was +-9 mm wide, as wide as the target.
-        "queries.n_trajectories": 140,
+        # 150 trajectories: the first 99 give ~198 training queries, ~80% of them feasible (the
+        # final demo run: 159 labels of 196), so 150+ labels; the last 51 give the 100 held-out
+        # test queries (the paper's count). With 31 test queries the cost gap's 95%
+        # interval was +-9 mm wide, as wide as the target.
+        "queries.n_trajectories": 150,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,
         "queries.t_window_min": 10,
         "queries.t_window_max": 20,
-        "queries.test_frac": 0.36,
+        "queries.test_frac": 0.34,
         # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
         # the tree than that cannot find contact at all, whatever the model.
         "push.queries.gap_min": 0.005,
@@ -573,8 +577,12 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.max_epochs": 150,
         "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
         "generator.patience": 20,
-        # Sampling time is planning time: 50 denoising steps take half of the paper's 100.
+        # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
+        # planning samples 10 of them, respaced (66 ms a sample instead of 320 ms; over 48 of
+        # the final demo's training queries, full-resolution segments 1.31 per sample against
+        # 1.47 and per-segment frequencies within the 8-sample draws' own noise).
         "generator.diffusion_steps": 50,
+        "generator.sample_steps": 10,
         "eval.n_test": 100,
         # Planning times from 30 test queries per method planned alone (the issue's minimum);
         # the costs from all 100, planned in lockstep.
@@ -613,6 +621,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "stage2.max_iterations": 3,
         "stage2.i_grace": 1,
         "generator.diffusion_steps": 20,
+        "generator.sample_steps": 10,
         "generator.latent": 16,
         "generator.mp_steps": 2,
         "generator.max_epochs": 3,
@@ -839,6 +848,12 @@ def _check_cross_fields(cfg: Config) -> None:
         ):
             if getattr(push, lo) > getattr(push, hi):
                 raise ConfigError(f"push.{use.name}.{lo} must be <= push.{use.name}.{hi}")
+    g = cfg.generator
+    if g.sample_steps > g.diffusion_steps:
+        raise ConfigError(
+            f"generator.sample_steps={g.sample_steps} must be <= generator.diffusion_steps="
+            f"{g.diffusion_steps} (sampling respaces the trained chain; 0 = every step)"
+        )
     if cfg.plan.replan_every > cfg.plan.horizon:
         raise ConfigError(
             f"plan.replan_every={cfg.plan.replan_every} must be <= plan.horizon="

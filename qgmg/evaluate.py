@@ -177,7 +177,9 @@ def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
         positions = gen.layout.query_positions(
             data.s1[chunk], data.sg[chunk], data.ee1[chunk], data.eeg[chunk]
         )
-        samples = gen.sample_positions(positions, cfg.eval.class_samples, seed=cfg.seed + c0)
+        samples = gen.sample_positions(
+            positions, cfg.eval.class_samples, cfg.seed + c0, cfg.generator.sample_steps
+        )
         for i, smp in zip(chunk, samples, strict=True):
             omegas.extend(smp.tolist())
             labs.extend([labels[i]] * len(smp))
@@ -254,6 +256,10 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
 
     g = cfg.generator
     how = "one sample" if g.votes == 1 else f"the per-segment majority of {g.votes} samples"
+    if 0 < g.sample_steps < g.diffusion_steps:
+        how += f" of {g.sample_steps} respaced reverse steps of the {g.diffusion_steps} trained"
+    else:
+        how += f" of all {g.diffusion_steps} reverse steps"
     how += ", with the segment nearest the capsule kept" if g.keep_contact else ""
     lines = [
         f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",

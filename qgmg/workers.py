@@ -253,7 +253,9 @@ class Worker:
                 keep = None
                 if gcfg.keep_contact:
                     keep = contact_omega(self.tree, self.cfg, state.pos[0], state.ee_pos[0])
-                return gen.plan_omega(state, goal, gcfg.votes, keep, seed=gen_seed)
+                return gen.plan_omega(
+                    state, goal, gcfg.votes, keep, seed=gen_seed, steps=gcfg.sample_steps
+                )
 
             return EpisodeSpec(query.s1, query.sg, None, mpc_seed, generator=sample)
         if method == "contact":  # chosen from this query's start, like the generator

@@ -201,6 +201,7 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
         (["queries.test_frac=0.0"], r"holds out 0 trajectories"),
         (["queries.test_frac=0.9"], r"n_trajectories=2 holds out 2 trajectories"),
         (["plan.horizon=3"], r"plan\.replan_every=4 must be <= plan\.horizon=3"),
+        (["generator.sample_steps=21"], r"sample_steps=21 must be <= generator\.diffusion_st"),
         (["push.interactions.gap_min=0.09"], r"push\.interactions\.gap_min must be <= push\.in"),
         (["push.queries.gap_min=0.09"], r"push\.queries\.gap_min must be <= push\.queries\.gap"),
         (["push.demo.gap_max=0.01"], r"push\.demo\.gap_min must be <= push\.demo\.gap_max"),

@@ -17,6 +17,7 @@ from qgmg.models.diffusion import (
     cosine_schedule,
     posterior_step,
     q_sample,
+    respace,
     timestep_embedding,
     to_signed,
 )
@@ -155,6 +156,26 @@ def test_posterior_step_without_clipping_is_the_papers_update():
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
+def test_a_respaced_chain_keeps_the_trained_marginals_in_fewer_steps():
+    sched = cosine_schedule(50)
+    short, trained = respace(sched, 10)
+    t = trained.numpy()
+    assert short.steps == 10 and t[0] == 1 and t[-1] == 50 and (np.diff(t) > 0).all()
+    # Each kept step has the trained ᾱ, and the new β telescope back to it.
+    np.testing.assert_allclose(short.alpha_bars.numpy(), sched.alpha_bars.numpy()[t - 1])
+    np.testing.assert_allclose(torch.cumprod(short.alphas, 0).numpy(), short.alpha_bars.numpy())
+    assert float(short.posterior_variance[0]) == 0.0  # the last reverse step adds no noise
+    assert (short.betas[1:] > sched.betas[t[1:] - 1]).all()  # each spans several trained steps
+    assert float(short.alpha_bars[-1]) > 0  # still not pure noise: every step stays invertible
+    one, at = respace(sched, 1)  # one step: x̂_0 straight from pure noise
+    assert at.tolist() == [50] and float(one.posterior_variance[0]) == 0.0
+    for whole in (0, 50, 80):
+        same, steps = respace(sched, whole)
+        assert same is sched and steps.tolist() == list(range(1, 51))
+    with pytest.raises(ValueError, match=r"integer >= 0 \(0 = all\)"):
+        respace(sched, -1)
+
+
 class _Oracle(nn.Module):
     """An ε_θ that knows the clean ω: ε = (x_t - √ᾱ_t x_0)/√(1-ᾱ_t)."""
 
@@ -176,9 +197,10 @@ def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
     scales = QueryScales.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
     gen = ModelGenerator.create(layout, scales, cfg)
     gen.net = _Oracle(to_signed(omega), gen.schedule)
-    samples, seconds = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0)
-    assert samples.dtype == np.int8 and samples.shape == (16, 8)
-    assert (samples == omega).all() and seconds > 0
+    for steps in (None, 10, 1):  # the whole chain, respaced, and x̂_0 in one step
+        samples, seconds = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0, steps=steps)
+        assert samples.dtype == np.int8 and samples.shape == (16, 8)
+        assert (samples == omega).all() and seconds > 0
 
 
 def test_majority_of_samples_keeps_what_half_of_them_keep_and_what_it_must():
@@ -308,6 +330,10 @@ def test_generator_learns_which_segments_move(tree, trained):
         gen.layout.query_positions(test.s1, test.sg, test.ee1, test.eeg), 1, seed=0
     )
     exact = (samples[:, 0] == test.omega_star).all(1).mean()
+    positions = gen.layout.query_positions(test.s1, test.sg, test.ee1, test.eeg)
+    quick = gen.sample_positions(positions, 1, seed=0, steps=5)  # 5 of the 20 trained steps
+    quick_exact = (quick[:, 0] == test.omega_star).all(1).mean()
+    assert quick_exact >= 0.9, f"exact-match {quick_exact:.3f} with a 5-step respaced chain"
     mode = mode_baseline(data.omega_star)
     mode_exact = (test.omega_star == mode).all(1).mean()
     assert exact >= 0.9, f"generator exact-match {exact:.3f} on held-out queries"

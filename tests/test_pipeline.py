@@ -187,6 +187,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     for png in ("cost_time.png", "resolution_by_class.png", "tree.png"):
         assert (out / "eval" / "plots" / png).stat().st_size > 1000
     assert "Sanity" in text and "Headline" in text
+    assert "one sample of 10 respaced reverse steps of the 20 trained" in text  # how ω was drawn
 
 
 def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(built):

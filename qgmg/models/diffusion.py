@@ -72,6 +72,33 @@ def cosine_schedule(steps: int, s: float = 0.008, beta_max: float = 0.999) -> Sc
     return Schedule(*t64)
 
 
+def respace(sched: Schedule, steps: int) -> tuple[Schedule, torch.Tensor]:
+    """A reverse chain over ``steps`` of the T steps (Nichol & Dhariwal's respacing).
+
+    Keeps T, evenly spaced steps below it and (from 2 steps on) step 1. The kept steps' ᾱ are
+    the trained schedule's and the β that join them follow from those (β'_i = 1 -
+    ᾱ_{t_i}/ᾱ_{t_{i-1}}), so a model trained on all T steps samples from the same marginals in
+    fewer network calls. Returns the respaced schedule (row i-1 for reverse step i) and the
+    trained step t_i (steps,) int64 that the network sees at each; ``steps`` >= T (or 0) is the
+    whole chain, unchanged.
+    """
+    t_all = sched.steps
+    if int(steps) != steps or steps < 0:
+        raise ValueError(f"sampling steps must be an integer >= 0 (0 = all), got {steps!r}")
+    if steps == 0 or steps >= t_all:
+        return sched, torch.arange(1, t_all + 1, dtype=torch.int64)
+    kept = np.unique(np.round(np.linspace(t_all, 1, int(steps))).astype(np.int64))
+    alpha_bars = sched.alpha_bars.cpu().numpy()[kept - 1]
+    prev = np.concatenate([[1.0], alpha_bars[:-1]])
+    betas = 1.0 - alpha_bars / prev
+    post_var = (1.0 - prev) / (1.0 - alpha_bars) * betas
+    t64 = [
+        torch.tensor(a, dtype=torch.float64)
+        for a in (betas, 1.0 - betas, alpha_bars, prev, post_var)
+    ]
+    return Schedule(*t64), torch.from_numpy(kept)
+
+
 def schedule_from_config(cfg: C.GeneratorConfig) -> Schedule:
     """The cosine schedule named by a ``GeneratorConfig``."""
     return cosine_schedule(cfg.diffusion_steps, cfg.cosine_s, cfg.beta_max)

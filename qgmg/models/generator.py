@@ -21,7 +21,9 @@ from torch import nn
 from qgmg import config as C
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
 from qgmg.models.diffusion import (
+    Schedule,
     posterior_step,
+    respace,
     schedule_from_config,
     timestep_embedding,
     to_binary,
@@ -148,40 +150,63 @@ class ModelGenerator:
         """K, the length of the sampled ω."""
         return self.layout.n_segments
 
+    def chain(self, steps: int | None = None) -> tuple[Schedule, list[int]]:
+        """The reverse chain of ``steps`` respaced steps (None: ``generator.sample_steps`` of
+        this model's config; 0: all T): its schedule and the trained step of each (cached)."""
+        steps = self.cfg.generator.sample_steps if steps is None else int(steps)
+        if steps not in self._chains:
+            sched, trained = respace(self.schedule.to("cpu"), steps)
+            self._chains[steps] = (sched.to(self.device), trained.tolist())
+        return self._chains[steps]
+
     @torch.inference_mode()
-    def denoise(self, positions: np.ndarray, n: int, gen: torch.Generator) -> torch.Tensor:
-        """T reverse steps for n samples of each query (Q, 2V + 2, 3) at once: x_0 (Q, n, K)."""
+    def denoise(
+        self, positions: np.ndarray, n: int, gen: torch.Generator, steps: int | None = None
+    ) -> torch.Tensor:
+        """The reverse chain (``chain(steps)``) for n samples of each query (Q, 2V + 2, 3) at
+        once: x_0 (Q, n, K)."""
         if int(n) != n or n < 1:
             raise ValueError(f"the number of samples n must be an integer >= 1, got {n!r}")
         self.net.eval()
+        sched, trained = self.chain(steps)
         q, k = positions.shape[0], self.n_segments
-        batch = self.batches.build(positions, repeats=int(n))  # built once for all T steps
+        batch = self.batches.build(positions, repeats=int(n))  # built once for all steps
         rows = q * int(n)
         # Noise is drawn on the CPU so a seed gives the same samples on any device.
         x = torch.randn(rows, k, generator=gen).to(self.device)
-        for step in range(self.schedule.steps, 0, -1):
-            t = torch.full((rows,), step, dtype=torch.int64, device=self.device)
+        for i in range(len(trained), 0, -1):
+            t = torch.full((rows,), trained[i - 1], dtype=torch.int64, device=self.device)
             eps = self.net(x, t, batch)
             noise = torch.randn(rows, k, generator=gen).to(self.device)
-            x = posterior_step(self.schedule, x, t, eps, noise)
+            step = torch.full((rows,), i, dtype=torch.int64, device=self.device)
+            x = posterior_step(sched, x, step, eps, noise)
         return x.reshape(q, int(n), k)
 
     def sample_positions(
-        self, positions: np.ndarray, n: int, seed: int | None = None
+        self, positions: np.ndarray, n: int, seed: int | None = None, steps: int | None = None
     ) -> np.ndarray:
         """n thresholded ω samples (Q, n, K) int8 for each of Q queries, one flat batch.
 
-        ``positions`` are query node positions (Q, 2V + 2, 3) from ``layout.query_positions``.
+        ``positions`` are query node positions (Q, 2V + 2, 3) from ``layout.query_positions``;
+        ``steps`` as ``chain``.
         """
         gen = torch.Generator()
         if seed is None:
             gen.seed()
         else:
             gen.manual_seed(int(seed))
-        return to_binary(self.denoise(positions, n, gen))
+        return to_binary(self.denoise(positions, n, gen, steps))
 
     def sample(
-        self, s1: Any, sg: Any, n: int, *, ee1: Any = None, eeg: Any = None, seed: int | None = None
+        self,
+        s1: Any,
+        sg: Any,
+        n: int,
+        *,
+        ee1: Any = None,
+        eeg: Any = None,
+        seed: int | None = None,
+        steps: int | None = None,
     ) -> tuple[np.ndarray, float]:
         """n ω samples (n, K) int8 for one query and the seconds it took, graph building
         included (it is part of planning time). s1, sG: B=1 States, or (P, 3) clouds with the
@@ -192,7 +217,7 @@ class ModelGenerator:
             raise ValueError(
                 f"sample takes one query, got {positions.shape[0]} (use sample_positions)"
             )
-        omegas = self.sample_positions(positions, n, seed)
+        omegas = self.sample_positions(positions, n, seed, steps)
         return omegas[0], time.perf_counter() - start
 
     def plan_omega(
@@ -205,11 +230,12 @@ class ModelGenerator:
         ee1: Any = None,
         eeg: Any = None,
         seed: int | None = None,
+        steps: int | None = None,
     ) -> np.ndarray:
         """The ω (K,) int8 a planner uses for one query (arguments as ``sample``): the
         per-segment majority of ``votes`` samples, with the segments set in ``keep`` (K,) at full
         resolution."""
-        omegas, _s = self.sample(s1, sg, votes, ee1=ee1, eeg=eeg, seed=seed)
+        omegas, _s = self.sample(s1, sg, votes, ee1=ee1, eeg=eeg, seed=seed, steps=steps)
         return majority(omegas, keep)
 
     def to(self, device: torch.device | str) -> ModelGenerator:
@@ -219,6 +245,7 @@ class ModelGenerator:
         self.net.to(self.device)
         self.net.core.use_fused_kernels(self.inference and self.device.type == "cpu")
         self.schedule = schedule_from_config(self.cfg.generator).to(self.device)
+        self._chains: dict[int, tuple[Schedule, list[int]]] = {}
         self.batches = BatchBuilder(self.layout, self.scales, self.device)
         return self
 

@@ -34,6 +34,7 @@ RESUMABLE = (
     "generator.plot_every",
     "generator.votes",
     "generator.keep_contact",
+    "generator.sample_steps",
 )
 
 
