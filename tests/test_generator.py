@@ -197,7 +197,7 @@ def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
     scales = QueryScales.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
     gen = ModelGenerator.create(layout, scales, cfg)
     gen.net = _Oracle(to_signed(omega), gen.schedule)
-    for steps in (None, 10, 1):  # the whole chain, respaced, and x̂_0 in one step
+    for steps in (0, 10, 1):  # the whole chain, respaced, and x̂_0 in one step
         samples, seconds = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0, steps=steps)
         assert samples.dtype == np.int8 and samples.shape == (16, 8)
         assert (samples == omega).all() and seconds > 0
@@ -326,12 +326,10 @@ def test_generator_learns_which_segments_move(tree, trained):
     cfg, data, out, result = trained
     test = _multiclass(tree, 40, seed=1234)
     gen = result.model
-    samples = gen.sample_positions(
-        gen.layout.query_positions(test.s1, test.sg, test.ee1, test.eeg), 1, seed=0
-    )
-    exact = (samples[:, 0] == test.omega_star).all(1).mean()
     positions = gen.layout.query_positions(test.s1, test.sg, test.ee1, test.eeg)
-    quick = gen.sample_positions(positions, 1, seed=0, steps=5)  # 5 of the 20 trained steps
+    samples = gen.sample_positions(positions, 1, seed=0, steps=0)  # all 20 trained steps
+    exact = (samples[:, 0] == test.omega_star).all(1).mean()
+    quick = gen.sample_positions(positions, 1, seed=0, steps=5)  # 5 of them, respaced
     quick_exact = (quick[:, 0] == test.omega_star).all(1).mean()
     assert quick_exact >= 0.9, f"exact-match {quick_exact:.3f} with a 5-step respaced chain"
     mode = mode_baseline(data.omega_star)

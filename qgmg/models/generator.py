@@ -155,7 +155,7 @@ class ModelGenerator:
         this model's config; 0: all T): its schedule and the trained step of each (cached)."""
         steps = self.cfg.generator.sample_steps if steps is None else int(steps)
         if steps not in self._chains:
-            sched, trained = respace(self.schedule.to("cpu"), steps)
+            sched, trained = respace(self.schedule, steps)
             self._chains[steps] = (sched.to(self.device), trained.tolist())
         return self._chains[steps]
 
