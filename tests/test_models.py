@@ -311,6 +311,10 @@ def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
     # The caller's model is left as it was: float32, plain kernels, so it can still train.
     assert dyn.model is not model and next(model.net.parameters()).dtype == torch.float32
     assert all(m.linear is gnn.plain_linear for m in model.modules() if isinstance(m, gnn.MLP))
+    # In float32 the fused kernel does not pay (slower on small batches): plain kernels.
+    f32 = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
+    assert not f32.fused and not gnn.fused_linear_pays(torch.float32)
+    assert all(m.linear is gnn.plain_linear for m in f32.model.modules() if isinstance(m, gnn.MLP))
 
 
 def test_rollout_rejects_bad_input(tiny):

@@ -28,7 +28,7 @@ from qgmg.models.diffusion import (
     timestep_embedding,
     to_binary,
 )
-from qgmg.models.gnn import EncodeProcessDecode
+from qgmg.models.gnn import EncodeProcessDecode, fused_linear_pays
 from qgmg.models.query_graph import (
     EDGE_IN,
     EFFECTOR_FEATURES,
@@ -240,10 +240,13 @@ class ModelGenerator:
 
     def to(self, device: torch.device | str) -> ModelGenerator:
         """Move the network and the batch index tensors to ``device`` (returns self); an
-        inference generator on the CPU runs the fused linear kernels."""
+        inference generator on the CPU runs the fused linear kernels where they pay."""
         self.device = torch.device(device)
         self.net.to(self.device)
-        self.net.core.use_fused_kernels(self.inference and self.device.type == "cpu")
+        dtype = next(self.net.parameters()).dtype
+        self.net.core.use_fused_kernels(
+            self.inference and self.device.type == "cpu" and fused_linear_pays(dtype)
+        )
         self.schedule = schedule_from_config(self.cfg.generator).to(self.device)
         self._chains: dict[int, tuple[Schedule, list[int]]] = {}
         self.batches = BatchBuilder(self.layout, self.scales, self.device)

@@ -57,6 +57,14 @@ def fused_linear_available(dtype: torch.dtype = torch.float32) -> bool:
         return False
 
 
+def fused_linear_pays(dtype: torch.dtype) -> bool:
+    """Whether the fused kernel is worth choosing in ``dtype``: in bfloat16 it runs linear+ReLU
+    about 2x faster; in float32 (AVX2, 1 thread) it measured no faster on 9.5K-row edge batches
+    and 2x slower on the 300-row batches of coarse graphs (50 against 25 us), so a full
+    local-preset episode took 4.90 s fused and 4.31 s plain, a minimal one 0.92 and 0.76 s."""
+    return dtype == torch.bfloat16 and fused_linear_available(dtype)
+
+
 class MLP(nn.Module):
     """``layers`` fully connected layers, ReLU between, optional LayerNorm on the output.
 
