@@ -32,6 +32,11 @@ PLANNING_KEYS = (
     "generator.keep_contact",
     "generator.sample_steps",
     "plan.resample_omega",
+    # MPPI's budget: how hard the planner searches with the same models.
+    "plan.samples",
+    "plan.horizon",
+    "plan.iters_first",
+    "plan.iters_after",
 )
 
 

@@ -220,6 +220,19 @@ def test_batch_of_mixed_omegas_unbatches(setup):
     ng = batch.node_graph
     assert (ng[batch.mesh_senders] == ng[batch.mesh_receivers]).all()
     assert batch.effector.tolist() == (batch.node_offsets[1:] - 1).tolist()
+    # each graph's rows and edges are those of the graph batched alone, shifted to its offset
+    start, edge = 0, 0
+    for om in oms:
+        one = builder.batch([om])
+        n, e = one.n_nodes, len(one.mesh_senders)
+        for name in ("particles", "static", "rest", "free"):
+            torch.testing.assert_close(getattr(batch, name)[start : start + n], getattr(one, name))
+        torch.testing.assert_close(batch.mesh_rest[edge : edge + e], one.mesh_rest)
+        torch.testing.assert_close(batch.mesh_senders[edge : edge + e], one.mesh_senders + start)
+        d = one.rest[one.mesh_senders] - one.rest[one.mesh_receivers]
+        torch.testing.assert_close(one.mesh_rest, torch.cat([d, d.norm(dim=1, keepdim=True)], 1))
+        start, edge = start + n, edge + e
+    assert (start, edge) == (batch.n_nodes, len(batch.mesh_senders))
 
 
 def test_batched_state_builds_one_graph_per_env(setup):

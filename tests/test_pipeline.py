@@ -210,8 +210,9 @@ def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(bu
     with pytest.raises(SystemExit, match="generator.votes"):
         main(["--run", str(out), "--set", "model.latent=8"])
     sets = ["--set", "generator.votes=3", "--set", "generator.keep_contact=true"]
+    sets += ["--set", "plan.samples=4"]
     other = main(["--run", str(out), "--trajectories", "1", "--methods", "full,generator", *sets])
-    assert other["set"] == ["generator.votes=3", "generator.keep_contact=true"]
+    assert other["set"] == ["generator.votes=3", "generator.keep_contact=true", "plan.samples=4"]
     assert set(other["methods"]) == {"full", "generator"}
     assert np.isfinite(other["cost_gap"])
 

@@ -27,6 +27,7 @@ will bring); d_next is zero on mesh edges.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -89,6 +90,12 @@ class Topology:
         """Directed mesh edges."""
         return len(self.senders)
 
+    @functools.cached_property
+    def mesh_rest(self) -> np.ndarray:
+        """(E, 4) float32 rest displacement sender - receiver and its length, per mesh edge."""
+        d = self.rest[self.senders] - self.rest[self.receivers]
+        return np.concatenate([d, np.linalg.norm(d, axis=1, keepdims=True)], 1).astype(np.float32)
+
 
 @dataclass(eq=False)
 class GraphBatch:
@@ -136,31 +143,34 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
     """One flat batch of graphs of any ω and size (object rows then one effector row each)."""
     if not topos:
         raise ValueError("batch_topologies needs at least one topology")
-    sizes = np.array([t.n_vertices + 1 for t in topos], dtype=np.int64)
+    # One concatenation per field instead of a per-graph loop of fancy-index writes: a training
+    # minibatch is batched afresh every step (32 graphs: 1.19 -> 0.3 ms).
+    nv = np.array([t.n_vertices for t in topos], dtype=np.int64)
+    sizes = nv + 1
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     n = int(offsets[-1])
-    particles = np.full(n, -1, dtype=np.int64)
     node_graph = np.repeat(np.arange(len(topos)), sizes)
     effector = offsets[1:] - 1
+    obj = np.ones(n, dtype=bool)
+    obj[effector] = False
+    rows = np.flatnonzero(obj)  # object rows, graph by graph
+    particles = np.full(n, -1, dtype=np.int64)
+    particles[rows] = np.concatenate([t.particles for t in topos])
+    segment = np.concatenate([t.segment for t in topos])
+    pinned = np.concatenate([t.pinned for t in topos])
     static = np.zeros((n, n_segments + 1 + N_TYPES), dtype=np.float32)
-    rest = np.zeros((n, 3), dtype=np.float32)
-    free = np.zeros(n, dtype=bool)
-    senders, receivers = [], []
-    for g, t in enumerate(topos):
-        rows = np.arange(offsets[g], offsets[g] + t.n_vertices)
-        particles[rows] = t.particles
-        static[rows, t.segment] = 1.0
-        static[rows, n_segments] = t.collapsed
-        static[rows, n_segments + 1 + t.pinned.astype(np.int64)] = 1.0
-        rest[rows] = t.rest
-        free[rows] = ~t.pinned
-        senders.append(t.senders + offsets[g])
-        receivers.append(t.receivers + offsets[g])
+    static[rows, segment] = 1.0
+    static[rows, n_segments] = np.concatenate([t.collapsed for t in topos])
+    static[rows, n_segments + 1 + pinned.astype(np.int64)] = 1.0
     static[effector, n_segments + 3] = 1.0
-    s = np.concatenate(senders)
-    r = np.concatenate(receivers)
-    d_rest = rest[s] - rest[r]
-    mesh_rest = np.concatenate([d_rest, np.linalg.norm(d_rest, axis=1, keepdims=True)], 1)
+    rest = np.zeros((n, 3), dtype=np.float32)
+    rest[rows] = np.concatenate([t.rest for t in topos])
+    free = np.zeros(n, dtype=bool)
+    free[rows] = ~pinned
+    shift = np.repeat(offsets[:-1], [t.n_edges for t in topos])
+    s = np.concatenate([t.senders for t in topos]) + shift
+    r = np.concatenate([t.receivers for t in topos]) + shift
+    mesh_rest = np.concatenate([t.mesh_rest for t in topos])
     is_object = particles >= 0
     objects = np.flatnonzero(is_object)
     t_ = torch.from_numpy
@@ -179,7 +189,7 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
         rest=t_(rest),
         mesh_senders=t_(s.astype(np.int64)),
         mesh_receivers=t_(r.astype(np.int64)),
-        mesh_rest=t_(mesh_rest.astype(np.float32)),
+        mesh_rest=t_(mesh_rest),
     )
 
 
