@@ -532,7 +532,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.samples": 32,
         "plan.episode_steps": 20,
         # 4 + 4 x 2 MPPI iterations per episode instead of 5 + 4 x 3: 1.4x cheaper episodes for
-        # the demo's 178 stage-2 and 100 test queries (still ~31 min on 2 cores, see README).
+        # the demo's 196 stage-2 and 100 test queries (still ~25 min on 2 cores, see README).
         "plan.iters_first": 4,
         "plan.iters_after": 2,
         "plan.demo_push_steps": 16,
@@ -578,7 +578,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
         "generator.patience": 20,
         # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
-        # planning samples 10 of them, respaced (66 ms a sample instead of 320 ms; over 48 of
+        # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; over 48 of
         # the final demo's training queries, full-resolution segments 1.31 per sample against
         # 1.47 and per-segment frequencies within the 8-sample draws' own noise).
         "generator.diffusion_steps": 50,

@@ -145,8 +145,7 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
         raise ValueError("batch_topologies needs at least one topology")
     # One concatenation per field instead of a per-graph loop of fancy-index writes: a training
     # minibatch is batched afresh every step (32 graphs: 1.19 -> 0.3 ms).
-    nv = np.array([t.n_vertices for t in topos], dtype=np.int64)
-    sizes = nv + 1
+    sizes = np.array([t.n_vertices + 1 for t in topos], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     n = int(offsets[-1])
     node_graph = np.repeat(np.arange(len(topos)), sizes)
