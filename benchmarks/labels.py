@@ -1,6 +1,6 @@
 """A label audit: do a finished run's stage-2 labels mean what they say?
 
-    python -m benchmarks.labels --run runs/demo [--queries 30] [--seeds 2] [--json]
+    python -m benchmarks.labels --run runs/demo [--queries 60] [--seeds 2] [--json]
 
 On at least ``--queries`` feasible training queries it re-runs the label omega* and full
 resolution 1^K with fresh MPPI seeds (``--seeds`` each) that stage 2 never used, and prints:
@@ -51,7 +51,9 @@ def class_ratio(omegas: list[list[int]], classes: list[list[int]]) -> float:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with stage-2 labels and models")
-    ap.add_argument("--queries", type=int, default=30, help="training queries re-run (at least)")
+    # 60 by default: at 30 queries x 2 seeds the interval is about +-4.5 mm, and two demo runs
+    # that differed only in floating-point rounding gave mean regrets 1.6 mm apart.
+    ap.add_argument("--queries", type=int, default=60, help="training queries re-run (at least)")
     ap.add_argument("--seeds", type=int, default=2, help="fresh MPPI seeds per omega")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (one CPU each)")
     ap.add_argument("--json", action="store_true", help="print one JSON line")
