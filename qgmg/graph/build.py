@@ -150,28 +150,26 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
     n = int(offsets[-1])
     node_graph = np.repeat(np.arange(len(topos)), sizes)
     effector = offsets[1:] - 1
-    obj = np.ones(n, dtype=bool)
-    obj[effector] = False
-    rows = np.flatnonzero(obj)  # object rows, graph by graph
+    is_object = np.ones(n, dtype=bool)
+    is_object[effector] = False
+    objects = np.flatnonzero(is_object)  # object rows, graph by graph
     particles = np.full(n, -1, dtype=np.int64)
-    particles[rows] = np.concatenate([t.particles for t in topos])
+    particles[objects] = np.concatenate([t.particles for t in topos])
     segment = np.concatenate([t.segment for t in topos])
     pinned = np.concatenate([t.pinned for t in topos])
     static = np.zeros((n, n_segments + 1 + N_TYPES), dtype=np.float32)
-    static[rows, segment] = 1.0
-    static[rows, n_segments] = np.concatenate([t.collapsed for t in topos])
-    static[rows, n_segments + 1 + pinned.astype(np.int64)] = 1.0
+    static[objects, segment] = 1.0
+    static[objects, n_segments] = np.concatenate([t.collapsed for t in topos])
+    static[objects, n_segments + 1 + pinned.astype(np.int64)] = 1.0
     static[effector, n_segments + 3] = 1.0
     rest = np.zeros((n, 3), dtype=np.float32)
-    rest[rows] = np.concatenate([t.rest for t in topos])
+    rest[objects] = np.concatenate([t.rest for t in topos])
     free = np.zeros(n, dtype=bool)
-    free[rows] = ~pinned
+    free[objects] = ~pinned
     shift = np.repeat(offsets[:-1], [t.n_edges for t in topos])
     s = np.concatenate([t.senders for t in topos]) + shift
     r = np.concatenate([t.receivers for t in topos]) + shift
     mesh_rest = np.concatenate([t.mesh_rest for t in topos])
-    is_object = particles >= 0
-    objects = np.flatnonzero(is_object)
     t_ = torch.from_numpy
     return GraphBatch(
         n_graphs=len(topos),
@@ -179,15 +177,15 @@ def batch_topologies(topos: list[Topology], n_segments: int) -> GraphBatch:
         node_offsets=offsets,
         particles=t_(particles),
         node_graph=t_(node_graph),
-        effector=t_(effector.astype(np.int64)),
-        objects=t_(objects.astype(np.int64)),
+        effector=t_(effector),
+        objects=t_(objects),
         obj_graph=t_(node_graph[objects]),
         free=t_(free),
         is_object=t_(is_object),
         static=t_(static),
         rest=t_(rest),
-        mesh_senders=t_(s.astype(np.int64)),
-        mesh_receivers=t_(r.astype(np.int64)),
+        mesh_senders=t_(s),
+        mesh_receivers=t_(r),
         mesh_rest=t_(mesh_rest),
     )
 

@@ -38,7 +38,7 @@ from qgmg.graph import (
 )
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
 from qgmg.models.dynamics_interface import Rollout, check_actions, check_omega_rollout
-from qgmg.models.gnn import EncodeProcessDecode, fused_linear_pays
+from qgmg.models.gnn import EncodeProcessDecode
 from qgmg.models.interaction_data import LAYOUT_VERSION
 
 
@@ -316,9 +316,8 @@ class GNNDynamics:
         # An inference copy, its kernels chosen once: fused oneDNN linear layers on the CPU
         # where they pay (bfloat16).
         self.model = model.inference_copy(self.bf16).to(self.device)
-        dtype = torch.bfloat16 if self.bf16 else torch.float32
         self.fused = self.model.net.use_fused_kernels(
-            self.device.type == "cpu" and fused_linear_pays(dtype)
+            self.device.type == "cpu", only_where_faster=True
         )
         if sim_cfg.velocity_history != model.history:
             raise ValueError(

@@ -28,7 +28,7 @@ from qgmg.models.diffusion import (
     timestep_embedding,
     to_binary,
 )
-from qgmg.models.gnn import EncodeProcessDecode, fused_linear_pays
+from qgmg.models.gnn import EncodeProcessDecode
 from qgmg.models.query_graph import (
     EDGE_IN,
     EFFECTOR_FEATURES,
@@ -243,9 +243,8 @@ class ModelGenerator:
         inference generator on the CPU runs the fused linear kernels where they pay."""
         self.device = torch.device(device)
         self.net.to(self.device)
-        dtype = next(self.net.parameters()).dtype
         self.net.core.use_fused_kernels(
-            self.inference and self.device.type == "cpu" and fused_linear_pays(dtype)
+            self.inference and self.device.type == "cpu", only_where_faster=True
         )
         self.schedule = schedule_from_config(self.cfg.generator).to(self.device)
         self._chains: dict[int, tuple[Schedule, list[int]]] = {}

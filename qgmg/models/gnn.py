@@ -365,11 +365,14 @@ class EncodeProcessDecode(nn.Module):
             h, e, g = step(h, e, g, w)
         return self.decoder(h)
 
-    def use_fused_kernels(self, on: bool = True) -> bool:
+    def use_fused_kernels(self, on: bool = True, only_where_faster: bool = False) -> bool:
         """Choose the hidden layers' kernel once: oneDNN's fused linear where ``on`` and this
         torch build and CPU have it for the weights' dtype (CPU inference only: no backward),
-        else the plain one. Returns whether the fused kernel is now in use."""
-        fused = bool(on) and fused_linear_available(next(self.parameters()).dtype)
+        and, with ``only_where_faster``, where it also pays (``fused_linear_pays``); else the
+        plain one. Returns whether the fused kernel is now in use."""
+        dtype = next(self.parameters()).dtype
+        pick = fused_linear_pays if only_where_faster else fused_linear_available
+        fused = bool(on) and pick(dtype)
         for m in self.modules():
             if isinstance(m, MLP):
                 m.linear = fused_linear if fused else plain_linear
