@@ -298,7 +298,7 @@ def test_model_bf16_means_bf16_only_where_the_cpu_runs_it_natively(tiny, monkeyp
     assert not dynamics.GNNDynamics(model_off, res, off.sim, tree, device="cpu").bf16
 
 
-def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
+def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny, monkeypatch):
     from qgmg.models import gnn
     from qgmg.models.dynamics import GNNDynamics
 
@@ -311,10 +311,33 @@ def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny):
     # The caller's model is left as it was: float32, plain kernels, so it can still train.
     assert dyn.model is not model and next(model.net.parameters()).dtype == torch.float32
     assert all(m.linear is gnn.plain_linear for m in model.modules() if isinstance(m, gnn.MLP))
-    # In float32 the fused kernel does not pay (slower on small batches): plain kernels.
-    f32 = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
-    assert not f32.fused and not gnn.fused_linear_pays(torch.float32)
-    assert all(m.linear is gnn.plain_linear for m in f32.model.modules() if isinstance(m, gnn.MLP))
+    # In float32 the fused kernel pays with AVX-512 only, on large batches only (sized_linear);
+    # on AVX2 it is slower on small batches and no faster on large ones.
+    for flags, kernel in (({"avx2", "fma"}, gnn.plain_linear), ({"avx512f"}, gnn.sized_linear)):
+        monkeypatch.setattr(gnn, "cpu_flags", lambda flags=flags: frozenset(flags))
+        if not gnn.fused_linear_available(torch.float32):
+            kernel = gnn.plain_linear
+        f32 = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
+        assert f32.fused is (kernel is not gnn.plain_linear)
+        assert gnn.fastest_linear(torch.float32) is kernel
+        assert all(m.linear is kernel for m in f32.model.modules() if isinstance(m, gnn.MLP))
+
+
+def test_sized_kernel_agrees_with_the_plain_one_below_and_above_its_threshold():
+    from qgmg.models import gnn
+
+    if not gnn.fused_linear_available(torch.float32):
+        pytest.skip("this torch build has no oneDNN fused linear")
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(16, 8)
+    for rows in (3, gnn._FUSED_F32_MIN_ROWS - 1, gnn._FUSED_F32_MIN_ROWS, 3000):
+        x = torch.randn(rows, 16)
+        for relu in (True, False):
+            with torch.no_grad():
+                got = gnn.sized_linear(x, lin, relu)
+                want = gnn.plain_linear(x, lin, relu)
+            assert got.shape == (rows, 8)
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_rollout_rejects_bad_input(tiny):

@@ -10,7 +10,6 @@ stage 1 the graphs of N omegas, of different sizes, stacked into one flat batch.
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import math
 from collections.abc import Sequence
@@ -38,7 +37,7 @@ from qgmg.graph import (
 )
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
 from qgmg.models.dynamics_interface import Rollout, check_actions, check_omega_rollout
-from qgmg.models.gnn import EncodeProcessDecode
+from qgmg.models.gnn import EncodeProcessDecode, cpu_flags
 from qgmg.models.interaction_data import LAYOUT_VERSION
 
 
@@ -271,16 +270,6 @@ def step(
 
 # Flat batches a GNNDynamics keeps: a few per omega mix of the episodes it is planning now.
 _MIXED_CACHE = 64
-
-
-@functools.cache
-def cpu_flags() -> frozenset[str]:
-    """This machine's CPU feature flags (Linux /proc/cpuinfo; empty where it cannot be read)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return frozenset(next((ln for ln in fh if ln.startswith("flags")), "").split()[2:])
-    except OSError:
-        return frozenset()
 
 
 def native_bf16(device: torch.device) -> bool:

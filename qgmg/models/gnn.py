@@ -8,7 +8,8 @@ the global).
 
 Hidden layers run ``plain_linear`` (``nn.Linear`` then ReLU), which trains. A network built for
 CPU inference can switch them, once, to ``fused_linear``: oneDNN's linear+bias+ReLU in one call
-(``EncodeProcessDecode.use_fused_kernels``); it has no backward, so only inference copies use it.
+(``EncodeProcessDecode.use_fused_kernels``, ``fastest_linear``); it has no backward, so only
+inference copies use it.
 """
 
 from __future__ import annotations
@@ -57,12 +58,45 @@ def fused_linear_available(dtype: torch.dtype = torch.float32) -> bool:
         return False
 
 
-def fused_linear_pays(dtype: torch.dtype) -> bool:
-    """Whether the fused kernel is worth choosing in ``dtype``: in bfloat16 it runs linear+ReLU
-    about 2x faster; in float32 (AVX2, 1 thread) it measured no faster on 9.5K-row edge batches
-    and 2x slower on the 300-row batches of coarse graphs (50 against 25 us), so a full
-    local-preset episode took 4.90 s fused and 4.31 s plain, a minimal one 0.92 and 0.76 s."""
-    return dtype == torch.bfloat16 and fused_linear_available(dtype)
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """This machine's CPU feature flags (Linux /proc/cpuinfo; empty where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return frozenset(next((ln for ln in fh if ln.startswith("flags")), "").split()[2:])
+    except OSError:
+        return frozenset()
+
+
+# Rows below which float32's fused call loses to the plain one: it costs ~20 us whatever the
+# size (AVX-512, 1 thread: 64 rows 24 against 9 us, 512 rows 35 against 34, 1458 rows 64 against
+# 90, 8000 rows 223 against 475).
+_FUSED_F32_MIN_ROWS = 1024
+
+
+def sized_linear(x: torch.Tensor, lin: nn.Linear, relu: bool) -> torch.Tensor:
+    """``fused_linear`` on batches large enough for it to pay, ``plain_linear`` below (the two
+    agree to rounding): the float32 kernel of AVX-512 CPUs."""
+    if x.shape[0] >= _FUSED_F32_MIN_ROWS:
+        return fused_linear(x, lin, relu)
+    return plain_linear(x, lin, relu)
+
+
+def fastest_linear(dtype: torch.dtype) -> Linear:
+    """The hidden layers' fastest CPU inference kernel in ``dtype`` on this machine.
+
+    In bfloat16 the fused call runs linear+ReLU about 2x faster at every size. In float32 it pays
+    only with AVX-512, and only on large batches (``sized_linear``): there (Zen 5, 1 thread) a
+    full local-preset episode took 3.2 s against 4.1 s plain, while a generator sample, on
+    ~1.5K-row graphs, took 27-32 ms fused against 24 ms plain. On an AVX2 CPU it was no faster on
+    9.5K-row batches and 2x slower on the 300-row ones of coarse graphs (a full episode 4.90 s
+    fused against 4.31 s plain, a minimal one 0.92 against 0.76 s).
+    """
+    if not fused_linear_available(dtype):
+        return plain_linear
+    if dtype == torch.bfloat16:
+        return fused_linear
+    return sized_linear if "avx512f" in cpu_flags() else plain_linear
 
 
 class MLP(nn.Module):
@@ -113,16 +147,17 @@ class MLP(nn.Module):
         parts = [p if isinstance(p, tuple) else (p, None) for p in parts]
         gathered = [i for i in self.order if parts[i][1] is not None]
         y = None
+        first = list(self.first)
         if len(gathered) >= 2:
-            tables = [self.first[i](parts[i][0]) for i in gathered]
+            tables = [first[i](parts[i][0]) for i in gathered]
             if bag is None:
                 bag = gather_bag([parts[i][1] for i in gathered], [len(t) for t in tables])
             y = bag.sum(torch.cat(tables))
         elif gathered:
             i = gathered[0]
-            y = self.first[i](parts[i][0]).index_select(0, parts[i][1])
+            y = first[i](parts[i][0]).index_select(0, parts[i][1])
         for i in self.order[len(gathered) :]:
-            x, lin = parts[i][0], self.first[i]
+            x, lin = parts[i][0], first[i]
             if y is None:
                 y = lin(x)
             else:
@@ -130,9 +165,11 @@ class MLP(nn.Module):
                 y = y.addmm_(x.to(y.dtype), lin.weight.t().to(y.dtype))
         if self.hidden:
             y = torch.relu_(y)
-            for lin in self.hidden[:-1]:
+            # Unpacked, not sliced: a ModuleList slice builds a new ModuleList on every call.
+            *body, last = self.hidden
+            for lin in body:
                 y = self.linear(y, lin, True)
-            y = self.linear(y, self.hidden[-1], False)
+            y = self.linear(y, last, False)
         return self.norm(y) if self.norm is not None else y
 
 
@@ -368,15 +405,19 @@ class EncodeProcessDecode(nn.Module):
     def use_fused_kernels(self, on: bool = True, only_where_faster: bool = False) -> bool:
         """Choose the hidden layers' kernel once: oneDNN's fused linear where ``on`` and this
         torch build and CPU have it for the weights' dtype (CPU inference only: no backward),
-        and, with ``only_where_faster``, where it also pays (``fused_linear_pays``); else the
-        plain one. Returns whether the fused kernel is now in use."""
+        and, with ``only_where_faster``, where and when it pays (``fastest_linear``); else the
+        plain one. Returns whether the fused kernel is now in use (on some batches or all)."""
         dtype = next(self.parameters()).dtype
-        pick = fused_linear_pays if only_where_faster else fused_linear_available
-        fused = bool(on) and pick(dtype)
+        if not on:
+            kernel = plain_linear
+        elif only_where_faster:
+            kernel = fastest_linear(dtype)
+        else:
+            kernel = fused_linear if fused_linear_available(dtype) else plain_linear
         for m in self.modules():
             if isinstance(m, MLP):
-                m.linear = fused_linear if fused else plain_linear
-        return fused
+                m.linear = kernel
+        return kernel is not plain_linear
 
     def flops(self, n_nodes: int, n_edges: int, n_graphs: int = 1) -> int:
         """Multiply-add FLOPs (2 per MAC) of the matmuls of one forward, for throughput figures."""
