@@ -354,6 +354,12 @@ class Stage1Config:
     # Graphs per forward in the population rollout; 0 = the whole population as one flat batch
     # (a generation's distinct omegas are at most popsize graphs, smaller than most chunks).
     batch_graphs: int = num(0, 0, 100_000)
+    # Roll the population in bfloat16 where planning does (model.bf16). Off: stage 1 ranks
+    # resolutions by small differences in open-loop accuracy, and bf16's rounding swamps them.
+    # On 40 labelled queries of a local demo run (Zen 5, AVX512-BF16) bf16 priors matched the
+    # float32 ones in 5%, kept 4.0 segments against 2.8, and their segments in the query's
+    # class were at full resolution 1.41x as often as the others, against 2.41x in float32.
+    bf16: bool = False
 
 
 @dataclass(frozen=True)

@@ -78,15 +78,23 @@ class Worker:
                 self._models[name] = (stamp, loader(path))
         return self._models[name][1]
 
-    def dynamics(self):
-        """The trained GNN behind the planner's Dynamics interface."""
+    def dynamics(self, bf16: bool | None = None):
+        """The trained GNN behind the planner's Dynamics interface; ``bf16`` as
+        ``GNNDynamics`` takes it (None: ``model.bf16`` where the hardware runs it natively)."""
         from qgmg.models.dynamics import GNNDynamics, load_dynamics
 
         def load(path: Path):
             model, _cfg, _meta = load_dynamics(path)
-            return GNNDynamics(model, self.resolution, self.cfg.sim, self.tree, device=self.device)
+            return GNNDynamics(
+                model, self.resolution, self.cfg.sim, self.tree, device=self.device, bf16=bf16
+            )
 
-        return self._load("dynamics", DYNAMICS_CKPT, load)
+        return self._load(f"dynamics bf16={bf16}", DYNAMICS_CKPT, load)
+
+    def stage1_dynamics(self):
+        """Stage 1's GNN: float32 unless ``stage1.bf16`` asks for planning's precision (bf16
+        rounding swamps the accuracy differences stage 1 ranks resolutions by: see that key)."""
+        return self.dynamics(None if self.cfg.stage1.bf16 else False)
 
     def generator(self):
         """The trained diffusion model generator."""
@@ -178,7 +186,7 @@ class Worker:
 
             keep = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
         seed = seeds.derive(self.run.seed, "stage1", qid)
-        res = stage1(query, self.dynamics(), self.cfg, seed, keep)
+        res = stage1(query, self.stage1_dynamics(), self.cfg, seed, keep)
         self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
         return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
 

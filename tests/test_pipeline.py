@@ -64,6 +64,25 @@ def built(tmp_path_factory):
     os.environ.pop("QGMG_FAULT_DIR", None)
 
 
+def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypatch):
+    import copy
+
+    import torch
+
+    from qgmg import workers
+    from qgmg.models import dynamics
+
+    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx512_bf16"}))
+    config = built.ctx.run.config
+    w = workers.Worker(config, str(built.out), threads=torch.get_num_threads())
+    assert w.dynamics().bf16 and not w.stage1_dynamics().bf16
+    assert w.dynamics() is w.dynamics()  # each precision loaded once per worker
+    on = copy.deepcopy(config)
+    on["stage1"]["bf16"] = True
+    w_on = workers.Worker(on, str(built.out), threads=torch.get_num_threads())
+    assert w_on.stage1_dynamics().bf16
+
+
 def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     from qgmg.queries import sample_queries
     from qgmg.sim.tree import make_tree
