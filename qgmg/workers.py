@@ -93,8 +93,10 @@ class Worker:
 
     def stage1_dynamics(self):
         """Stage 1's GNN: float32 unless ``stage1.bf16`` asks for planning's precision (bf16
-        rounding swamps the accuracy differences stage 1 ranks resolutions by: see that key)."""
-        return self.dynamics(None if self.cfg.stage1.bf16 else False)
+        rounding swamps the accuracy differences stage 1 ranks resolutions by: see that key).
+        Where planning runs float32 anyway, it is planning's own copy."""
+        planning = self.dynamics()
+        return planning if self.cfg.stage1.bf16 or not planning.bf16 else self.dynamics(False)
 
     def generator(self):
         """The trained diffusion model generator."""

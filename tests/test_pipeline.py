@@ -72,8 +72,11 @@ def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypat
     from qgmg import workers
     from qgmg.models import dynamics
 
-    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx512_bf16"}))
     config = built.ctx.run.config
+    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx2"}))
+    w = workers.Worker(config, str(built.out), threads=torch.get_num_threads())
+    assert w.stage1_dynamics() is w.dynamics() and not w.dynamics().bf16  # one float32 copy
+    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx512_bf16"}))
     w = workers.Worker(config, str(built.out), threads=torch.get_num_threads())
     assert w.dynamics().bf16 and not w.stage1_dynamics().bf16
     assert w.dynamics() is w.dynamics()  # each precision loaded once per worker
