@@ -79,9 +79,11 @@ class Worker:
         return self._models[name][1]
 
     def dynamics(self, bf16: bool | None = None):
-        """The trained GNN behind the planner's Dynamics interface; ``bf16`` as
-        ``GNNDynamics`` takes it (None: ``model.bf16`` where the hardware runs it natively)."""
-        from qgmg.models.dynamics import GNNDynamics, load_dynamics
+        """The trained GNN behind the planner's Dynamics interface, one copy per precision
+        (``bf16`` as ``resolve_bf16`` takes it: None is ``model.bf16`` where native)."""
+        from qgmg.models.dynamics import GNNDynamics, load_dynamics, resolve_bf16
+
+        bf16 = resolve_bf16(bf16, self.cfg.model, self.device)
 
         def load(path: Path):
             model, _cfg, _meta = load_dynamics(path)
@@ -95,8 +97,7 @@ class Worker:
         """Stage 1's GNN: float32 unless ``stage1.bf16`` asks for planning's precision (bf16
         rounding swamps the accuracy differences stage 1 ranks resolutions by: see that key).
         Where planning runs float32 anyway, it is planning's own copy."""
-        planning = self.dynamics()
-        return planning if self.cfg.stage1.bf16 or not planning.bf16 else self.dynamics(False)
+        return self.dynamics(None if self.cfg.stage1.bf16 else False)
 
     def generator(self):
         """The trained diffusion model generator."""

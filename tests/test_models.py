@@ -326,11 +326,14 @@ def test_gnn_dynamics_chooses_its_kernels_once_on_its_own_copy(tiny, monkeypatch
 def test_sized_kernel_agrees_with_the_plain_one_below_and_above_its_threshold():
     from qgmg.models import gnn
 
-    if not gnn.fused_linear_available(torch.float32):
-        pytest.skip("this torch build has no oneDNN fused linear")
     torch.manual_seed(0)
     lin = torch.nn.Linear(16, 8)
-    for rows in (3, gnn._FUSED_F32_MIN_ROWS - 1, gnn._FUSED_F32_MIN_ROWS, 3000):
+    rows_tried = [3, gnn._FUSED_F32_MIN_ROWS - 1]
+    if gnn.fused_linear_available(torch.float32):
+        rows_tried += [gnn._FUSED_F32_MIN_ROWS, 3000]
+    else:  # a torch build without oneDNN's fused linear never gets the sized kernel
+        assert gnn.fastest_linear(torch.float32) is gnn.plain_linear
+    for rows in rows_tried:
         x = torch.randn(rows, 16)
         for relu in (True, False):
             with torch.no_grad():

@@ -281,6 +281,14 @@ def native_bf16(device: torch.device) -> bool:
     return device.type == "cpu" and bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
 
 
+def resolve_bf16(bf16: bool | None, model_cfg: ModelConfig, device: str | torch.device) -> bool:
+    """The rollout precision: an explicit ``bf16`` as given (the bf16 benchmarks compare both);
+    None: ``model.bf16`` where the hardware runs bfloat16 natively, float32 elsewhere."""
+    if bf16 is None:
+        return bool(model_cfg.bf16 and native_bf16(torch.device(device)))
+    return bool(bf16)
+
+
 class GNNDynamics:
     """The learned dynamics behind the Dynamics interface (``rollout``, ``rollout_omegas``)."""
 
@@ -297,13 +305,9 @@ class GNNDynamics:
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
-        # model.bf16 asks for bfloat16 where the hardware runs it natively, float32 elsewhere;
-        # an explicit bf16 argument is obeyed as given (the bf16 benchmarks compare both).
-        if bf16 is None:
-            bf16 = model.model_cfg.bf16 and native_bf16(self.device)
-        self.bf16 = bool(bf16)
+        self.bf16 = resolve_bf16(bf16, model.model_cfg, self.device)
         # An inference copy, its kernels chosen once: fused oneDNN linear layers on the CPU
-        # where they pay (bfloat16).
+        # where they pay (``fastest_linear``).
         self.model = model.inference_copy(self.bf16).to(self.device)
         self.fused = self.model.net.use_fused_kernels(
             self.device.type == "cpu", only_where_faster=True
