@@ -416,6 +416,9 @@ class GeneratorConfig:
     effector_k: int = num(8, 1, 4096)
     lr: float = num(1e-4, 1e-7, 1.0)
     grad_clip: float = num(1.0, 0.0, 1e6)  # global gradient-norm clip; 0 = off
+    # Validate, keep and sample the exponential moving average of the weights, this decay per
+    # optimiser step (``training.WeightAverage``); 0 = the last step's weights, as the paper.
+    ema_decay: float = num(0.0, 0.0, 0.9999)
     max_epochs: int = num(200, 1, 100_000)
     patience: int = num(10, 1, 1000)  # epochs without a new best validation loss before stopping
     val_repeats: int = num(4, 1, 1000)  # fixed (t, ε) draws per held-out query in the val loss
@@ -583,6 +586,12 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.max_epochs": 150,
         "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
         "generator.patience": 20,
+        # Keep and sample the weights' moving average: on one demo run's 159 labels the last
+        # step's weights swung between epochs from 2.8 full segments per sample (best epoch) to
+        # 1.2 (last), against the labels' 1.7; the average gave 1.6 and a lower validation loss
+        # (0.144 against 0.155), and on 95 fresh queries planning 2.03x faster than full
+        # instead of 1.75x, at +0.1 mm against -0.9 mm.
+        "generator.ema_decay": 0.99,
         # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
         # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; over 48 of
         # the final demo's training queries, full-resolution segments 1.31 per sample against

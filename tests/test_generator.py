@@ -439,8 +439,12 @@ def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained
         train_generator(data, tree, cfg, old, progress=False)
 
 
-def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
-    cfg3 = C.preset("tiny", {"generator.max_epochs": 3, "generator.plot_every": 100})
+@pytest.mark.parametrize("ema", [0.0, 0.9])
+def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path, ema):
+    # With a weight average the checkpoint holds the average and the task state the weights
+    # being trained: a resume must take up both.
+    over = {"generator.max_epochs": 3, "generator.plot_every": 100, "generator.ema_decay": ema}
+    cfg3 = C.preset("tiny", over)
     cfg2 = C.override(cfg3, {"generator.max_epochs": 2})
     data = _multiclass(tree, 24, seed=5)
     straight = train_generator(data, layout, cfg3, tmp_path / "a", progress=False)
@@ -453,6 +457,28 @@ def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path):
         assert h_a["val_loss"] == pytest.approx(h_b["val_loss"], rel=1e-6)
     again = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
     assert len(again.history) == 3  # nothing left to do: no new epoch
+
+
+def test_the_kept_generator_is_the_weight_average(tree, layout, tmp_path):
+    from qgmg.models.checkpoint import read_checkpoint
+    from qgmg.models.generator import GENERATOR_FORMAT
+
+    cfg = C.preset("tiny", {"generator.max_epochs": 2, "generator.ema_decay": 0.9})
+    data = _multiclass(tree, 24, seed=5)
+    result = train_generator(data, layout, cfg, tmp_path, progress=False)
+    last = read_checkpoint(tmp_path / "last.pt", GENERATOR_FORMAT, resume=True)
+    trained = last["resume"]["task"]["weights"]
+    kept = list(ModelGenerator.load(tmp_path / "last.pt").net.parameters())
+    # one update per optimiser step
+    per_epoch = math.ceil(result.metrics["n_train"] / cfg.generator.batch)
+    assert last["resume"]["task"]["average_steps"] == 2 * per_epoch
+    # The average trails the weights being trained, and is what the checkpoint holds.
+    assert any(not torch.equal(k, w) for k, w in zip(kept, trained, strict=True))
+    # Off, the checkpoint is the last step's weights and nothing extra is stored.
+    no_average = C.override(cfg, {"generator.ema_decay": 0.0})
+    off = train_generator(data, layout, no_average, tmp_path / "off", progress=False)
+    blob = read_checkpoint(tmp_path / "off" / "last.pt", GENERATOR_FORMAT, resume=True)
+    assert "weights" not in blob["resume"]["task"] and off.epochs == 2
 
 
 def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):

@@ -222,6 +222,9 @@ class DynamicsTask:
             samples = self.train_samples[pick]
             yield self.loss(samples, rng), len(samples)
 
+    def after_step(self) -> None:
+        """Nothing: the dynamics model keeps its last weights."""
+
     def validate(self) -> float:
         """Mean loss over the held-out samples (no noise); NaN if nothing is held out."""
         if len(self.val_samples) == 0:

@@ -13,6 +13,7 @@ import json
 import math
 import zlib
 from collections.abc import Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from qgmg import config as C
 from qgmg.models.diffusion import Schedule, q_sample, to_signed
 from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
 from qgmg.models.query_graph import QueryLayout, QueryScales
-from qgmg.models.training import LoopSpec, TrainResult, fit, resolve_device
+from qgmg.models.training import LoopSpec, TrainResult, WeightAverage, fit, resolve_device
 
 # Config keys a resume may change: how long to train, and how planning uses the samples (they
 # do not shape the model or its training draws).
@@ -156,6 +157,16 @@ class GeneratorTask:
         self.gen = ModelGenerator.create(layout, scales, cfg, device, seed=cfg.seed)
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self._use_split(train_idx, val_idx)
+        self._average()
+
+    def _average(self, steps: int = 0) -> None:
+        """A weight average of the current network (``generator.ema_decay``; none at 0)."""
+        decay = self.cfg.generator.ema_decay
+        self.average = WeightAverage(self.gen.net, decay, steps) if decay > 0 else None
+
+    def _averaged(self):
+        """A block in which the network holds the weights that are validated and kept."""
+        return self.average.swapped() if self.average is not None else nullcontext()
 
     def _use_split(self, train_idx: np.ndarray, val_idx: np.ndarray) -> None:
         """Fix the split and the validation draws (the same every epoch and after a resume)."""
@@ -199,11 +210,21 @@ class GeneratorTask:
             )
             yield loss, len(rows)
 
+    def after_step(self) -> None:
+        """Update the weight average, if there is one."""
+        if self.average is not None:
+            self.average.update()
+
     @torch.no_grad()
     def validate(self) -> float:
-        """Mean loss over the held-out queries, each with ``val_repeats`` fixed (t, ε) draws."""
+        """Mean loss over the held-out queries, each with ``val_repeats`` fixed (t, ε) draws, of
+        the weights that would be kept (the average, with ``generator.ema_decay``)."""
         if len(self.val_idx) == 0:
             return math.nan
+        with self._averaged():
+            return self._validate()
+
+    def _validate(self) -> float:
         gen, repeats = self.gen, self.cfg.generator.val_repeats
         t_all, eps_all = self.val_draws
         total, count = 0.0, 0
@@ -225,16 +246,23 @@ class GeneratorTask:
         return self._fingerprint
 
     def save(self, path: Path, meta: dict[str, Any], resume: dict[str, Any] | None) -> None:
-        """A generator checkpoint of the current weights."""
-        self.gen.save(path, meta, resume)
+        """A generator checkpoint of the weights it samples with: the average where there is
+        one (a resume's own weights are in ``state``)."""
+        with self._averaged():
+            self.gen.save(path, meta, resume)
 
     def state(self) -> dict[str, Any]:
-        """The random generator of the batches' draws and the split."""
-        return {
+        """The random generator of the batches' draws, the split and, with a weight average,
+        the weights being trained and the average's step count."""
+        out = {
             "rng": self.rng.get_state(),
             "train_idx": torch.from_numpy(self.train_idx),
             "val_idx": torch.from_numpy(self.val_idx),
         }
+        if self.average is not None:
+            out["weights"] = [p.detach().clone() for p in self.gen.net.parameters()]
+            out["average_steps"] = self.average.steps
+        return out
 
     def restore(self, blob: dict[str, Any]) -> None:
         """The stored weights, input scales, split and draws: authoritative for a resume."""
@@ -250,6 +278,13 @@ class GeneratorTask:
         st = blob["resume"]["task"]
         self.rng.set_state(st["rng"])
         self._use_split(st["train_idx"].numpy(), st["val_idx"].numpy())
+        # The checkpoint's weights are the average (what samples); training goes on from its
+        # own weights, kept beside it.
+        self._average(int(st.get("average_steps", 0)))
+        if self.average is not None and "weights" in st:
+            with torch.no_grad():
+                for p, w in zip(self.gen.net.parameters(), st["weights"], strict=True):
+                    p.copy_(w)
 
     def load_best(self, path: Path) -> ModelGenerator:
         """The best checkpoint's generator, on the device."""

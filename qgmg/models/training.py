@@ -4,7 +4,8 @@ A model's trainer is a ``Task``: it owns the data, the network, its own random d
 batch's loss is; ``fit`` owns everything else, the same way for every model:
 
 - Adam (fused where the device has the kernel) over ``task.module``'s parameters, the learning
-  rate of each epoch from ``task.lr_at``, gradient clipping;
+  rate of each epoch from ``task.lr_at``, gradient clipping, and ``task.after_step`` after every
+  optimiser step (where a task keeps a ``WeightAverage``);
 - after each epoch the validation loss (the training loss when nothing is held out) decides
   the best epoch: an improvement must beat the best by the fraction ``min_improvement``, and
   ``patience`` epochs without one stop the run early;
@@ -22,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -94,6 +96,10 @@ class Task(Protocol):
         the loop steps the optimiser after each."""
         ...
 
+    def after_step(self) -> None:
+        """Called after every optimiser step (e.g. to update a ``WeightAverage``)."""
+        ...
+
     def validate(self) -> float:
         """Mean loss over the held-out examples (NaN when none are held out)."""
         ...
@@ -152,6 +158,44 @@ class TrainResult:
     seconds: float  # this call's wall time
     metrics: dict[str, Any] = field(default_factory=dict)  # the model's own figures
     pictures: dict[str, Path] = field(default_factory=dict)  # the model's own pictures
+
+
+class WeightAverage:
+    """An exponential moving average of a module's parameters, updated after each optimiser
+    step (Polyak averaging; DDPM samples from such an average, not from the last step's weights).
+
+    ``decay`` is the average's weight on its past per step; early on it is at most (1 + n) /
+    (10 + n) after n updates, so the random initial weights fade within tens of steps.
+    """
+
+    def __init__(self, module: nn.Module, decay: float, steps: int = 0) -> None:
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"a weight average needs 0 < decay < 1, got {decay!r}")
+        self.module, self.decay, self.steps = module, float(decay), int(steps)
+        self.shadow = [p.detach().clone() for p in module.parameters()]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """Move the average toward the module's current weights."""
+        self.steps += 1
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        for avg, p in zip(self.shadow, self.module.parameters(), strict=True):
+            avg.lerp_(p.detach(), 1.0 - d)
+
+    @contextmanager
+    def swapped(self) -> Iterator[nn.Module]:
+        """The module holding the averaged weights inside the block, its own again after."""
+        params = list(self.module.parameters())
+        own = [p.detach().clone() for p in params]
+        with torch.no_grad():
+            for p, avg in zip(params, self.shadow, strict=True):
+                p.copy_(avg)
+        try:
+            yield self.module
+        finally:
+            with torch.no_grad():
+                for p, w in zip(params, own, strict=True):
+                    p.copy_(w)
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -236,6 +280,7 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
             if spec.grad_clip > 0:
                 nn.utils.clip_grad_norm_(task.module.parameters(), spec.grad_clip)
             opt.step()
+            task.after_step()
             value = float(loss.detach())
             total, rows = total + value * n, rows + n
             bar.update(1)
