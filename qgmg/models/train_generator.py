@@ -260,6 +260,7 @@ class GeneratorTask:
             "val_idx": torch.from_numpy(self.val_idx),
         }
         if self.average is not None:
+            # Copies: ``save`` writes this state while the network holds the average.
             out["weights"] = [p.detach().clone() for p in self.gen.net.parameters()]
             out["average_steps"] = self.average.steps
         return out
@@ -280,8 +281,8 @@ class GeneratorTask:
         self._use_split(st["train_idx"].numpy(), st["val_idx"].numpy())
         # The checkpoint's weights are the average (what samples); training goes on from its
         # own weights, kept beside it.
-        self._average(int(st.get("average_steps", 0)))
-        if self.average is not None and "weights" in st:
+        self._average(int(st.get("average_steps", 0)))  # absent where there is no average
+        if self.average is not None:  # ema_decay is guarded: this run stored its weights
             with torch.no_grad():
                 for p, w in zip(self.gen.net.parameters(), st["weights"], strict=True):
                     p.copy_(w)
