@@ -29,8 +29,12 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
+# Two test processes, one per core of a laptop-sized machine: much of the suite waits on Ray,
+# subprocesses and servers. One process per test file, so module fixtures are built once; the
+# longest files start first (tests/conftest.py orders them), in that order.
+TEST_WORKERS ?= 2
 test: lint
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.sim --json

@@ -45,11 +45,18 @@ shutdown_taichi()
 def compiled_kernels():
     """The world's kernels compiled once, first, into Taichi's disk cache, by a process that
     ends cleanly (Taichi writes the cache only then): every later process (this one, Ray
-    workers, job subprocesses) loads them instead of each compiling them for about a minute."""
+    workers, job subprocesses) loads them instead of each compiling them for about a minute.
+
+    Under pytest-xdist every worker process runs this: a file lock lets the first one compile
+    while the others wait, then load what it wrote instead of writing the same cache at once."""
+    import fcntl
     import subprocess
     import sys
 
-    subprocess.run([sys.executable, "-c", _COMPILE], check=True, capture_output=True)
+    _CACHES.mkdir(parents=True, exist_ok=True)
+    with open(_CACHES / "compile.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        subprocess.run([sys.executable, "-c", _COMPILE], check=True, capture_output=True)
 
 
 @pytest.fixture(scope="session")
@@ -67,3 +74,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# The longest test files (seconds alone on a 2-core machine), in the order `make test`'s two
+# worker processes take them: the two Ray-cluster files (multinode, jobs) then run one after
+# the other on one worker while the other works through the pipeline file.
+_LONG_FILES = (
+    "test_multinode.py",  # ~150: a two-node cluster and S3, a node killed, a rerun
+    "test_pipeline.py",  # ~330: a whole tiny run, then reruns and a killed driver
+    "test_jobs.py",  # ~35: `ray start --head` and a submitted job
+    "test_train_dynamics.py",  # ~80: a model trained until it beats constant velocity
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The long files first (``_LONG_FILES``), the rest in their usual order: spread over
+    worker processes file by file, the long ones then end alongside the short ones."""
+    rank = {name: i for i, name in enumerate(_LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
