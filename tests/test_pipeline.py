@@ -295,10 +295,10 @@ def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built):
     shutil.rmtree(out / "models" / "generator")
     result = P.run_stages(ctx)
     assert (out / "models" / "generator" / "best.pt").exists()
-    # What follows is redone exactly when the retrained model differs from the deleted one.
-    changed = P.marker(ctx.run, "train_generator")["identity"] != before
-    after = {"train_generator", "evaluate", "report"} if changed else {"train_generator"}
-    assert set(result["stages_s"]) == after
+    # The retrain reproduces the deleted files byte for byte (same data, seeds and threads; no
+    # wall time in them), so its identity is unchanged and nothing after it is redone.
+    assert P.marker(ctx.run, "train_generator")["identity"] == before
+    assert set(result["stages_s"]) == {"train_generator"}
     assert all(P.is_fresh(ctx, stage) for stage in P.STAGES)
 
 

@@ -1,6 +1,8 @@
 """Interaction data from the world, the trainer, and a trained model beating constant velocity."""
 
+import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,6 +169,24 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
         train_dynamics([small_shard, bad], tree, quick, tmp_path / "bad", progress=False)
 
 
+def test_a_retrain_writes_the_same_files_byte_for_byte(world, small_shard, tmp_path):
+    # The stage's identity digests these files: a retrain that reproduces the model must leave
+    # what follows it valid (no wall time or other measurement may reach them).
+    cfg, tree, res, w = world
+    quick = C.override(
+        cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=2"]
+    )
+
+    def digests(out: Path) -> dict[str, str]:
+        train_dynamics([small_shard], tree, quick, out, progress=False)
+        files = sorted(p for p in out.rglob("*") if p.is_file())
+        return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+    first = digests(tmp_path / "a")
+    assert {"best.pt", "last.pt", "loss.png"} <= set(first)
+    assert digests(tmp_path / "b") == first
+
+
 def test_resume_refuses_another_config_or_other_data(world, small_shard, tmp_path):
     cfg, tree, res, w = world
     quick = C.override(
@@ -197,9 +217,9 @@ def test_loss_picture_plots_the_history_it_was_given(tmp_path):
     from qgmg.models.training import loss_figure, plot_losses
 
     history = [
-        {"epoch": 1, "train_loss": 0.9, "val_loss": 0.8, "seconds": 1.0},
-        {"epoch": 2, "train_loss": 0.5, "val_loss": 0.3, "seconds": 1.0},
-        {"epoch": 3, "train_loss": 0.4, "val_loss": 0.35, "seconds": 1.0},
+        {"epoch": 1, "train_loss": 0.9, "val_loss": 0.8},
+        {"epoch": 2, "train_loss": 0.5, "val_loss": 0.3},
+        {"epoch": 3, "train_loss": 0.4, "val_loss": 0.35},
     ]
     fig = loss_figure(history, "my loss", "dynamics")
     ax = fig.axes[0]

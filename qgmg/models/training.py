@@ -134,6 +134,9 @@ class LoopState:
     """Where a training run is: saved in last.pt, so a resume carries on exactly."""
 
     epoch: int = 0  # epochs done
+    # Per epoch: epoch, train_loss, val_loss. No wall times: this state is part of last.pt,
+    # whose bytes are part of the stage's identity, so a retrain that reproduces the model bit
+    # for bit must write the same file (the trainer's summary keeps the time it took).
     history: list[dict[str, float]] = field(default_factory=list)
     best_val: float = math.inf
     best_epoch: int = 0
@@ -149,7 +152,7 @@ class TrainResult:
     best_path: Path
     last_path: Path
     loss_png: Path
-    history: list[dict[str, float]]  # per epoch: epoch, train_loss, val_loss, seconds
+    history: list[dict[str, float]]  # per epoch: epoch, train_loss, val_loss
     epochs: int  # epochs run in total, over resumes
     best_epoch: int
     best_val: float
@@ -268,7 +271,6 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         dynamic_ncols=True,
     )
     while not state.stopped and state.epoch < spec.max_epochs:
-        t0 = time.perf_counter()
         epoch = state.epoch + 1
         for group in opt.param_groups:
             group["lr"] = task.lr_at(epoch)
@@ -291,14 +293,7 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         val = task.validate()
         train = total / max(rows, 1)
         state.epoch = epoch
-        state.history.append(
-            {
-                "epoch": epoch,
-                "train_loss": train,
-                "val_loss": val,
-                "seconds": time.perf_counter() - t0,
-            }
-        )
+        state.history.append({"epoch": epoch, "train_loss": train, "val_loss": val})
         score = val if math.isfinite(val) else train  # nothing held out: the training loss
         if score < state.best_val * (1.0 - spec.min_improvement):
             state.best_val, state.best_epoch, state.bad = score, epoch, 0
