@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -169,7 +170,10 @@ def ray_token(folder: Path) -> dict[str, str]:
 
 
 def kill_processes_mentioning(text: str) -> int:
-    """SIGKILL every process whose command line contains ``text``; how many were killed."""
+    """SIGKILL every process whose command line contains ``text`` as a whole path or word (not
+    as the start of a longer one: the folder of pid 123 is not that of pid 1234, nor node n1
+    node n10); how many were killed."""
+    mention = re.compile(re.escape(text) + r"(?![0-9A-Za-z_.-])")
     killed = 0
     for pid in os.listdir("/proc"):
         if not pid.isdigit() or int(pid) == os.getpid():
@@ -178,7 +182,7 @@ def kill_processes_mentioning(text: str) -> int:
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
         except OSError:
             continue
-        if text in cmd:
+        if mention.search(cmd):
             try:
                 os.kill(int(pid), signal.SIGKILL)
                 killed += 1
