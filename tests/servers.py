@@ -170,9 +170,9 @@ def ray_token(folder: Path) -> dict[str, str]:
 
 
 def kill_processes_mentioning(text: str) -> int:
-    """SIGKILL every process whose command line contains ``text`` as a whole path or word (not
-    as the start of a longer one: the folder of pid 123 is not that of pid 1234, nor node n1
-    node n10); how many were killed."""
+    """SIGKILL every process whose command line contains ``text`` as a whole path or word, not
+    as the start of a longer one (pid 123's folder is not pid 1234's, node n1 is not node n10);
+    how many were killed."""
     mention = re.compile(re.escape(text) + r"(?![0-9A-Za-z_.-])")
     killed = 0
     for pid in os.listdir("/proc"):
