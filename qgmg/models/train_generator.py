@@ -25,7 +25,15 @@ from qgmg import config as C
 from qgmg.models.diffusion import Schedule, q_sample, to_signed
 from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
 from qgmg.models.query_graph import QueryLayout, QueryScales
-from qgmg.models.training import LoopSpec, TrainResult, WeightAverage, fit, resolve_device
+from qgmg.models.training import (
+    LoopSpec,
+    TrainResult,
+    WeightAverage,
+    clone_weights,
+    fit,
+    load_weights,
+    resolve_device,
+)
 
 # Config keys a resume may change: how long to train, and how planning uses the samples (they
 # do not shape the model or its training draws).
@@ -261,7 +269,7 @@ class GeneratorTask:
         }
         if self.average is not None:
             # Copies: ``save`` writes this state while the network holds the average.
-            out["weights"] = [p.detach().clone() for p in self.gen.net.parameters()]
+            out["weights"] = clone_weights(self.gen.net)
             out["average_steps"] = self.average.steps
         return out
 
@@ -283,9 +291,7 @@ class GeneratorTask:
         # own weights, kept beside it.
         self._average(int(st.get("average_steps", 0)))  # absent where there is no average
         if self.average is not None:  # ema_decay is guarded: this run stored its weights
-            with torch.no_grad():
-                for p, w in zip(self.gen.net.parameters(), st["weights"], strict=True):
-                    p.copy_(w)
+            load_weights(self.gen.net, st["weights"])
 
     def load_best(self, path: Path) -> ModelGenerator:
         """The best checkpoint's generator, on the device."""

@@ -163,6 +163,18 @@ class TrainResult:
     pictures: dict[str, Path] = field(default_factory=dict)  # the model's own pictures
 
 
+def clone_weights(module: nn.Module) -> list[torch.Tensor]:
+    """Detached copies of ``module``'s parameters, in ``parameters()`` order."""
+    return [p.detach().clone() for p in module.parameters()]
+
+
+@torch.no_grad()
+def load_weights(module: nn.Module, weights: list[torch.Tensor]) -> None:
+    """Copy ``weights`` (as ``clone_weights`` gives them) into ``module``'s parameters."""
+    for p, w in zip(module.parameters(), weights, strict=True):
+        p.copy_(w)
+
+
 class WeightAverage:
     """An exponential moving average of a module's parameters, updated after each optimiser
     step (Polyak averaging; DDPM samples from such an average, not from the last step's weights).
@@ -175,7 +187,7 @@ class WeightAverage:
         if not 0.0 < decay < 1.0:
             raise ValueError(f"a weight average needs 0 < decay < 1, got {decay!r}")
         self.module, self.decay, self.steps = module, float(decay), int(steps)
-        self.shadow = [p.detach().clone() for p in module.parameters()]
+        self.shadow = clone_weights(module)
 
     @torch.no_grad()
     def update(self) -> None:
@@ -188,17 +200,12 @@ class WeightAverage:
     @contextmanager
     def swapped(self) -> Iterator[nn.Module]:
         """The module holding the averaged weights inside the block, its own again after."""
-        params = list(self.module.parameters())
-        own = [p.detach().clone() for p in params]
-        with torch.no_grad():
-            for p, avg in zip(params, self.shadow, strict=True):
-                p.copy_(avg)
+        own = clone_weights(self.module)
+        load_weights(self.module, self.shadow)
         try:
             yield self.module
         finally:
-            with torch.no_grad():
-                for p, w in zip(params, own, strict=True):
-                    p.copy_(w)
+            load_weights(self.module, own)
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
