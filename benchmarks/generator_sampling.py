@@ -5,12 +5,15 @@ timed. Prints seconds per ``sample`` call (graph building included) for one quer
 and for a flat batch of Q queries, at the given torch thread count. The chain is
 ``generator.sample_steps`` respaced steps of the T trained ones (0: all T), as planning samples.
 
-    .venv/bin/python benchmarks/generator_sampling.py --preset local --threads 1
+    python -m benchmarks.generator_sampling [--preset local] [--threads 1] [--json]
+
+``--json`` prints one object per line instead of the table.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -23,15 +26,16 @@ from qgmg.models.query_graph import QueryLayout, QueryScales
 from qgmg.sim.tree import make_tree
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     C.add_arguments(ap)
+    ap.add_argument("--json", action="store_true", help="one JSON object per line")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--samples", default="1,8", help="comma-separated n per query")
     ap.add_argument("--queries", type=int, default=8, help="Q of the flat multi-query batch")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = C.from_arguments(args)
     tree = make_tree(cfg.tree)
@@ -44,7 +48,10 @@ def main() -> None:
     gen = ModelGenerator.create(layout, scales, cfg, device=args.device, seed=0, inference=True)
     g = cfg.generator
     chain = len(gen.chain()[1])
-    print(
+    head = {"preset": cfg.preset, "threads": args.threads, "device": args.device}
+    lines: list[dict] = []
+    say = print if not args.json else (lambda *_: None)
+    say(
         f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
         f"{layout.n_nodes} nodes, {len(layout.edges()[0]) + 4 * layout.effector_k} edges) "
         f"K={layout.n_segments} "
@@ -56,7 +63,11 @@ def main() -> None:
     for n in (int(x) for x in args.samples.split(",")):
         times = [gen.sample(s1, sg, n, seed=r, **ee)[1] for r in range(args.repeats)]
         med = statistics.median(times)
-        print(
+        lines.append(
+            {"bench": "generator_sampling", **head, "queries": 1, "n": n, "chain_steps": chain}
+            | {"ms_per_call": round(med * 1e3, 2), "ms_per_step": round(med / chain * 1e3, 3)}
+        )
+        say(
             f"  1 query x n={n:<3d}: {med * 1e3:8.1f} ms per sample() call "
             f"({med / chain * 1e3:.2f} ms per denoising step)"
         )
@@ -65,7 +76,16 @@ def main() -> None:
     eeq = {k: np.repeat(v[None], q, 0) for k, v in ee.items()}
     start = time.perf_counter()
     gen.sample_positions(layout.query_positions(s1q, sgq, **eeq), 1, seed=0)
-    print(f"  {q} queries x n=1 in one flat batch: {(time.perf_counter() - start) * 1e3:8.1f} ms")
+    ms = (time.perf_counter() - start) * 1e3
+    lines.append(
+        {"bench": "generator_sampling", **head, "queries": q, "n": 1, "chain_steps": chain}
+        | {"ms_per_call": round(ms, 2), "ms_per_step": round(ms / chain, 3)}
+    )
+    say(f"  {q} queries x n=1 in one flat batch: {ms:8.1f} ms")
+    if args.json:
+        for line in lines:
+            print(json.dumps(line))
+    return lines
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Stage-2 throughput on Ray with 1 and 2 worker actors (local preset), and Ray's overhead.
 
-    python -m benchmarks.scaling --json [--queries 8]
+    python -m benchmarks.scaling --json [--queries 8] [--group 2]
 
 Sets up a scratch run (queries from the world, an untrained dynamics model of the preset's size:
 timing does not depend on the weights), warms each pool up (actor start, ``ti.init``, kernel
-compilation are start-up costs, not per-task overhead), then times stage 2 over the same queries.
+compilation are start-up costs, not per-task overhead), then times stage 2 over the same queries,
+``--group`` of them side by side per task (the pipeline's groups hold
+``ray.lockstep_episodes // stage2.seeds`` queries: 16 in ``local``).
 overhead_pct = share of the workers' wall time spent outside episodes (simulation and model work):
 loading queries, writing rows, Ray dispatch and idle time.
 """
@@ -39,11 +41,12 @@ def _setup(out: str, n_queries: int, preset: str):
     return cfg, run, ids
 
 
-def _time_stage2(cfg, run, ids, workers: int) -> dict:
+def _time_stage2(cfg, run, ids, workers: int, group: int) -> dict:
     import ray
 
     from qgmg import config as C
     from qgmg import orchestrate as O
+    from qgmg.pipeline import lockstep_groups
     from qgmg.workers import Worker
 
     pool = O.make_pool(
@@ -51,11 +54,14 @@ def _time_stage2(cfg, run, ids, workers: int) -> dict:
     )
     k = cfg.tree.n_segments
     warm = [
-        (f"warm{i}", {"query_id": ids[i % len(ids)], "omega_prior": [0] * k})
+        (f"warm{i}", {"queries": [{"query_id": ids[i % len(ids)], "omega_prior": [0] * k}]})
         for i in range(workers)
     ]
     O.fan_out(pool, "stage2", warm)  # start-up: ti.init, model load, kernel compilation
-    items = [(q, {"query_id": q, "omega_prior": [1] * k}) for q in ids]
+    items = [
+        (g[0], {"queries": [{"query_id": q, "omega_prior": [1] * k} for q in g]})
+        for g in lockstep_groups(ids, group)
+    ]
     t0 = time.perf_counter()
     outs = O.fan_out(pool, "stage2", items, max_in_flight=2 * workers)
     wall = time.perf_counter() - t0
@@ -70,6 +76,7 @@ def _time_stage2(cfg, run, ids, workers: int) -> dict:
         "preset": cfg.preset,
         "workers": workers,
         "queries": len(ids),
+        "group": group,
         "wall_s": round(wall, 2),
         "queries_per_min": round(60 * len(ids) / wall, 2),
         "overhead_pct": round(100 * (1 - work / (workers * wall)), 2),
@@ -77,18 +84,21 @@ def _time_stage2(cfg, run, ids, workers: int) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
     ap.add_argument("--queries", type=int, default=8)
+    ap.add_argument("--group", type=int, default=2, help="queries side by side per task")
     ap.add_argument("--preset", default="local")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.queries < 1 or args.group < 1:
+        ap.error("--queries and --group must be at least 1")
     from qgmg import orchestrate as O
 
     O.init_ray("local", num_cpus=2, object_store_gib=0.5)
     with tempfile.TemporaryDirectory() as tmp:
         cfg, run, ids = _setup(tmp + "/run", args.queries, args.preset)
-        lines = [_time_stage2(cfg, run, ids, w) for w in (1, 2)]
+        lines = [_time_stage2(cfg, run, ids, w, args.group) for w in (1, 2)]
     lines.append(
         {
             "bench": "scaling_ratio",
@@ -97,6 +107,7 @@ def main() -> None:
     )
     for line in lines:
         print(json.dumps(line) if args.json else line)
+    return lines
 
 
 if __name__ == "__main__":

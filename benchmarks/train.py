@@ -73,7 +73,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 t0, c0 = time.perf_counter(), time.process_time()
                 res = train_dynamics(shards, tree, cfg, out, progress=False)
                 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-            epochs = [h["seconds"] for h in res.history]
             line = {
                 "bench": "train_dynamics",
                 "preset": args.preset,
@@ -81,7 +80,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "overrides": overrides,
                 "threads": t,
                 "epochs": res.epochs,
-                "epoch_s": round(float(np.median(epochs)), 2),
+                "epoch_s": round(float(np.median(res.epoch_seconds)), 2),
                 "wall_s": round(wall, 1),
                 "cpu_s": round(cpu, 1),
                 "best_val": round(res.best_val, 4),

@@ -148,6 +148,7 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
     )
     first = train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
     assert first.epochs == 2 and len(first.history) == 2
+    assert len(first.epoch_seconds) == 2 and all(t > 0 for t in first.epoch_seconds)
     assert first.best_path.exists() and first.last_path.exists()
     assert first.best_epoch in (1, 2) and first.history[0]["epoch"] == 1
     for png in (first.loss_png, first.pictures["rollout"]):
@@ -158,6 +159,7 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
     more = C.override(quick, ["train.max_epochs=4"])
     second = train_dynamics(lambda: [small_shard], tree, more, tmp_path, progress=False)
     assert second.epochs == 4 and second.history[:2] == first.history
+    assert len(second.epoch_seconds) == 2  # this call's epochs only
     # early stopping: no epoch can improve by half, so it stops after `patience` epochs
     stop = C.override(
         quick, ["train.max_epochs=10", "train.patience=2", "train.min_improvement=0.5"]

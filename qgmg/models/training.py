@@ -159,6 +159,8 @@ class TrainResult:
     stopped_early: bool
     resumed: bool
     seconds: float  # this call's wall time
+    # This call's epochs' wall times, for benchmarks (never saved: see LoopState.history).
+    epoch_seconds: list[float] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)  # the model's own figures
     pictures: dict[str, Path] = field(default_factory=dict)  # the model's own pictures
 
@@ -277,8 +279,9 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         unit="batch",
         dynamic_ncols=True,
     )
+    epoch_seconds: list[float] = []
     while not state.stopped and state.epoch < spec.max_epochs:
-        epoch = state.epoch + 1
+        epoch, epoch_start = state.epoch + 1, time.perf_counter()
         for group in opt.param_groups:
             group["lr"] = task.lr_at(epoch)
         task.module.train()
@@ -301,6 +304,7 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         train = total / max(rows, 1)
         state.epoch = epoch
         state.history.append({"epoch": epoch, "train_loss": train, "val_loss": val})
+        epoch_seconds.append(time.perf_counter() - epoch_start)
         score = val if math.isfinite(val) else train  # nothing held out: the training loss
         if score < state.best_val * (1.0 - spec.min_improvement):
             state.best_val, state.best_epoch, state.bad = score, epoch, 0
@@ -337,6 +341,7 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         stopped_early=state.stopped,
         resumed=resumed,
         seconds=time.perf_counter() - start,
+        epoch_seconds=epoch_seconds,
         metrics=metrics,
         pictures=pictures,
     )

@@ -1,0 +1,102 @@
+"""The quick benchmarks run, on the tiny preset, and print what their docstrings promise.
+
+Their figures are measurements of a machine and are never asserted; what is asserted is that each
+one still runs against today's code (a benchmark that reads a renamed field fails only when
+someone needs its figure) and prints well-formed lines. The three that read a finished run
+(``fresh_queries``, ``labels``, ``bf16``) run in ``test_pipeline.py`` on its run.
+"""
+
+import json
+import math
+
+import pytest
+
+pytestmark = pytest.mark.usefixtures("taichi", "one_torch_thread")
+
+
+def _lines(capsys) -> list[dict]:
+    """The JSON lines the benchmark printed (Taichi's banner lines are skipped)."""
+    out = capsys.readouterr().out
+    return [json.loads(ln) for ln in out.splitlines() if ln.startswith("{")]
+
+
+def _positive(line: dict, *keys: str) -> None:
+    for k in keys:
+        assert math.isfinite(line[k]) and line[k] > 0, (k, line)
+
+
+def test_train_prints_one_line_per_thread_count_with_its_epochs(capsys):
+    from benchmarks.train import main
+
+    res = main(["--preset", "tiny", "--trajectories", "4", "--threads", "1", "--json"])
+    (line,) = _lines(capsys)
+    assert line == res[0] and line["bench"] == "train_dynamics" and line["threads"] == 1
+    assert line["epochs"] == 3  # the tiny preset's max_epochs
+    _positive(line, "epoch_s", "wall_s", "best_val", "one_step_ratio")
+
+
+def test_episodes_prints_a_rate_per_lockstep_size(capsys):
+    from benchmarks.episodes import main
+
+    main(["--preset", "tiny", "--episodes", "2", "--batches", "1,2", "--json"])
+    lines = _lines(capsys)
+    assert [ln["E"] for ln in lines if ln["bench"] == "episodes"] == [1, 2]
+    for ln in lines:
+        if ln["bench"] == "episodes":
+            _positive(ln, "episodes_per_s")
+
+
+def test_gnn_prints_each_resolution(capsys):
+    from benchmarks.gnn import main
+
+    main(["--presets", "tiny", "--threads", "1", "--repeats", "1", "--min-time", "0", "--json"])
+    lines = _lines(capsys)
+    forwards = [ln for ln in lines if ln["bench"] == "gnn"]
+    assert {"full", "minimal"} <= {ln["omega"] for ln in forwards}
+    for ln in forwards:
+        _positive(ln, "ms_per_forward")
+    for ln in lines:
+        if ln["bench"] == "gnn_ratio":
+            _positive(ln, "full_over_minimal")
+
+
+def test_planning_prints_each_resolution(capsys):
+    from benchmarks.planning import main
+
+    main(["--presets", "tiny", "--reps", "1", "--threads", "1", "--json"])
+    lines = [ln for ln in _lines(capsys) if ln["bench"] == "planning"]
+    assert {"full", "minimal"} <= {ln["omega"] for ln in lines}
+    for ln in lines:
+        _positive(ln, "ms_per_mppi_iteration", "s_per_episode")
+
+
+def test_optimize_prints_stage1_and_stage2(capsys):
+    from benchmarks.optimize import main
+
+    args = ["--preset", "tiny", "--queries", "1", "--stage2-queries", "1", "--repeats", "1"]
+    main([*args, "--threads", "1", "--json"])
+    lines = {ln["bench"]: ln for ln in _lines(capsys)}
+    assert {"stage1", "stage2"} <= set(lines)
+    _positive(lines["stage1"], "s_per_query", "batched_over_sequential")
+    _positive(lines["stage2"], "s_per_query", "s_per_episode")
+
+
+def test_generator_sampling_prints_one_query_and_a_flat_batch(capsys):
+    from benchmarks.generator_sampling import main
+
+    res = main(["--preset", "tiny", "--repeats", "1", "--samples", "1,2", "--queries", "2"])
+    res += main(["--preset", "tiny", "--repeats", "1", "--samples", "2", "--json"])
+    assert [(ln["queries"], ln["n"]) for ln in res] == [(1, 1), (1, 2), (2, 1), (1, 2), (8, 1)]
+    assert _lines(capsys) == res[3:]  # the table run printed text, the --json run its lines
+    for ln in res:
+        _positive(ln, "ms_per_call")
+
+
+def test_store_prints_local_figures(capsys):
+    from benchmarks.store import main
+
+    args = ["--samples", "10", "--particles", "50", "--shards", "3", "--open-shards", "10"]
+    main([*args, "--backends", "local", "--json"])
+    lines = {ln["bench"]: ln for ln in _lines(capsys)}
+    assert lines["store"]["backend"] == "local" and lines["store_open"]["shards"] == 10
+    _positive(lines["store"], "arrays_write_s", "table_shards_per_s")
