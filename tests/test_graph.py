@@ -137,12 +137,17 @@ def test_union_find_labels_components_by_their_smallest_node():
 
 def test_bad_omega_names_expected_k(setup):
     _, tree, res, builder = setup
-    for bad in (np.ones(7, int), np.full(8, 2), np.ones(8, float), [[1] * 8], "11111111"):
+    neg, wide = -np.ones(8, int), np.full(8, 257)  # 257 would cast to int8 as 1
+    bad_values = (neg, wide, np.full(8, 2, np.uint8))
+    for bad in (np.ones(7, int), *bad_values, np.ones(8, float), [[1] * 8], "11111111"):
         with pytest.raises(ValueError, match="K=8|\\(8,\\)"):
             check_omega(bad, 8)
     with pytest.raises(ValueError, match="8"):
         builder.topology(np.ones(9, int))
     assert check_omega([1, 0, 1, 0, 1, 0, 1, 0], 8).dtype == np.int8
+    ok = np.array([1, 0, 0, 0, 0, 0, 0, 1])
+    for good in (ok.astype(bool), ok.astype(np.uint8), ok.astype(np.int64)):
+        np.testing.assert_array_equal(check_omega(good, 8), ok)
 
 
 def test_features_follow_the_state(setup):
