@@ -48,9 +48,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
     gen = ModelGenerator.create(layout, scales, cfg, device=args.device, seed=0, inference=True)
     g = cfg.generator
     chain = len(gen.chain()[1])
-    head = {"preset": cfg.preset, "threads": args.threads, "device": args.device}
     lines: list[dict] = []
     say = print if not args.json else (lambda *_: None)
+
+    def record(queries: int, n: int, seconds: float) -> float:
+        """Keep one figure's line; its milliseconds per call."""
+        ms = seconds * 1e3
+        lines.append(
+            {"bench": "generator_sampling", "preset": cfg.preset, "threads": args.threads}
+            | {"device": args.device, "queries": queries, "n": n, "chain_steps": chain}
+            | {"ms_per_call": round(ms, 2), "ms_per_step": round(ms / chain, 3)}
+        )
+        return ms
+
     say(
         f"preset={cfg.preset} P={tree.n_particles} V={layout.n_vertices} (z_1-G: "
         f"{layout.n_nodes} nodes, {len(layout.edges()[0]) + 4 * layout.effector_k} edges) "
@@ -62,25 +72,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     gen.sample(s1, sg, 1, seed=0, **ee)  # warm-up (allocator, first-call overheads)
     for n in (int(x) for x in args.samples.split(",")):
         times = [gen.sample(s1, sg, n, seed=r, **ee)[1] for r in range(args.repeats)]
-        med = statistics.median(times)
-        lines.append(
-            {"bench": "generator_sampling", **head, "queries": 1, "n": n, "chain_steps": chain}
-            | {"ms_per_call": round(med * 1e3, 2), "ms_per_step": round(med / chain * 1e3, 3)}
-        )
+        ms = record(1, n, statistics.median(times))
         say(
-            f"  1 query x n={n:<3d}: {med * 1e3:8.1f} ms per sample() call "
-            f"({med / chain * 1e3:.2f} ms per denoising step)"
+            f"  1 query x n={n:<3d}: {ms:8.1f} ms per sample() call "
+            f"({ms / chain:.2f} ms per denoising step)"
         )
     q = args.queries
     s1q, sgq = np.repeat(s1[None], q, 0), np.repeat(sg[None], q, 0)
     eeq = {k: np.repeat(v[None], q, 0) for k, v in ee.items()}
     start = time.perf_counter()
     gen.sample_positions(layout.query_positions(s1q, sgq, **eeq), 1, seed=0)
-    ms = (time.perf_counter() - start) * 1e3
-    lines.append(
-        {"bench": "generator_sampling", **head, "queries": q, "n": 1, "chain_steps": chain}
-        | {"ms_per_call": round(ms, 2), "ms_per_step": round(ms / chain, 3)}
-    )
+    ms = record(q, 1, time.perf_counter() - start)
     say(f"  {q} queries x n=1 in one flat batch: {ms:8.1f} ms")
     if args.json:
         for line in lines:

@@ -258,16 +258,12 @@ def test_the_label_audit_reruns_labels_and_full_resolution_on_fresh_seeds(built)
     )
 
 
-def test_bf16_rollouts_of_the_runs_model_compare_with_float32_and_the_simulator(built, taichi):
-    import torch
-
+def test_bf16_rollouts_of_the_runs_model_compare_with_float32_and_the_simulator(
+    built, taichi, one_torch_thread
+):
     from benchmarks.bf16 import main
 
-    threads = torch.get_num_threads()
-    try:
-        res = main(["--run", str(built.out), "--queries", "2", "--samples", "2", "--json"])
-    finally:
-        torch.set_num_threads(threads)
+    res = main(["--run", str(built.out), "--queries", "2", "--samples", "2", "--json"])
     assert res["preset"] == "tiny" and res["states"] == 2 and res["samples"] == 2
     assert res["horizon"] == built.ctx.cfg.plan.horizon
     for k in ("bf16_vs_fp32_mm", "fp32_vs_sim_mm", "motion_mm"):

@@ -27,7 +27,7 @@ def check_omega(omega: Any, k: int) -> np.ndarray:
     if arr.shape != (k,):
         raise ValueError(f"omega must have shape (K,) with K={k}, got shape {arr.shape}")
     # min/max rather than np.isin: this runs once per graph of every batch (~30 us against ~4).
-    if arr.size and arr.dtype != bool and (arr.min() < 0 or arr.max() > 1):
+    if arr.size and (arr.min() < 0 or arr.max() > 1):
         raise ValueError(f"omega must hold K={k} values in {{0,1}}, got {arr.tolist()}")
     return arr.astype(np.int8)
 
