@@ -7,9 +7,12 @@ per second at E = 1, 4, 16, 32 on a stage-2-like mix of resolutions (each episod
 uniformly drawn 0..K/2 of the K segments, as stage 2's candidates do from stage 1's priors), with
 an untrained GNN of the preset's size (planning cost does not depend on the weights).
 
-    python -m benchmarks.episodes --json [--preset local] [--threads 1] [--episodes 32]
+    python -m benchmarks.episodes --json [--preset local] [--threads 1] [--episodes 16] [--rounds 2]
 
-Prints one ``episodes`` line per E and ``episodes_ratio`` (lockstep at E=16 over E=1).
+Each round times the same episodes at every E, in alternating order (E ascending, then
+descending): a machine whose speed drifts during the run (a shared VM's did by a third within
+minutes) then slows every E alike instead of the last ones. Prints one ``episodes`` line per E
+(all rounds together, and each round's rate) and ``episodes_ratio`` (lockstep at E=16 over E=1).
 """
 
 from __future__ import annotations
@@ -44,10 +47,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--preset", default="local")
     ap.add_argument("--threads", type=int, default=1, help="torch and Taichi threads")
-    ap.add_argument("--episodes", type=int, default=32, help="episodes timed at each E")
+    ap.add_argument("--episodes", type=int, default=16, help="episodes per round at each E")
+    ap.add_argument("--rounds", type=int, default=2, help="passes over every E, order alternating")
     ap.add_argument("--batches", default="1,4,16,32", help="the lockstep sizes E")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    for name in ("episodes", "rounds"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
 
     from qgmg.graph import make_resolution
     from qgmg.models.dynamics import DynamicsModel, GNNDynamics
@@ -75,29 +82,35 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for i, (q, om) in enumerate(zip(queries, omegas, strict=True))
     ]
     short = dataclasses.replace(cfg.plan, episode_steps=1)
+    sizes = [int(x) for x in args.batches.split(",")]
+    worlds = {}
+    for e in sizes:
+        worlds[e] = World(tree, cfg.sim, batch=e)
+        run_episodes(worlds[e], gnn, specs[:e], short)  # warm-up: the world's kernels compiled
+    walls: dict[int, list[float]] = {e: [] for e in sizes}
+    # Every E runs whole groups: the last one fills its world with repeats from the start.
+    done = {e: -(-len(specs) // e) * e for e in sizes}
+    for r in range(args.rounds):
+        for e in sizes if r % 2 == 0 else sizes[::-1]:
+            gnn.forget_batches()  # an episode builds its graph batches: that is part of its cost
+            t0 = time.perf_counter()
+            for i in range(0, len(specs), e):
+                group = [specs[(i + j) % len(specs)] for j in range(e)]
+                run_episodes(worlds[e], gnn, group, cfg.plan)
+            walls[e].append(time.perf_counter() - t0)
     lines, rate = [], {}
-    for e in [int(x) for x in args.batches.split(",")]:
-        world = World(tree, cfg.sim, batch=e)
-        run_episodes(world, gnn, specs[:e], short)  # warm-up: the world's kernels compiled
-        gnn.forget_batches()  # an episode builds its graph batches: that is part of its cost
-        t0 = time.perf_counter()
-        for i in range(0, len(specs), e):
-            group = specs[i : i + e]
-            if len(group) < e:  # the last group fills the world with repeats (not counted)
-                group = group + specs[: e - len(group)]
-            run_episodes(world, gnn, group, cfg.plan)
-        wall = time.perf_counter() - t0
-        done = len(specs) + (-len(specs)) % e
-        rate[e] = done / wall
+    for e in sizes:
+        rate[e] = done[e] * args.rounds / sum(walls[e])
         lines.append(
             {
                 "bench": "episodes",
                 "preset": args.preset,
                 "E": e,
                 "threads": args.threads,
-                "episodes": done,
-                "wall_s": round(wall, 2),
+                "episodes": done[e] * args.rounds,
+                "wall_s": round(sum(walls[e]), 2),
                 "episodes_per_s": round(rate[e], 3),
+                "per_round": [round(done[e] / w, 3) for w in walls[e]],
             }
         )
     if 1 in rate and 16 in rate:

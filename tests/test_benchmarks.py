@@ -38,12 +38,23 @@ def test_train_prints_one_line_per_thread_count_with_its_epochs(capsys):
 def test_episodes_prints_a_rate_per_lockstep_size(capsys):
     from benchmarks.episodes import main
 
-    main(["--preset", "tiny", "--episodes", "2", "--batches", "1,2", "--json"])
+    main(["--preset", "tiny", "--episodes", "2", "--rounds", "2", "--batches", "1,4", "--json"])
     lines = _lines(capsys)
-    assert [ln["E"] for ln in lines if ln["bench"] == "episodes"] == [1, 2]
-    for ln in lines:
-        if ln["bench"] == "episodes":
-            _positive(ln, "episodes_per_s")
+    rates = [ln for ln in lines if ln["bench"] == "episodes"]
+    assert [ln["E"] for ln in rates] == [1, 4]
+    # Two rounds of whole groups: E=4 fills its one group of 2 episodes with 2 repeats.
+    assert [ln["episodes"] for ln in rates] == [4, 8]
+    for ln in rates:
+        _positive(ln, "episodes_per_s")
+        assert len(ln["per_round"]) == 2 and min(ln["per_round"]) > 0
+
+
+def test_episodes_refuses_zero_rounds(capsys):
+    from benchmarks.episodes import main
+
+    with pytest.raises(SystemExit):
+        main(["--preset", "tiny", "--rounds", "0"])
+    assert "--rounds must be >= 1" in capsys.readouterr().err
 
 
 def test_gnn_prints_each_resolution(capsys):
