@@ -25,6 +25,7 @@ import time
 import numpy as np
 import torch
 
+from benchmarks import require_at_least_one
 from qgmg import config as C
 
 # Accelerations of an untrained model are O(1) in normalised units; real targets are about a
@@ -52,9 +53,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--batches", default="1,4,16,32", help="the lockstep sizes E")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    for name in ("episodes", "rounds"):
-        if getattr(args, name) < 1:
-            ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    require_at_least_one(ap, args, "episodes", "rounds")
 
     from qgmg.graph import make_resolution
     from qgmg.models.dynamics import DynamicsModel, GNNDynamics

@@ -18,6 +18,7 @@ import json
 import sys
 import time
 
+from benchmarks import require_at_least_one
 from benchmarks.workers import run_on_workers
 from qgmg import config as C
 from qgmg.evaluate import headline, method_table, paired
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
+    require_at_least_one(ap, args, "trajectories")
 
     run = Run.open(args.run)
     cfg = C.from_dict(run.config)
@@ -78,8 +80,6 @@ def main(argv: list[str] | None = None) -> dict:
             f"--first {first}: trajectories 0..{n_own - 1} are the run's own queries; "
             f"expected --first >= {n_own}"
         )
-    if args.trajectories < 1:
-        raise SystemExit(f"--trajectories must be >= 1, got {args.trajectories}")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(methods) - set(ALL_METHODS))
     if unknown or "full" not in methods:

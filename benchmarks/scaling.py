@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from benchmarks import require_at_least_one
+
 
 def _setup(out: str, n_queries: int, preset: str):
     import torch
@@ -91,8 +93,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--group", type=int, default=2, help="queries side by side per task")
     ap.add_argument("--preset", default="local")
     args = ap.parse_args(argv)
-    if args.queries < 1 or args.group < 1:
-        ap.error("--queries and --group must be at least 1")
+    require_at_least_one(ap, args, "queries", "group")
     from qgmg import orchestrate as O
 
     O.init_ray("local", num_cpus=2, object_store_gib=0.5)
