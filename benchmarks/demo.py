@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# A generator method's figures, as qgmg.evaluate.versus gives them.
+HEADLINE_KEYS = ("speedup", "cost_gap", "gap_ci_high", "generator_minus_contact")
 
 
 def _tree_rss(pid: int) -> int:
@@ -73,7 +75,7 @@ def main() -> None:
     report = json.loads((stages / "report.json").read_text())["summary"]
     labels = json.loads((stages / "stage2.json").read_text())["summary"]
     last = json.loads((stages / "last-all.json").read_text())
-    gap_ci = report.get("cost_gap_ci") or [None, None]
+    hybrid = report.get("hybrid") or {}
     line = {
         "bench": "demo",
         "preset": args.preset,
@@ -83,10 +85,9 @@ def main() -> None:
         "n_infeasible": labels.get("infeasible"),
         "n_test": report.get("n_cost"),
         "n_timed": report.get("n_timed"),
-        "speedup": report.get("speedup"),
-        "cost_gap": report.get("cost_gap"),
-        "gap_ci_high": gap_ci[1],
-        "generator_minus_contact": report.get("generator_minus_contact"),
+        # The paper's generator (its sample alone); the hybrid generator+contact beside it.
+        **{k: report.get(k) for k in HEADLINE_KEYS},
+        "hybrid": {k: hybrid.get(k) for k in HEADLINE_KEYS},
         "minimal_over_full_cost": report.get("minimal_over_full_cost"),
         "resolution_matters": report.get("resolution_matters"),
         "stages_s": last["stages_s"],

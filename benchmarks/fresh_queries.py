@@ -1,14 +1,17 @@
-"""A finished run's methods on fresh queries: trajectories the run never drew, sampled as its own.
+"""A finished run's methods on queries of a stream: the validation stream by default.
 
-    python -m benchmarks.fresh_queries --run runs/demo [--trajectories 20] [--first N] [--json]
+    python -m benchmarks.fresh_queries --run runs/demo [--stream validation|test]
+        [--trajectories N] [--first I] [--json]
 
-The run's test split is one draw of a few dozen queries; its headline moves with which pushes
-landed in it. This evaluates the run's trained models on queries of trajectories ``first`` ..
-``first + trajectories - 1`` (by default right after the run's own ``queries.n_trajectories``, so
-never in its train or test split), with the evaluation's seeds and the report's headline
-statistics (paired bootstrap intervals). The queries of the first trajectories (``--timed`` of
-them) are planned alone, for the paper's planning times; the rest in lockstep, for their costs.
-Nothing is written to the run.
+Settings are tuned here, on the validation stream: trajectories drawn from seeds of their own
+(``qgmg.queries.STREAMS``), never labelled and never evaluated by the run, so a figure read here
+tells nothing about the test queries. This evaluates the run's trained models on the queries of
+trajectories ``first`` .. ``first + trajectories - 1`` of the stream (indices within it; by
+default all ``queries.n_val_trajectories`` of it) with the evaluation's seeds and the report's
+headline statistics (paired bootstrap intervals over trajectories). ``--stream test`` draws the
+test stream (the run's own test queries, re-run): for the final figures only, once. The queries
+of the first trajectories (``--timed`` of them) are planned alone, for the paper's planning
+times; the rest in lockstep, for their costs. Nothing is written to the run.
 """
 
 from __future__ import annotations
@@ -21,16 +24,14 @@ import time
 from benchmarks import require_at_least_one
 from benchmarks.workers import run_on_workers
 from qgmg import config as C
-from qgmg.evaluate import headline, method_table, paired
-from qgmg.pipeline import METHODS as ALL_METHODS
-from qgmg.pipeline import episode_groups, fixed_omegas
+from qgmg.evaluate import METHODS, headline, method_table, nothing_costs, paired
+from qgmg.pipeline import episode_groups, method_omegas
+from qgmg.queries import stream_size
 from qgmg.store import Run
 
-METHODS = ("full", "minimal", "mode", "generator", "contact")
 # What --set may change: how planning uses the trained models, not what they are.
 PLANNING_KEYS = (
     "generator.votes",
-    "generator.keep_contact",
     "generator.sample_steps",
     "plan.resample_omega",
     # MPPI's budget: how hard the planner searches with the same models.
@@ -44,8 +45,21 @@ PLANNING_KEYS = (
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with trained models")
-    ap.add_argument("--trajectories", type=int, default=20, help="fresh trajectories to draw")
-    ap.add_argument("--first", type=int, default=None, help="first trajectory id (default: N)")
+    ap.add_argument(
+        "--stream",
+        default="validation",
+        choices=("validation", "test"),
+        help="the stream to draw (default: validation; test only for the final figures)",
+    )
+    ap.add_argument(
+        "--trajectories",
+        type=int,
+        default=None,
+        help="trajectories to draw (default: the stream's count in the run's config)",
+    )
+    ap.add_argument(
+        "--first", type=int, default=0, help="first trajectory, an index within the stream"
+    )
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (one CPU each)")
     ap.add_argument(
@@ -65,31 +79,29 @@ def main(argv: list[str] | None = None) -> dict:
     )
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
-    require_at_least_one(ap, args, "trajectories")
-
     run = Run.open(args.run)
     cfg = C.from_dict(run.config)
     bad = [s for s in args.set if s.split("=", 1)[0].strip() not in PLANNING_KEYS]
     if bad:
         raise SystemExit(f"--set {bad[0]!r}: expected KEY=VALUE with KEY one of {PLANNING_KEYS}")
     cfg = C.override(cfg, args.set)
-    n_own = cfg.queries.n_trajectories
-    first = n_own if args.first is None else args.first
-    if first < n_own:
-        raise SystemExit(
-            f"--first {first}: trajectories 0..{n_own - 1} are the run's own queries; "
-            f"expected --first >= {n_own}"
-        )
+    if args.trajectories is None:
+        args.trajectories = stream_size(cfg, args.stream)
+    require_at_least_one(ap, args, "trajectories")
+    if args.first < 0:
+        raise SystemExit(f"--first {args.first}: expected an index >= 0 within the stream")
+    first = args.first
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = sorted(set(methods) - set(ALL_METHODS))
+    unknown = sorted(set(methods) - set(METHODS))
     if unknown or "full" not in methods:
-        others = ", ".join(m for m in ALL_METHODS if m != "full")
+        others = ", ".join(m for m in METHODS if m != "full")
         raise SystemExit(
             f"--methods {args.methods!r}: expected full plus any of {others}"
             f"{f' (unknown: {unknown})' if unknown else ''}"
         )
-    omegas = fixed_omegas(run, cfg.tree.n_segments)
+    omegas = method_omegas(run, cfg.tree.n_segments)
     groups = episode_groups(methods, omegas)  # methods with one omega share an episode
+    fixed = {m: o for m, o in omegas.items() if o is not None}
 
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
@@ -98,7 +110,13 @@ def main(argv: list[str] | None = None) -> dict:
     items = [
         (
             f"t{tid}",
-            {"trajectory_id": tid, "groups": groups, "omegas": omegas, "alone": i < n_alone},
+            {
+                "trajectory_id": tid,
+                "stream": args.stream,
+                "groups": groups,
+                "omegas": fixed,
+                "alone": i < n_alone,
+            },
         )
         for i, tid in enumerate(ids)
     ]
@@ -108,10 +126,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{o.item_id}: {o.error}", file=sys.stderr)
     rows = [r for o in outcomes if o.ok for r in o.result]
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
-    head = headline(cost, time_, cfg)
+    head = headline(cost, time_, cfg, nothing_costs(rows))
     out = {
         "bench": "fresh_queries",
         "run": str(args.run),
+        "stream": args.stream,
         "trajectories": [first, first + args.trajectories],
         "n_queries": len({r["query_id"] for r in rows}),
         "failed_trajectories": len(failed),
@@ -126,14 +145,17 @@ def main(argv: list[str] | None = None) -> dict:
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"{out['n_queries']} fresh queries from trajectories {first}..{ids[-1]}:")
+        print(f"{out['n_queries']} queries of {args.stream} trajectories {first}..{ids[-1]}:")
         for m, v in out["methods"].items():
             print(f"  {m:9s} cost {v['cost_mean']:.4f} m   planning {v['planning_s_mean']:.2f} s")
-        for key in ("speedup", "cost_gap", "minimal_over_full_cost"):
-            if key in out:
-                ci = out.get(f"{key}_ci")
-                interval = f" (95% CI {ci[0]:.4g}, {ci[1]:.4g})" if ci else ""
-                print(f"  {key} {out[key]:.4g}{interval}")
+        for name, part in (("generator", out), ("generator+contact", out.get("hybrid", {}))):
+            for key in ("speedup", "cost_gap", "generator_minus_contact"):
+                if key in part:
+                    ci = part.get(f"{key}_ci")
+                    interval = f" (95% CI {ci[0]:.4g}, {ci[1]:.4g})" if ci else ""
+                    print(f"  {name} {key} {part[key]:.4g}{interval}")
+        if "minimal_over_full_cost" in out:
+            print(f"  minimal_over_full_cost {out['minimal_over_full_cost']:.4g}")
     return out
 
 

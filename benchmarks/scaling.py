@@ -32,7 +32,9 @@ def _setup(out: str, n_queries: int, preset: str):
     from qgmg.models.dynamics import DynamicsModel, save_dynamics
 
     trajectories = max(2, int(np.ceil(n_queries / 3)) + 1)
-    cfg = C.preset(preset, {"queries.n_trajectories": trajectories, "stage2.max_iterations": 3})
+    cfg = C.preset(
+        preset, {"queries.n_train_trajectories": trajectories, "stage2.max_iterations": 3}
+    )
     run = P.open_run(cfg, out)
     ctx = P.Context(cfg=cfg, run=run, log=lambda m: None)
     P.run_stages(ctx, ["queries"])

@@ -233,12 +233,17 @@ class PlanConfig:
 class QueriesConfig:
     """Planning queries: random 80-step pushes cut at T_window in [24, 72] (paper)."""
 
-    n_trajectories: int = num(1_100, 1, 10**7)
+    # Three streams of trajectories, each drawn from its own seeds (``qgmg.queries.STREAMS``), so
+    # no count moves a query from one to another: training (labelled, trains both models),
+    # validation (for tuning; ``benchmarks.fresh_queries`` draws it, no run stores it) and test
+    # (read only by the evaluation). Paper: 5500 queries of 1100 trajectories, a tenth held out.
+    n_train_trajectories: int = num(990, 1, 10**7)
+    n_val_trajectories: int = num(110, 1, 10**7)
+    n_test_trajectories: int = num(110, 1, 10**7)
     queries_per_trajectory: int = num(5, 1, 100)  # paper: 5500 queries
     trajectory_steps: int = num(80, 2, 10_000)
     t_window_min: int = num(24, 1, 10_000)
     t_window_max: int = num(72, 1, 10_000)
-    test_frac: float = num(0.1, 0.0, 0.9)  # held out from both trainers for evaluation
     # The pushes the queries are cut from: push.queries.
     # Query class: the segments whose mean particle displacement s1 -> sG exceeds this
     # fraction of the largest segment's.
@@ -426,9 +431,6 @@ class GeneratorConfig:
     # At planning time: omega is the per-segment majority of this many samples (ties go to full
     # resolution), drawn in one batch and counted as planning time; the paper draws one.
     votes: int = num(1, 1, 1000)
-    # At planning time, the segment nearest the capsule is always at full resolution, as
-    # stage1.keep_contact keeps it in every label's prior (paper: off).
-    keep_contact: bool = False
 
 
 @dataclass(frozen=True)
@@ -442,8 +444,11 @@ class EvalConfig:
     bootstrap: int = num(2000, 10, 10**6)  # resamples for the 95% intervals
     # Resolution "matters" when minimal's cost is at least this multiple of full's (issue 9's bar).
     matters_ratio: float = num(1.5, 1.0, 100.0)
-    class_samples: int = num(4, 1, 1000)  # generator samples per training query for Fig. 3
-    class_queries: int = num(200, 1, 10**6)  # training queries sampled for Fig. 3, at most
+    # The report's gap over the harder queries: those whose do-nothing cost is above this
+    # quantile of the test queries' (a criterion that reads no method's outcome).
+    hard_quantile: float = num(0.5, 0.0, 0.99)
+    class_samples: int = num(4, 1, 1000)  # generator samples per test query for Fig. 3
+    class_queries: int = num(200, 1, 10**6)  # test queries sampled for Fig. 3, at most
 
 
 @dataclass(frozen=True)
@@ -545,16 +550,15 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.iters_first": 4,
         "plan.iters_after": 2,
         "plan.demo_push_steps": 16,
-        # 150 trajectories: the first 99 give ~198 training queries, ~80% of them feasible (the
-        # final demo run: 159 labels of 196), so 150+ labels; the last 51 give the 100 held-out
-        # test queries (the paper's count). With 31 test queries the cost gap's 95%
-        # interval was +-9 mm wide, as wide as the target.
-        "queries.n_trajectories": 150,
+        # 99 training trajectories give ~198 queries, ~80% of them feasible labels; 50 test and
+        # 50 validation trajectories give 100 queries each (the paper's test count).
+        "queries.n_train_trajectories": 99,
+        "queries.n_val_trajectories": 50,
+        "queries.n_test_trajectories": 50,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 24,
         "queries.t_window_min": 10,
         "queries.t_window_max": 20,
-        "queries.test_frac": 0.34,
         # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
         # the tree than that cannot find contact at all, whatever the model.
         "push.queries.gap_min": 0.005,
@@ -564,12 +568,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # the whole tree ~25 cm, which every method missed alike.
         "push.queries.depth_max": 0.2,
         "stage1.max_generations": 6,
+        # Every label's prior holds the segment the capsule starts beside (docs/departures.md;
+        # the label audit, on training queries, found it lost in 33 of 122 local priors).
         "stage1.keep_contact": True,
-        # The labels keep the segment the capsule starts beside (stage1.keep_contact); planning
-        # keeps it too. On 59 fresh queries of the final demo run's models: generator - contact
-        # +6.2 -> +2.6 mm, cost gap +4.5 -> +0.8 mm, speedup 2.27 -> 2.07x. Majority votes over 5
-        # samples on top cost more planning time (1.94x) for no lower cost (+1.3 mm gap).
-        "generator.keep_contact": True,
         "stage2.max_iterations": 4,
         "stage2.i_grace": 2,
         # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):
@@ -586,16 +587,13 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "generator.max_epochs": 150,
         "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
         "generator.patience": 20,
-        # Keep and sample the weights' moving average: on one demo run's 159 labels the last
-        # step's weights swung between epochs from 2.8 full segments per sample (best epoch) to
-        # 1.2 (last), against the labels' 1.7; the average gave 1.6 and a lower validation loss
-        # (0.144 against 0.155), and on 95 fresh queries planning 2.03x faster than full
-        # instead of 1.75x, at +0.1 mm against -0.9 mm.
+        # Keep and sample the weights' moving average: the last step's weights swung between
+        # epochs from 2.8 full segments per sample to 1.2 (labels: 1.7). Validation figures in
+        # docs/departures.md (a draw from before the streams were split, never a test query).
         "generator.ema_decay": 0.99,
         # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
-        # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; over 48 of
-        # the final demo's training queries, full-resolution segments 1.31 per sample against
-        # 1.47 and per-segment frequencies within the 8-sample draws' own noise).
+        # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; on training
+        # queries, not validation ones: full-resolution segments 1.31 per sample against 1.47).
         "generator.diffusion_steps": 50,
         "generator.sample_steps": 10,
         "eval.n_test": 100,
@@ -625,12 +623,13 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "plan.iters_first": 2,
         "plan.iters_after": 1,
         "plan.demo_push_steps": 6,
-        "queries.n_trajectories": 2,
+        "queries.n_train_trajectories": 1,
+        "queries.n_val_trajectories": 1,
+        "queries.n_test_trajectories": 1,
         "queries.queries_per_trajectory": 2,
         "queries.trajectory_steps": 12,
         "queries.t_window_min": 4,
         "queries.t_window_max": 10,
-        "queries.test_frac": 0.25,
         "stage1.popsize": 6,
         "stage1.max_generations": 3,
         "stage2.max_iterations": 3,
@@ -691,6 +690,17 @@ _MOVED: dict[str, tuple[tuple[str, float | None], ...]] = {
 }
 
 
+# Keys that are gone without a new place: old key -> why. A config file or checkpoint that
+# holds one is read without it (``from_dict``); an override that names one is told why.
+_GONE: dict[str, str] = {
+    "generator.keep_contact": "the evaluation runs the paper's `generator` and the hybrid "
+    "`generator+contact` (the sample plus the segment nearest the capsule) side by side",
+}
+# The one-range split of old runs: their counts are kept as the streams' (queries.test_frac held
+# out the last ceil(test_frac * n) of queries.n_trajectories).
+_SPLIT_KEYS = ("queries.n_trajectories", "queries.test_frac")
+
+
 def _moved_hint(old: str) -> str:
     """What to set instead of a key that moved."""
     parts = []
@@ -705,6 +715,11 @@ def _migrate(data: dict[str, Any]) -> dict[str, Any]:
     A moved key given beside its new key with another value is a ConfigError.
     """
     out = dict(data)
+    for old in _GONE:
+        sec, key = old.split(".")
+        if isinstance(out.get(sec), dict) and key in out[sec]:
+            out[sec] = {k: v for k, v in out[sec].items() if k != key}
+    out = _migrate_split(out)
     for old, targets in _MOVED.items():
         sec, key = old.split(".")
         if not isinstance(out.get(sec), dict) or key not in out[sec]:
@@ -715,6 +730,30 @@ def _migrate(data: dict[str, Any]) -> dict[str, Any]:
             moved = value if scale is None or isinstance(value, bool) else scale * value
             _put(out, new, moved, f"{old}={value!r}")
     return out
+
+
+def _migrate_split(data: dict[str, Any]) -> dict[str, Any]:
+    """Old ``queries.n_trajectories``/``test_frac`` as the training and test streams' counts."""
+    q = data.get("queries")
+    if not isinstance(q, dict) or not ({"n_trajectories", "test_frac"} & set(q)):
+        return data
+    n = q.get("n_trajectories", QueriesConfig.n_train_trajectories)
+    frac = q.get("test_frac", 0.1)
+    if not isinstance(n, int) or isinstance(frac, bool) or not isinstance(frac, (int, float)):
+        raise ConfigError(
+            f"queries.n_trajectories={n!r}, queries.test_frac={frac!r}: expected an integer and "
+            "a number (set queries.n_train_trajectories and n_test_trajectories instead)"
+        )
+    n_test = min(max(n - 1, 1), max(1, math.ceil(frac * n)))
+    rest = {k: v for k, v in q.items() if k not in ("n_trajectories", "test_frac")}
+    return {
+        **data,
+        "queries": {
+            "n_train_trajectories": max(1, n - n_test),
+            "n_test_trajectories": n_test,
+            **rest,
+        },
+    }
 
 
 def _put(data: dict[str, Any], key: str, value: Any, was: str) -> None:
@@ -818,11 +857,6 @@ def save(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(dumps(cfg) + "\n")
 
 
-def n_test_trajectories(q: QueriesConfig) -> int:
-    """Trajectories held out for evaluation: the last ``ceil(test_frac * n_trajectories)``."""
-    return math.ceil(q.test_frac * q.n_trajectories)
-
-
 def validate(cfg: Config) -> Config:
     """Check every field's type and range and the fields that must agree; raise ConfigError
     naming the keys, else return cfg."""
@@ -848,12 +882,6 @@ def _check_cross_fields(cfg: Config) -> None:
         raise ConfigError("stage2 needs k_max_min <= k_max0 <= k_max_max")
     if cfg.graph.n_full_vertices > cfg.tree.n_particles:
         raise ConfigError("graph.n_full_vertices must be <= tree.n_particles")
-    n, n_test = q.n_trajectories, n_test_trajectories(q)
-    if not 1 <= n_test <= n - 1:  # as qgmg.pipeline.split_of holds them out
-        raise ConfigError(
-            f"queries.test_frac={q.test_frac} of queries.n_trajectories={n} holds out {n_test} "
-            "trajectories: the split needs at least one test and one training trajectory"
-        )
     for use in dataclasses.fields(cfg.push):
         push = getattr(cfg.push, use.name)
         for lo, hi in (
@@ -919,6 +947,14 @@ def _lookup(cfg: Config, key: str) -> tuple[Any, dataclasses.Field]:
         if part not in fields:
             if key in _MOVED:
                 raise ConfigError(f"config key {key!r} is gone: {_moved_hint(key)}")
+            if key in _GONE:
+                raise ConfigError(f"config key {key!r} is gone: {_GONE[key]}")
+            if key in _SPLIT_KEYS:
+                raise ConfigError(
+                    f"config key {key!r} is gone: queries come from three seed streams, each "
+                    "with its own count: set queries.n_train_trajectories, "
+                    "queries.n_val_trajectories and queries.n_test_trajectories instead"
+                )
             if owner is cfg:
                 known = ", ".join(sorted(fields))
                 raise ConfigError(f"unknown config key {key!r}; sections are: {known}")

@@ -14,11 +14,17 @@ import numpy as np
 
 from qgmg import config as C
 from qgmg.errors import QgmgError
+from qgmg.records import episode_method
 from qgmg.store import Run
 
-# The paper's four, then `contact`: a hand rule (only the segment the capsule starts nearest at
-# full resolution) that shows how much of the generator's job the contact point alone does.
-METHODS = ("full", "minimal", "mode", "generator", "contact")
+# The paper's four; `generator+contact`, the paper's generator's sample plus the segment the
+# capsule starts nearest (so its omega always contains `contact`'s); and `contact`, a hand rule
+# (only that segment at full resolution) that shows how much of the generator's job the contact
+# point alone does.
+METHODS = ("full", "minimal", "mode", "generator", "generator+contact", "contact")
+# The methods that choose omega per query (the others plan every query at one omega).
+PER_QUERY = ("generator", "generator+contact", "contact")
+GENERATORS = ("generator", "generator+contact")
 
 
 def _plt():
@@ -41,17 +47,41 @@ def paired(eval_rows: list[dict], column: str) -> dict[str, dict[str, float]]:
 
 
 def bootstrap_ci(
-    values: np.ndarray, stat, n: int, seed: int, level: float = 0.95
+    values: np.ndarray,
+    stat,
+    n: int,
+    seed: int,
+    level: float = 0.95,
+    groups: np.ndarray | None = None,
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``stat`` over the rows of ``values`` (paired resampling)."""
+    """Percentile bootstrap interval of ``stat`` over the rows of ``values`` (paired resampling).
+
+    With ``groups`` (one label per row) whole groups are resampled, all of a group's rows
+    together: the queries of one trajectory share s1 and the push, so they are not independent.
+    """
     rng = np.random.default_rng(seed)
     m = len(values)
     if m == 0:
         return (math.nan, math.nan)
-    idx = rng.integers(0, m, size=(n, m))
-    stats = np.array([stat(values[i]) for i in idx])
+    if groups is None:
+        idx = rng.integers(0, m, size=(n, m))
+        stats = np.array([stat(values[i]) for i in idx])
+    else:
+        labels = np.asarray(groups)
+        if labels.shape != (m,):
+            raise ValueError(f"bootstrap_ci: {labels.shape} group labels for {m} rows")
+        members = [np.flatnonzero(labels == g) for g in np.unique(labels)]
+        picks = rng.integers(0, len(members), size=(n, len(members)))
+        stats = np.array([stat(values[np.concatenate([members[j] for j in p])]) for p in picks])
     lo, hi = np.quantile(stats, [(1 - level) / 2, 1 - (1 - level) / 2])
     return float(lo), float(hi)
+
+
+def trajectories(query_ids: list[str]) -> np.ndarray:
+    """The trajectory of each query id: the bootstrap's groups."""
+    from qgmg.queries import trajectory_of
+
+    return np.asarray([trajectory_of(q) for q in query_ids])
 
 
 def shared_episodes(eval_rows: list[dict]) -> dict[str, str]:
@@ -63,8 +93,8 @@ def shared_episodes(eval_rows: list[dict]) -> dict[str, str]:
         shard.setdefault(r["method"], {})[r["query_id"]] = r.get("episode") or r["traj_shard"]
     out = {}
     for m, mine in shard.items():
-        if all(sid and not sid.endswith(f"--{m}") for sid in mine.values()):
-            twins = {sid.rsplit("--", 1)[1] for sid in mine.values() if sid}
+        if all(sid and episode_method(sid) != m for sid in mine.values()):
+            twins = {episode_method(sid) for sid in mine.values() if sid}
             if len(twins) == 1:
                 out[m] = twins.pop()
     return out
@@ -91,44 +121,94 @@ def method_table(cost: dict, time_: dict) -> list[dict[str, Any]]:
     return rows
 
 
-def headline(cost: dict, time_: dict, cfg: C.Config) -> dict[str, Any]:
-    """Speedup full/generator and cost gap generator-full with paired bootstrap 95% intervals,
-    and whether resolution matters at all (minimal vs full)."""
+def versus(cost: dict, time_: dict, method: str, n: int, seed: int) -> dict[str, Any]:
+    """One generator method against ``full`` and ``contact``: speedup full/method, cost gap
+    method − full and method − contact, each with a paired bootstrap 95% interval that
+    resamples trajectories."""
     out: dict[str, Any] = {}
-    n, seed = cfg.eval.bootstrap, cfg.seed
-    if "full" in cost and "generator" in cost:
-        # Planning times only where both episodes were planned alone; costs on every query.
-        timed = sorted(set(time_.get("full", {})) & set(time_.get("generator", {})))
-        if timed:
-            tf = np.array([time_["full"][k] for k in timed])
-            tg = np.array([time_["generator"][k] for k in timed])
-            pair_t = np.stack([tf, tg], axis=1)
-            out["speedup"] = float(tf.mean() / tg.mean())
-            out["speedup_ci"] = bootstrap_ci(
-                pair_t, lambda v: v[:, 0].mean() / v[:, 1].mean(), n, seed
-            )
-            out["n_timed"] = len(timed)
-        q = sorted(set(cost["full"]) & set(cost["generator"]))
-        cf = np.array([cost["full"][k] for k in q])
-        cg = np.array([cost["generator"][k] for k in q])
-        out["cost_gap"] = float((cg - cf).mean())
-        out["cost_gap_ci"] = bootstrap_ci(cg - cf, np.mean, n, seed + 1)
-        out["n_cost"] = len(q)
-    if "generator" in cost and "contact" in cost:
-        q = sorted(set(cost["generator"]) & set(cost["contact"]))
-        d = np.array([cost["generator"][k] - cost["contact"][k] for k in q])
+    if "full" not in cost or method not in cost:
+        return out
+    # Planning times only where both episodes were planned alone; costs on every query.
+    timed = sorted(set(time_.get("full", {})) & set(time_.get(method, {})))
+    if timed:
+        tf = np.array([time_["full"][k] for k in timed])
+        tg = np.array([time_[method][k] for k in timed])
+        out["speedup"] = float(tf.mean() / tg.mean())
+        out["speedup_ci"] = bootstrap_ci(
+            np.stack([tf, tg], axis=1),
+            lambda v: v[:, 0].mean() / v[:, 1].mean(),
+            n,
+            seed,
+            groups=trajectories(timed),
+        )
+        out["n_timed"] = len(timed)
+    q = sorted(set(cost["full"]) & set(cost[method]))
+    d = np.array([cost[method][k] - cost["full"][k] for k in q])
+    out["cost_gap"] = float(d.mean())
+    out["cost_gap_ci"] = bootstrap_ci(d, np.mean, n, seed + 1, groups=trajectories(q))
+    out["gap_ci_high"] = out["cost_gap_ci"][1]
+    out["n_cost"] = len(q)
+    if "contact" in cost:
+        q = sorted(set(cost[method]) & set(cost["contact"]))
+        d = np.array([cost[method][k] - cost["contact"][k] for k in q])
         out["generator_minus_contact"] = float(d.mean())
-        out["generator_minus_contact_ci"] = bootstrap_ci(d, np.mean, n, seed + 3)
+        out["generator_minus_contact_ci"] = bootstrap_ci(
+            d, np.mean, n, seed + 3, groups=trajectories(q)
+        )
+    return out
+
+
+def hard_queries(nothing: dict[str, float], quantile: float) -> tuple[float, list[str]]:
+    """The do-nothing cost at ``quantile`` of the queries' and the queries above it (the harder
+    ones, chosen by a criterion that reads no method's outcome)."""
+    if not nothing:
+        return math.nan, []
+    threshold = float(np.quantile(np.array(list(nothing.values())), quantile))
+    return threshold, sorted(q for q, c in nothing.items() if c > threshold)
+
+
+def headline(
+    cost: dict, time_: dict, cfg: C.Config, nothing: dict[str, float] | None = None
+) -> dict[str, Any]:
+    """The paper's generator against full and contact (top level), the hybrid
+    ``generator+contact`` the same way (``hybrid``), the gaps over the harder queries (``hard``:
+    do-nothing cost above ``eval.hard_quantile`` of the queries'), and whether resolution matters
+    at all (minimal vs full); paired bootstrap 95% intervals over trajectories."""
+    n, seed = cfg.eval.bootstrap, cfg.seed
+    out: dict[str, Any] = versus(cost, time_, "generator", n, seed)
+    hybrid = versus(cost, time_, "generator+contact", n, seed)
+    if hybrid:
+        out["hybrid"] = hybrid
+    if nothing:
+        threshold, hard = hard_queries(nothing, cfg.eval.hard_quantile)
+        gaps: dict[str, Any] = {"threshold": threshold, "n": len(hard)}
+        for m in GENERATORS:
+            if "full" in cost and m in cost:
+                q = [k for k in hard if k in cost["full"] and k in cost[m]]
+                d = np.array([cost[m][k] - cost["full"][k] for k in q])
+                if len(q):
+                    ci = bootstrap_ci(d, np.mean, n, seed + 4, groups=trajectories(q))
+                    gaps[m] = {"cost_gap": float(d.mean()), "cost_gap_ci": ci, "n": len(q)}
+        out["hard"] = gaps
     if "full" in cost and "minimal" in cost:
         q = sorted(set(cost["full"]) & set(cost["minimal"]))
         cf = np.array([cost["full"][k] for k in q])
         cm = np.array([cost["minimal"][k] for k in q])
         ratio = float(cm.mean() / cf.mean()) if cf.mean() > 0 else math.inf
-        ci = bootstrap_ci(cm - cf, np.mean, n, seed + 2)
+        ci = bootstrap_ci(cm - cf, np.mean, n, seed + 2, groups=trajectories(q))
         out["minimal_over_full_cost"] = ratio
         out["minimal_minus_full_ci"] = ci
         out["resolution_matters"] = bool(ratio >= cfg.eval.matters_ratio and ci[0] > 0)
     return out
+
+
+def nothing_costs(eval_rows: list[dict]) -> dict[str, float]:
+    """``{query_id: do-nothing cost}`` (the same for every method of a query)."""
+    return {
+        r["query_id"]: float(r["nothing_cost"])
+        for r in eval_rows
+        if r.get("nothing_cost") is not None
+    }
 
 
 def mode_baseline(omega_star: np.ndarray) -> np.ndarray:
@@ -155,41 +235,41 @@ def class_frequencies(
     return {lab: np.asarray(v, float).mean(axis=0) for lab, v in by.items() if len(v) >= min_count}
 
 
-def _generator_frequencies(run: Run, cfg: C.Config, labels: list[str]):
-    """Generator samples for (a subset of) training queries, per class, as Fig. 3's bottom row.
-
-    ``labels`` are the classes of the training view's rows, in its order.
-    """
+def _generator_frequencies(run: Run, cfg: C.Config) -> tuple[dict, dict[str, int]]:
+    """Generator samples on (a subset of) the test queries, per class (Fig. 3's generator bars:
+    on queries the generator was not fitted to), and the test queries per class."""
     from qgmg.models.checkpoint import GENERATOR_CKPT
     from qgmg.models.generator import ModelGenerator
-    from qgmg.trainers import generator_data
+    from qgmg.trainers import query_clouds
 
-    if run.stamp(GENERATOR_CKPT) is None:
-        return {}
+    table = run.read_table("queries", filters="split = 'test'")
+    if run.stamp(GENERATOR_CKPT) is None or table.num_rows == 0:
+        return {}, {}
     with run.local_file(GENERATOR_CKPT) as path:  # the file itself, or a copy from S3
         gen = ModelGenerator.load(path)
-    data = generator_data(run)  # the training view's clouds, each query shard read once
+    rows = sorted(table.to_pylist(), key=lambda r: (r["trajectory_id"], r["t_window"]))
+    s1, sg, ee1, eeg = query_clouds(run, rows)
+    labels = [r["query_class_label"] for r in rows]
     rng = np.random.default_rng(cfg.seed)
-    pick = rng.permutation(len(labels))[: cfg.eval.class_queries]
+    pick = rng.permutation(len(rows))[: cfg.eval.class_queries]
     omegas, labs = [], []
     for c0 in range(0, len(pick), 16):  # 16 queries' samples denoised as one flat batch
         chunk = pick[c0 : c0 + 16]
-        positions = gen.layout.query_positions(
-            data.s1[chunk], data.sg[chunk], data.ee1[chunk], data.eeg[chunk]
-        )
+        positions = gen.layout.query_positions(s1[chunk], sg[chunk], ee1[chunk], eeg[chunk])
         samples = gen.sample_positions(
             positions, cfg.eval.class_samples, cfg.seed + c0, cfg.generator.sample_steps
         )
         for i, smp in zip(chunk, samples, strict=True):
             omegas.extend(smp.tolist())
             labs.extend([labels[i]] * len(smp))
-    return class_frequencies(omegas, labs)
+    counts = {lab: labels.count(lab) for lab in set(labels)}
+    return class_frequencies(omegas, labs), counts
 
 
 def _box_plots(cost: dict, time_: dict, path: Path) -> Path:
     plt = _plt()
     ms = [m for m in METHODS if m in cost]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
     axes[0].boxplot([list(cost[m].values()) for m in ms], tick_labels=ms)
     axes[0].set_ylabel("final task cost (m)")
     axes[0].set_title("task cost (eq. 2)")
@@ -198,6 +278,7 @@ def _box_plots(cost: dict, time_: dict, path: Path) -> Path:
     axes[1].set_title("planning time")
     for ax in axes:
         ax.grid(alpha=0.3)
+        ax.tick_params(axis="x", labelrotation=25)  # "generator+contact" is long
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -205,7 +286,13 @@ def _box_plots(cost: dict, time_: dict, path: Path) -> Path:
 
 
 def _class_plot(
-    target: dict, learned: dict, counts: dict, k: int, path: Path, top: int = 4
+    target: dict,
+    learned: dict,
+    counts: dict,
+    test_counts: dict,
+    k: int,
+    path: Path,
+    top: int = 4,
 ) -> Path:
     plt = _plt()
     classes = sorted(target, key=lambda c: (-counts[c], c))[:top]
@@ -213,10 +300,11 @@ def _class_plot(
     fig, axes = plt.subplots(1, cols, figsize=(3.6 * cols, 3.2), squeeze=False)
     x = np.arange(k)
     for ax, lab in zip(axes[0], classes, strict=False):
-        ax.bar(x - 0.2, target[lab], 0.4, label="ω* (stage 2)")
+        ax.bar(x - 0.2, target[lab], 0.4, label="ω* (training labels)")
         if lab in learned:
-            ax.bar(x + 0.2, learned[lab], 0.4, label="generator")
-        ax.set_title(f"moved most: {lab} ({counts[lab]} queries)", fontsize=10)
+            ax.bar(x + 0.2, learned[lab], 0.4, label="generator (test queries)")
+        title = f"moved most: {lab}\n{counts[lab]} labels, {test_counts.get(lab, 0)} test queries"
+        ax.set_title(title, fontsize=9)
         ax.set_xticks(x)
         ax.set_ylim(0, 1)
         ax.set_xlabel("segment")
@@ -226,6 +314,28 @@ def _class_plot(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _generator_lines(title: str, method: str, v: dict[str, Any]) -> list[str]:
+    """The report's lines for one generator method against full and contact."""
+    out = []
+    if "speedup" in v:
+        out += [
+            f"**{title} (`{method}`):** speedup = planning time(full) / planning time({method}) "
+            f"= **{v['speedup']:.2f}×** (95% CI {_fmt_ci(v['speedup_ci'])}, {v['n_timed']} "
+            f"queries planned alone); cost gap = cost({method}) − cost(full) = "
+            f"**{v['cost_gap']:+.4f} m** (95% CI {_fmt_ci(v['cost_gap_ci'])}, {v['n_cost']} "
+            "queries).",
+            "",
+        ]
+    if "generator_minus_contact" in v:
+        out += [
+            f"**`{method}` against the contact rule:** cost({method}) − cost(contact) = "
+            f"{v['generator_minus_contact']:+.4f} m "
+            f"(95% CI {_fmt_ci(v['generator_minus_contact_ci'])}), paired over the same queries.",
+            "",
+        ]
+    return out
 
 
 def _fmt_ci(ci) -> str:
@@ -242,17 +352,25 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         raise QgmgError(f"{run.uri}: the eval table is empty; run the evaluate stage first")
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
     table = method_table(cost, time_)
-    head = headline(cost, time_, cfg)
+    nothing = nothing_costs(rows)
+    head = headline(cost, time_, cfg, nothing)
     view = run.training_view().to_pylist()  # the feasible labels
     n_infeasible = run.rows("stage2") - len(view)
     labels = [r["query_class_label"] for r in view]
     target = class_frequencies([r["omega_star"] for r in view], labels)
-    learned = _generator_frequencies(run, cfg, labels)
+    learned, test_counts = _generator_frequencies(run, cfg)
     counts = {lab: labels.count(lab) for lab in target}
     with run.local_dir("eval/plots") as plots:  # the run's folder, or a copy synced back
         _box_plots(cost, time_, plots / "cost_time.png")
         plot_tree(make_tree(cfg.tree), plots / "tree.png", title="segments")
-        _class_plot(target, learned, counts, cfg.tree.n_segments, plots / "resolution_by_class.png")
+        _class_plot(
+            target,
+            learned,
+            counts,
+            test_counts,
+            cfg.tree.n_segments,
+            plots / "resolution_by_class.png",
+        )
 
     g = cfg.generator
     how = "one sample" if g.votes == 1 else f"the per-segment majority of {g.votes} samples"
@@ -260,14 +378,17 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
         how += f" of {g.sample_steps} respaced reverse steps of the {g.diffusion_steps} trained"
     else:
         how += f" of all {g.diffusion_steps} reverse steps"
-    how += ", with the segment nearest the capsule kept" if g.keep_contact else ""
+    n_traj = len(set(trajectories(sorted({r["query_id"] for r in rows}))))
     lines = [
         f"# qgmg evaluation report — preset `{cfg.preset}`, seed {cfg.seed}",
         "",
-        f"{len({r['query_id'] for r in rows})} held-out test queries, closed-loop MPC with each "
-        "method (paper Fig. 4). Planning time counts all of MPPI, graph encoding and, for "
-        f"`generator`, sampling ω ({how}). `contact` (not in the paper) keeps only the segment "
-        "nearest the capsule at s1 at full resolution.",
+        f"{len({r['query_id'] for r in rows})} test queries of {n_traj} trajectories of the test "
+        "stream (drawn from seeds of their own, read by nothing but this evaluation), "
+        "closed-loop MPC with each method (paper Fig. 4). Planning time counts all of MPPI, "
+        f"graph encoding and, for the generators, sampling ω ({how}). `generator` is the "
+        "paper's: its sample alone. `generator+contact` (not in the paper) is that same sample "
+        "with the segment nearest the capsule at s1 added, so its ω always contains "
+        "`contact`'s; `contact` (not in the paper) keeps only that segment at full resolution.",
         "",
         "| method | episodes | final cost, mean (std) m | planned alone "
         "| planning time, mean (std) s |",
@@ -303,29 +424,46 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
             f"(minimal − full, 95% CI {_fmt_ci(head['minimal_minus_full_ci'])} m): {verdict}.",
             "",
         ]
-    if "speedup" in head:
+    scale = float(np.median(list(nothing.values()))) if nothing else math.nan
+    lines += _generator_lines("Headline", "generator", head)
+    lines += [
+        f"Paper: 2.1× at +0.006 m, on its own tree and task scale; a test query here starts a "
+        f"median {scale:.4f} m from its goal (its do-nothing cost), so the gaps compare in kind, "
+        "not in size.",
+        "",
+    ]
+    if "hybrid" in head:
+        lines += _generator_lines("Hybrid", "generator+contact", head["hybrid"])
+    hard = head.get("hard")
+    if hard and any(m in hard for m in GENERATORS):
+        parts = [
+            f"`{m}` − `full` {hard[m]['cost_gap']:+.4f} m "
+            f"(95% CI {_fmt_ci(hard[m]['cost_gap_ci'])})"
+            for m in GENERATORS
+            if m in hard
+        ]
         lines += [
-            f"**Headline:** speedup = planning time(full) / planning time(generator) = "
-            f"**{head['speedup']:.2f}×** (95% CI {_fmt_ci(head['speedup_ci'])}); cost gap = "
-            f"cost(generator) − cost(full) = **{head['cost_gap']:+.4f} m** "
-            f"(95% CI {_fmt_ci(head['cost_gap_ci'])}). Paper: 2.1× at 0.006.",
+            f"**Harder queries** ({hard['n']} whose do-nothing cost exceeds {hard['threshold']:.4f}"
+            f" m, the {cfg.eval.hard_quantile:.0%} quantile): " + "; ".join(parts) + ".",
             "",
         ]
-    if "generator_minus_contact" in head:
-        lines += [
-            f"**Against the contact rule:** cost(generator) − cost(contact) = "
-            f"{head['generator_minus_contact']:+.4f} m "
-            f"(95% CI {_fmt_ci(head['generator_minus_contact_ci'])}), paired over the same "
-            "queries.",
-            "",
-        ]
+    lines += [
+        "Intervals: paired bootstrap over trajectories (the queries of one trajectory share s1 "
+        "and the push, so they are resampled together), one generator training seed "
+        "(`benchmarks.generator_seeds` gives the spread over seeds).",
+        "",
+    ]
     lines += [
         "![cost and planning time per method](plots/cost_time.png)",
         "",
         "## Resolution by query class (paper Fig. 3)",
         "",
-        "How often each segment is at full resolution in ω* (stage 2) and in generator samples, "
-        "for the query classes (segments that move most) with the most training queries.",
+        "How often each segment is at full resolution in the training labels' ω* (stage 2) and "
+        "in the generator's samples on test queries of the same class (queries it was not "
+        "fitted to), for the query classes (segments that move most) with the most labels. "
+        "Every label's stage-1 prior holds the segment nearest the capsule when "
+        f"`stage1.keep_contact` is on (here: {'on' if cfg.stage1.keep_contact else 'off'}), so "
+        "a label drops it only in stage 2.",
         "",
         f"Labels: {len(view)} training queries with a feasible ω*"
         + (
@@ -340,7 +478,10 @@ def write_report(run: Run, cfg: C.Config, *, echo: bool = True) -> dict[str, Any
     for lab in sorted(target, key=lambda c: (-counts[c], c))[:8]:
         t = " ".join(f"{v:.2f}" for v in target[lab])
         g = " ".join(f"{v:.2f}" for v in learned[lab]) if lab in learned else "—"
-        lines.append(f"- class `{lab}` ({counts[lab]} queries): ω* {t} · generator {g}")
+        lines.append(
+            f"- class `{lab}` ({counts[lab]} labels, {test_counts.get(lab, 0)} test queries): "
+            f"ω* {t} · generator {g}"
+        )
     text = "\n".join(lines) + "\n"
     run.write_bytes("eval/report.md", text.encode())
     summary = {"methods": table, **{k: v for k, v in head.items()}}

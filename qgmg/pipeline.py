@@ -28,6 +28,7 @@ from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg.errors import QgmgError
 from qgmg.evaluate import METHODS
+from qgmg.records import episode_id
 from qgmg.store import Run
 from qgmg.store import fs as sfs
 
@@ -321,28 +322,24 @@ def _count(counts) -> dict[str, int]:
     return out
 
 
-def split_of(cfg: C.Config) -> dict[int, str]:
-    """Train/test split by trajectory (queries of one trajectory never straddle the split)."""
-    n = cfg.queries.n_trajectories
-    n_test = min(n - 1, max(1, math.ceil(cfg.queries.test_frac * n))) if n > 1 else 0
-    return {t: ("test" if t >= n - n_test else "train") for t in range(n)}
+# The streams a run stores: training queries (labelled) and test queries (the evaluation's). The
+# validation stream is drawn by ``benchmarks.fresh_queries`` for tuning, never stored.
+STORED_STREAMS: tuple[str, ...] = ("train", "test")
 
 
 def query_plan(cfg: C.Config) -> list[tuple[str, dict]]:
-    """Queries shards: a few trajectories per task, rolled in one batched world."""
-    split = split_of(cfg)
+    """Queries shards: a few trajectories of one stream per task, rolled in one batched world."""
+    from qgmg.queries import stream_size
+
     per = cfg.ray.trajectories_per_task
-    ids = list(range(cfg.queries.n_trajectories))
     items = []
-    for i in range(0, len(ids), per):
-        chunk = ids[i : i + per]
-        sid = f"q{i // per:05d}"
-        payload = {
-            "shard_id": sid,
-            "trajectory_ids": chunk,
-            "split": {str(t): split[t] for t in chunk},
-        }
-        items.append((sid, payload))
+    for stream in STORED_STREAMS:
+        ids = list(range(stream_size(cfg, stream)))
+        for i in range(0, len(ids), per):
+            sid = f"q-{stream}-{i // per:05d}"
+            items.append(
+                (sid, {"shard_id": sid, "trajectory_ids": ids[i : i + per], "stream": stream})
+            )
     return items
 
 
@@ -364,14 +361,24 @@ def stage_queries(ctx: Context) -> dict:
     if not failed and (summary["train"] == 0 or summary["test"] == 0):
         raise StageFailed(
             f"queries: need train and test queries, got {summary}: every push of one split was "
-            "dropped; more trajectories (queries.n_trajectories) or gentler pushes would help"
+            "dropped; more trajectories (queries.n_train_trajectories, n_test_trajectories) or "
+            "gentler pushes would help"
         )
     return _finish(ctx, "queries", summary, planned=len(items), failed=failed)
 
 
 def _query_ids(run: Run, split: str) -> list[str]:
-    t = run.read_table("queries", filters=f"split = '{split}'", columns=["query_id"])
-    return sorted(t.column("query_id").to_pylist())
+    """The ids of a split's queries, by trajectory and cut-off."""
+    t = run.read_table(
+        "queries", filters=f"split = '{split}'", columns=["query_id", "trajectory_id", "t_window"]
+    )
+    keys = zip(
+        t.column("trajectory_id").to_pylist(),
+        t.column("t_window").to_pylist(),
+        t.column("query_id").to_pylist(),
+        strict=True,
+    )
+    return [q for _t, _w, q in sorted(keys)]
 
 
 def stage_stage1(ctx: Context) -> dict:
@@ -478,6 +485,14 @@ def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
     return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
 
 
+def method_omegas(run: Run, k: int) -> dict[str, list[int] | None]:
+    """Every method's omega: the fixed ones', None for those that choose it per query (the
+    generators and ``contact``, in the worker)."""
+    from qgmg.evaluate import PER_QUERY
+
+    return {**{m: None for m in PER_QUERY}, **fixed_omegas(run, k)}
+
+
 def episode_groups(
     methods: Sequence[str], omegas: dict[str, list[int] | None]
 ) -> list[tuple[str, list[str]]]:
@@ -505,8 +520,7 @@ def eval_episodes(ctx: Context) -> list[dict]:
     """
     cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
     ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
-    # generator and contact choose omega per query, in the worker.
-    omegas = {"generator": None, "contact": None, **fixed_omegas(ctx.run, k)}
+    omegas = method_omegas(ctx.run, k)
     groups = episode_groups(METHODS, omegas)  # the same for every query
     return [
         {
@@ -525,11 +539,11 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     """Work items for the episodes not yet committed: one per episode planned alone, and groups
     of ``ray.lockstep_episodes`` for the rest."""
     done = ctx.run.committed("eval", "table")
-    todo = [e for e in eval_episodes(ctx) if f"{e['query_id']}--{e['method']}" not in done]
+    todo = [e for e in eval_episodes(ctx) if episode_id(e["query_id"], e["method"]) not in done]
     alone = [[e] for e in todo if e["alone"]]
     together = lockstep_groups([e for e in todo if not e["alone"]], ctx.cfg.ray.lockstep_episodes)
     return [
-        (f"{g[0]['query_id']}--{g[0]['method']}", {"episodes": g, "alone": g[0]["alone"]})
+        (episode_id(g[0]["query_id"], g[0]["method"]), {"episodes": g, "alone": g[0]["alone"]})
         for g in alone + together
     ]
 

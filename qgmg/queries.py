@@ -9,9 +9,11 @@ queries come from one trajectory: s_1 is the state at step 0 (tree at rest, caps
 s_G the state after T_window actions, with those actions. Trajectories whose world goes unstable
 and queries whose goal barely moves are dropped and counted.
 
-Every trajectory draws from its own Generator seeded by (seed, trajectory_id), and the world's
-envs are independent and bit-reproducible, so a trajectory's queries do not depend on which other
-trajectories share its batch.
+Trajectories come in three streams (``STREAMS``): training, validation and test. Trajectory i of
+a stream draws from its own Generator, seeded by (seed, "<stream>-trajectories", i), so no count
+or fraction in the config moves a query from one stream to another, and the world's envs are
+independent and bit-reproducible, so a trajectory's queries do not depend on which other
+trajectories share its batch. A query's id is "<stream>-<i>-<t_window>".
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from qgmg import seeds
 from qgmg.config import Config
 from qgmg.sim.capsule import axis_vector, capsule_distance
 from qgmg.sim.push import sample_push
@@ -36,8 +39,8 @@ if TYPE_CHECKING:
 class Query:
     """One planning query: reach ``sg`` from ``s1``; ``actions`` produced ``sg`` in the world."""
 
-    query_id: str  # "<trajectory_id>-<t_window>", unique within a run
-    trajectory_id: int
+    query_id: str  # "<split>-<trajectory_id>-<t_window>", unique within a run
+    trajectory_id: int  # the trajectory's index within its stream
     t_window: int  # cut-off: sg is the state after this many actions
     s1: State  # B=1, trajectory step 0
     sg: State  # B=1, after ``t_window`` actions
@@ -46,6 +49,7 @@ class Query:
     label: str  # the class as text, e.g. "4-5-6"
     target: int  # particle the trajectory was aimed at
     seed: int  # the run seed the trajectory was drawn with
+    split: str = "train"  # the stream the trajectory was drawn from (STREAMS)
 
 
 @dataclass
@@ -82,11 +86,42 @@ class TrajectoryPlan:
     windows: tuple[int, ...]  # sorted distinct cut-offs
 
 
-def trajectory_rng(seed: int, trajectory_id: int) -> np.random.Generator:
-    """The Generator of one trajectory, independent of every other (seed, id) pair."""
+STREAMS: tuple[str, ...] = ("train", "validation", "test")
+
+
+def check_stream(stream: str) -> str:
+    """``stream`` if it is one of STREAMS, else a ValueError naming them."""
+    if stream not in STREAMS:
+        raise ValueError(f"query stream {stream!r}: expected one of {', '.join(STREAMS)}")
+    return stream
+
+
+def stream_size(cfg: Config, stream: str) -> int:
+    """Trajectories of ``stream`` in the config (queries.n_<stream>_trajectories)."""
+    q = cfg.queries
+    return {
+        "train": q.n_train_trajectories,
+        "validation": q.n_val_trajectories,
+        "test": q.n_test_trajectories,
+    }[check_stream(stream)]
+
+
+def query_id(stream: str, trajectory_id: int, t_window: int) -> str:
+    """The id of a query: "<stream>-<trajectory index>-<t_window>"."""
+    return f"{stream}-{int(trajectory_id)}-{int(t_window)}"
+
+
+def trajectory_of(qid: str) -> str:
+    """The trajectory a query id names ("train-12" of "train-12-17"; "12" of an old "12-17")."""
+    return qid.rsplit("-", 1)[0]
+
+
+def trajectory_rng(seed: int, trajectory_id: int, stream: str = "train") -> np.random.Generator:
+    """The Generator of one trajectory of a stream, independent of every other trajectory."""
     if seed < 0 or trajectory_id < 0:
         raise ValueError(f"seed and trajectory_id must be >= 0, got {seed}, {trajectory_id}")
-    return np.random.default_rng([int(seed), int(trajectory_id)])
+    check_stream(stream)
+    return np.random.default_rng(seeds.derive(seed, f"{stream}-trajectories", int(trajectory_id)))
 
 
 def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:
@@ -107,7 +142,7 @@ def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarra
 
 
 def plan_trajectory(
-    tree: Tree, cfg: Config, seed: int, trajectory_id: int
+    tree: Tree, cfg: Config, seed: int, trajectory_id: int, stream: str = "train"
 ) -> TrajectoryPlan | None:
     """Draw one trajectory's target, start, actions and cut-offs; None if no clear start exists.
 
@@ -116,7 +151,7 @@ def plan_trajectory(
     path's end. The cut-offs come after it from the same Generator.
     """
     q = cfg.queries
-    rng = trajectory_rng(seed, trajectory_id)
+    rng = trajectory_rng(seed, trajectory_id, stream)
     push = sample_push(tree, cfg.sim, cfg.push.queries, int(q.trajectory_steps), rng)
     if push is None:
         return None
@@ -153,33 +188,34 @@ def query_class(
 
 
 def sample_queries(
-    world: World, cfg: Config, seed: int, trajectory_ids: Sequence[int]
+    world: World, cfg: Config, seed: int, trajectory_ids: Sequence[int], stream: str = "train"
 ) -> QuerySample:
-    """Queries of the given trajectories, rolled ``world.batch`` trajectories at a time."""
+    """Queries of the given trajectories of ``stream``, rolled ``world.batch`` at a time."""
     ids = [int(i) for i in trajectory_ids]
     if len(set(ids)) != len(ids):
         raise ValueError("sample_queries: trajectory_ids must be distinct")
+    check_stream(stream)
     out = QuerySample()
     for c0 in range(0, len(ids), world.batch):
-        out.extend(_sample_chunk(world, cfg, seed, ids[c0 : c0 + world.batch]))
+        out.extend(_sample_chunk(world, cfg, seed, ids[c0 : c0 + world.batch], stream))
     return out
 
 
 def sample_trajectory_queries(
-    world: World, cfg: Config, seed: int, trajectory_id: int
+    world: World, cfg: Config, seed: int, trajectory_id: int, stream: str = "train"
 ) -> QuerySample:
     """The queries of one trajectory (any world batch; the other envs idle)."""
-    return sample_queries(world, cfg, seed, [trajectory_id])
+    return sample_queries(world, cfg, seed, [trajectory_id], stream)
 
 
-def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int]) -> QuerySample:
+def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int], stream: str) -> QuerySample:
     from qgmg.sim.world import default_ee
 
     tree = world.tree
     out = QuerySample(n_trajectories=len(ids))
     plans: list[TrajectoryPlan] = []
     for tid in ids:
-        plan = plan_trajectory(tree, cfg, seed, tid)
+        plan = plan_trajectory(tree, cfg, seed, tid, stream)
         if plan is None:
             out.n_no_start += 1
         else:
@@ -222,7 +258,7 @@ def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int]) -> Query
             )
             out.queries.append(
                 Query(
-                    query_id=f"{p.trajectory_id}-{w}",
+                    query_id=query_id(stream, p.trajectory_id, w),
                     trajectory_id=p.trajectory_id,
                     t_window=w,
                     s1=s1_j,
@@ -232,6 +268,7 @@ def _sample_chunk(world: World, cfg: Config, seed: int, ids: list[int]) -> Query
                     label=label,
                     target=p.target,
                     seed=int(seed),
+                    split=stream,
                 )
             )
     return out

@@ -35,12 +35,11 @@ def state_from(record: dict[str, Any], prefix: str) -> State:
 def query_shard(
     queries: list[Query],
     shard_id: str,
-    split: dict[int, str],
     tree_id: int,
     delta: float,
     like: State,
 ) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
-    """The ``queries`` rows and arrays of one shard; ``split`` maps trajectory id -> train/test,
+    """The ``queries`` rows and arrays of one shard (each row's split is its query's stream);
     ``delta`` (``plan.delta``, m) is the displacement past which a particle counts as moved.
 
     Trajectories may yield no queries at all (every push unstable or still): then the shard is
@@ -62,7 +61,7 @@ def query_shard(
                 "target": int(q.target),
                 "moved_fraction": float((disp > delta).mean()),  # eq. 1's moved particles
                 "max_displacement": float(disp.max()),
-                "split": split[int(q.trajectory_id)],
+                "split": q.split,
                 "array_shard": shard_id,
                 "array_index": i,
             }
@@ -75,6 +74,17 @@ def query_shard(
         "action_len": np.array([len(q.actions) for q in queries], np.int32),
     }
     return rows, arrays
+
+
+def episode_id(query_id: str, method: str) -> str:
+    """The id of a (query, method) evaluation episode and its shards, '<query>--<method>', with a
+    method's '+' spelled '-and-' (shard ids are plain file and object names)."""
+    return f"{query_id}--{method.replace('+', '-and-')}"
+
+
+def episode_method(episode: str) -> str:
+    """The method an ``episode_id`` names."""
+    return episode.rsplit("--", 1)[1].replace("-and-", "+")
 
 
 def query_from(record: dict[str, Any]) -> Query:
@@ -92,6 +102,7 @@ def query_from(record: dict[str, Any]) -> Query:
         label=record["query_class_label"],
         target=int(record["target"]),
         seed=int(record["run_seed"]),
+        split=str(record["split"]),
     )
 
 
@@ -129,6 +140,7 @@ def stage2_row(query_id: str, label: Stage2Label, seeds: int) -> dict[str, Any]:
         "seeds": int(seeds),
         "prior_cost": float(label.prior_cost),
         "nothing_cost": float(label.nothing_cost),
+        "stop_reason": res.stop_reason,
         "n_mpc": int(res.n_mpc * seeds),
         "wall_s": float(res.wall_s),
         "traj_shard": None,

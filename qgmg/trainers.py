@@ -7,6 +7,7 @@ the device it is given, and returns the same JSON-able summary.
 
 from __future__ import annotations
 
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,7 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def summary(res: TrainResult, device: str, **inputs: int) -> dict[str, Any]:
+def summary(res: TrainResult, device: str, **inputs: int | float) -> dict[str, Any]:
     """A trainer's JSON-able summary: what it read (``inputs``), how training went, its figures."""
     return {
         **inputs,
@@ -61,28 +62,35 @@ def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, An
     return summary(res, device, shards=len(shard_ids))
 
 
-def generator_data(run: Run):
-    """The generator's training examples: the training view's s1 and sG particle and effector
-    positions and their omega*, in the view's row order."""
-    from qgmg.models.train_generator import GeneratorData
-
-    view = run.training_view()
-    if view.num_rows == 0:
-        raise QgmgError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
-    rows = view.select(["array_shard", "array_index", "query_class_label", "omega_star"])
-    rows = rows.to_pylist()
+def query_clouds(run: Run, rows: list[dict]) -> tuple[np.ndarray, ...]:
+    """s1 and sG particle positions (N, P, 3) and effector positions (N, 3) of ``queries`` rows
+    (their ``array_shard`` and ``array_index``), float32, each array shard read once."""
     names = ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos")
     cols: dict[str, list[np.ndarray]] = {n: [] for n in names}
     by_shard: dict[str, dict[str, np.ndarray]] = {}
     for r in rows:
         sid = r["array_shard"]
-        if sid not in by_shard:  # each shard read once, only the arrays needed
+        if sid not in by_shard:  # only the arrays needed
             by_shard[sid] = run.read_arrays("queries", sid, list(names))
         for n in names:
             cols[n].append(by_shard[sid][n][r["array_index"]])
+    return tuple(np.stack(cols[n]).astype(np.float32) for n in names)
+
+
+def generator_data(run: Run):
+    """The generator's training examples: the training view's s1 and sG particle and effector
+    positions and their omega*, in the view's row order, with each query's class (``labels``)
+    and push trajectory (``groups``: the validation split holds out whole trajectories)."""
+    from qgmg.models.train_generator import GeneratorData
+
+    view = run.training_view()
+    if view.num_rows == 0:
+        raise QgmgError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
+    columns = ["array_shard", "array_index", "query_class_label", "trajectory_id", "omega_star"]
+    rows = view.select(columns).to_pylist()
+    s1, sg, ee1, eeg = query_clouds(run, rows)
     labels = [r["query_class_label"] for r in rows]
     codes = {lab: i for i, lab in enumerate(sorted(set(labels)))}
-    s1, sg, ee1, eeg = (np.stack(cols[n]).astype(np.float32) for n in names)
     return GeneratorData(
         s1=s1,
         sg=sg,
@@ -90,15 +98,73 @@ def generator_data(run: Run):
         eeg=eeg,
         omega_star=np.asarray([r["omega_star"] for r in rows], np.int8),
         labels=np.asarray([codes[lab] for lab in labels], np.int64),
+        groups=np.asarray([r["trajectory_id"] for r in rows], np.int64),
     )
 
 
-def train_generator(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
-    """Train the diffusion model generator on the run's training view."""
+def train_generator(
+    cfg: C.Config,
+    run: Run,
+    device: str = "cpu",
+    *,
+    seed: int | None = None,
+    fraction: float = 1.0,
+    out: str | Path | None = None,
+) -> dict[str, Any]:
+    """Train the diffusion model generator on the run's training view.
+
+    With the defaults this is the pipeline's stage: the model of ``cfg`` in the run's
+    ``models/generator`` (resumed from its ``last.pt`` if there). For experiments:
+
+    - ``seed``: the training seed instead of ``cfg.seed`` (the network's initial weights, the
+      validation split, the batches' draws); it is the seed the checkpoint's config records. None
+      (or ``cfg.seed``) trains exactly the pipeline's model.
+    - ``fraction``: train on a seeded subset of whole trajectories holding about this fraction of
+      the labels (``models.train_generator.trajectory_subset``), drawn with the training seed;
+      1.0 is every label. Subsets are nested: for one seed the trajectories of fraction 0.25 are
+      among those of 0.5. The validation split is then made within the subset.
+    - ``out``: a local folder for the checkpoints (``best.pt``, ``last.pt``, ``loss.png``;
+      ``load_generator`` reads it back) instead of the run's ``models/generator``, which is then
+      left untouched. A folder that holds a ``last.pt`` is resumed, so use a fresh one per
+      (seed, fraction).
+
+    Returns the trainer summary, with ``examples`` (labels trained and validated on),
+    ``trajectories``, ``seed`` and ``fraction``.
+    """
+    from qgmg.models.train_generator import check_fraction, check_seed, trajectory_subset
     from qgmg.models.train_generator import train_generator as train
     from qgmg.sim.tree import make_tree
 
+    used = cfg.seed if seed is None else check_seed(seed)
+    check_fraction(fraction)  # the range, before the data is read
+    if out is not None and (not isinstance(out, (str, Path)) or "://" in str(out)):
+        raise ValueError(f"out must be a local folder (str or Path), got {out!r}")
     data = generator_data(run)
-    with run.local_dir("models/generator") as out:  # the run's folder, or a copy synced back
-        res = train(data, make_tree(cfg.tree), cfg, out, device=device, progress=True)
-    return summary(res, device, examples=len(data))
+    fraction = check_fraction(fraction, len(data))
+    if fraction < 1.0:
+        data = data.take(trajectory_subset(data.groups, fraction, used))
+    kw = {"device": device, "progress": True, "seed": used}
+    if out is not None:
+        res = train(data, make_tree(cfg.tree), cfg, Path(out), **kw)
+    else:
+        with run.local_dir("models/generator") as folder:  # the run's, or a copy synced back
+            res = train(data, make_tree(cfg.tree), cfg, folder, **kw)
+    return summary(
+        res,
+        device,
+        examples=len(data),
+        trajectories=len(np.unique(data.groups)),
+        seed=used,
+        fraction=fraction,
+    )
+
+
+def load_generator(folder: str | Path, device: str = "cpu"):
+    """The best generator in a local folder that ``train_generator(..., out=folder)`` wrote.
+
+    The folder stands for a run's ``models/generator``: the file is ``GENERATOR_CKPT``'s name
+    (``best.pt``) in it."""
+    from qgmg.models.checkpoint import GENERATOR_CKPT
+    from qgmg.models.generator import ModelGenerator
+
+    return ModelGenerator.load(Path(folder) / PurePosixPath(GENERATOR_CKPT).name, device=device)

@@ -99,13 +99,23 @@ class Worker:
         Where planning runs float32 anyway, it is planning's own copy."""
         return self.dynamics(None if self.cfg.stage1.bf16 else False)
 
-    def generator(self):
-        """The trained diffusion model generator."""
+    def generator(self, path: str | None = None):
+        """The trained diffusion model generator: the run's, or the checkpoint file at ``path``
+        on this machine (an experiment's retrained one)."""
         from qgmg.models.generator import ModelGenerator
 
-        return self._load(
-            "generator", GENERATOR_CKPT, lambda p: ModelGenerator.load(p, device=self.device)
-        )
+        if path is None:
+            return self._load(
+                "generator", GENERATOR_CKPT, lambda p: ModelGenerator.load(p, device=self.device)
+            )
+        stamp = (path, os.stat(path).st_mtime_ns)
+        cached = self._models.get("generator " + path)
+        if cached is None or cached[0] != stamp:
+            self._models["generator " + path] = (
+                stamp,
+                ModelGenerator.load(path, device=self.device),
+            )
+        return self._models["generator " + path][1]
 
     def close(self) -> None:
         """End this worker's Taichi cleanly: only then does it write the kernels it compiled to
@@ -159,11 +169,10 @@ class Worker:
         item_fault(sid)
         ids = payload["trajectory_ids"]
         world = self.world(len(ids))
-        sample = sample_queries(world, self.cfg, self.run.seed, ids)
-        split = {int(t): payload["split"][str(t)] for t in ids}
+        sample = sample_queries(world, self.cfg, self.run.seed, ids, payload["stream"])
         # A trajectory may yield no queries (every cut-off unstable or still): an empty shard.
         rows, arrays = records.query_shard(
-            sample.queries, sid, split, self.cfg.tree.seed, self.cfg.plan.delta, world.get_state()
+            sample.queries, sid, self.cfg.tree.seed, self.cfg.plan.delta, world.get_state()
         )
         self.run.write_arrays("queries", sid, arrays)
         self.run.write_rows("queries", sid, rows)
@@ -244,25 +253,32 @@ class Worker:
             "work_s": time.perf_counter() - t0,
         }
 
-    def episode_spec(self, query: Any, method: str, omega: Any = None) -> Any:
+    def episode_spec(
+        self, query: Any, method: str, omega: Any = None, generator_ckpt: str | None = None
+    ) -> Any:
         """The closed-loop episode that evaluates ``method`` on ``query`` (an ``EpisodeSpec``).
 
-        ``generator`` samples omega from the trained model (its time counted as planning) and
-        ``contact`` picks it from the query's start; other methods plan with the given omega.
-        Every method plans with the same MPPI noise on a query.
+        ``generator`` samples omega from the trained model (its time counted as planning),
+        ``generator+contact`` adds the segment nearest the capsule to that same sample, and
+        ``contact`` picks that segment alone; other methods plan with the given omega. Every
+        method plans with the same MPPI noise on a query. ``generator_ckpt`` is a checkpoint
+        file to sample from instead of the run's generator.
         """
         from qgmg.planning.episode import EpisodeSpec
         from qgmg.queries import contact_omega
 
         qid = query.query_id
         mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)
-        if method == "generator":
-            gen, gcfg = self.generator(), self.cfg.generator
+        if method in ("generator", "generator+contact"):
+            gen, gcfg = self.generator(generator_ckpt), self.cfg.generator
+            # Both generator methods draw the same sample: the hybrid's omega is the paper's
+            # plus the contact segment, so the two differ by that segment alone.
             gen_seed = seeds.derive(self.run.seed, "eval-generator", qid)
+            add_contact = method == "generator+contact"
 
             def sample(state, goal) -> np.ndarray:
                 keep = None
-                if gcfg.keep_contact:
+                if add_contact:
                     keep = contact_omega(self.tree, self.cfg, state.pos[0], state.ee_pos[0])
                 return gen.plan_omega(
                     state, goal, gcfg.votes, keep, seed=gen_seed, steps=gcfg.sample_steps
@@ -289,7 +305,7 @@ class Worker:
         share its episode (``also``), planned alone or in lockstep (``alone``)."""
         todo = payload["episodes"]
         alone = bool(payload["alone"])
-        sids = [f"{e['query_id']}--{e['method']}" for e in todo]
+        sids = [records.episode_id(e["query_id"], e["method"]) for e in todo]
         for sid in sids:
             item_fault(sid)
         queries = {}
@@ -306,7 +322,7 @@ class Worker:
             # episode counts as done, so a crash in between reruns it whole.
             for method in (*e.get("also", []), e["method"]):
                 row = records.eval_row(qid, method, omega, ep, n_vertices, sid, sid, alone)
-                self.run.write_rows("eval", f"{qid}--{method}", [row])
+                self.run.write_rows("eval", records.episode_id(qid, method), [row])
         return {"episodes": sids, "final_cost": [ep.final_cost for ep in done]}
 
     def audit(self, payload: dict) -> list[dict]:
@@ -331,15 +347,19 @@ class Worker:
         ]
 
     def fresh_queries(self, payload: dict) -> list[dict]:
-        """Every method on the queries of a trajectory outside the run (drawn as the run's are,
-        from its seed): one row per (query, method), nothing stored. The episodes are planned
-        alone (``alone``: planning times) or in lockstep (costs only)."""
+        """Every method on the queries of one trajectory of a stream (``validation`` unless the
+        payload names another; drawn from the run's seed): one row per (query, method), nothing
+        stored. The episodes are planned alone (``alone``: planning times) or in lockstep (costs
+        only); the generators sample from the payload's ``generator`` checkpoint, if it names one.
+        """
         from qgmg.queries import sample_trajectory_queries
 
         tid = int(payload["trajectory_id"])
-        sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid)
+        stream = payload.get("stream", "validation")
+        sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid, stream)
         plan = [(q, m, also) for q in sample.queries for m, also in payload["groups"]]
-        specs = [self.episode_spec(q, m, payload["omegas"].get(m)) for q, m, _also in plan]
+        gen = payload.get("generator")
+        specs = [self.episode_spec(q, m, payload["omegas"].get(m), gen) for q, m, _also in plan]
         alone = bool(payload.get("alone", True))
         rows = []
         for (query, method, also), ep in zip(plan, self.episodes(specs, alone), strict=True):
@@ -349,6 +369,7 @@ class Worker:
                     "method": m,
                     "omega": [int(v) for v in ep.omegas[0]],
                     "final_cost": float(ep.final_cost),
+                    "nothing_cost": float(ep.nothing_cost),
                     "planning_s": float(ep.planning_s) if alone else None,
                 }
                 for m in (method, *also)

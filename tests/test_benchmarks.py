@@ -2,8 +2,9 @@
 
 Their figures are measurements of a machine and are never asserted; what is asserted is that each
 one still runs against today's code (a benchmark that reads a renamed field fails only when
-someone needs its figure) and prints well-formed lines. The three that read a finished run
-(``fresh_queries``, ``labels``, ``bf16``) run in ``test_pipeline.py`` on its run.
+someone needs its figure) and prints well-formed lines. The four that read a finished run
+(``fresh_queries``, ``labels``, ``bf16``, ``generator_seeds``) run in ``test_pipeline.py`` on its
+run.
 """
 
 import json
@@ -111,3 +112,14 @@ def test_store_prints_local_figures(capsys):
     lines = {ln["bench"]: ln for ln in _lines(capsys)}
     assert lines["store"]["backend"] == "local" and lines["store_open"]["shards"] == 10
     _positive(lines["store"], "arrays_write_s", "table_shards_per_s")
+
+
+def test_the_learning_curve_extrapolates_where_generator_minus_contact_would_reach_zero():
+    from benchmarks.generator_seeds import _extrapolate
+
+    # d = 0.006 - 0.002 ln(n / 40): zero at n = 40 e^3.
+    labels = [40, 80, 160]
+    diffs = [0.006 - 0.002 * math.log(n / 40) for n in labels]
+    assert _extrapolate(labels, diffs) == pytest.approx(40 * math.exp(3.0), rel=1e-6)
+    assert _extrapolate(labels, [0.006, 0.007, 0.008]) is None  # more labels do not help
+    assert _extrapolate([160], [0.004]) is None  # one point is no line

@@ -197,9 +197,6 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
 @pytest.mark.parametrize(
     "bad, match",
     [
-        (["queries.n_trajectories=1"], "at least one test and one training trajectory"),
-        (["queries.test_frac=0.0"], r"holds out 0 trajectories"),
-        (["queries.test_frac=0.9"], r"n_trajectories=2 holds out 2 trajectories"),
         (["plan.horizon=3"], r"plan\.replan_every=4 must be <= plan\.horizon=3"),
         (["generator.sample_steps=21"], r"sample_steps=21 must be <= generator\.diffusion_st"),
         (["push.interactions.gap_min=0.09"], r"push\.interactions\.gap_min must be <= push\.in"),
@@ -224,14 +221,32 @@ def test_fields_that_agree_at_their_limits_pass():
 
 
 @pytest.mark.parametrize("name", C.PRESETS)
-def test_validate_holds_out_the_trajectories_the_split_holds_out(name):
-    from qgmg.pipeline import split_of
+def test_every_stream_has_its_own_count_and_the_plan_draws_train_and_test_only(name):
+    from qgmg.pipeline import query_plan
 
-    for n, frac in [(2, 0.25), (2, 0.5), (3, 0.1), (45, 0.4), (1100, 0.1), (10, 0.9)]:
-        cfg = C.preset(name, {"queries.n_trajectories": n, "queries.test_frac": frac})
-        split = list(split_of(cfg).values())
-        assert split.count("test") == C.n_test_trajectories(cfg.queries) >= 1
-        assert split.count("train") >= 1
+    cfg = C.preset(name, {"queries.n_train_trajectories": 7, "queries.n_test_trajectories": 3})
+    drawn: dict[str, list[int]] = {}
+    for sid, payload in query_plan(cfg):
+        assert sid.startswith(f"q-{payload['stream']}-")
+        drawn.setdefault(payload["stream"], []).extend(payload["trajectory_ids"])
+    assert drawn == {"train": list(range(7)), "test": list(range(3))}  # validation: never stored
+    with pytest.raises(C.ConfigError, match=r"n_val_trajectories=0 is out of range"):
+        C.preset(name, ["queries.n_val_trajectories=0"])
+
+
+def test_an_old_runs_one_range_split_is_read_as_the_streams_counts():
+    old = C.to_dict(C.preset("local"))
+    q = old["queries"]
+    del q["n_train_trajectories"], q["n_test_trajectories"]
+    q["n_trajectories"], q["test_frac"] = 150, 0.34
+    old["generator"]["keep_contact"] = True  # a key that is gone: read without it
+    cfg = C.from_dict(old)
+    assert (cfg.queries.n_train_trajectories, cfg.queries.n_test_trajectories) == (98, 52)
+    for key in ("queries.test_frac=0.2", "queries.n_trajectories=9"):
+        with pytest.raises(C.ConfigError, match="three seed streams"):
+            C.preset("local", [key])
+    with pytest.raises(C.ConfigError, match="generator\\+contact"):
+        C.preset("local", ["generator.keep_contact=true"])
 
 
 # --------------------------------------------------------------------------------------------

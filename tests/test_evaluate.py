@@ -76,3 +76,59 @@ def test_mode_baseline_picks_most_frequent_with_deterministic_ties():
         mode_baseline(np.zeros(3))
     with pytest.raises(ValueError, match="0/1"):
         mode_baseline(np.array([[2, 0]]))
+
+
+def test_the_trajectory_bootstrap_resamples_whole_trajectories():
+    rng = np.random.default_rng(5)
+    per_traj = rng.normal(0.0, 1.0, 50)
+    values = np.repeat(per_traj, 2)  # the two queries of a trajectory: one outcome
+    groups = np.repeat([f"test-{i}" for i in range(50)], 2)
+    seen: list[np.ndarray] = []
+
+    def stat(v):
+        seen.append(v)
+        return v.mean()
+
+    lo_g, hi_g = bootstrap_ci(values, stat, 400, seed=1, groups=groups)
+    lo_q, hi_q = bootstrap_ci(values, np.mean, 400, seed=1)
+    # Resampling queries treats the twins as independent: an interval ~sqrt(2) too narrow.
+    assert hi_g - lo_g > 1.2 * (hi_q - lo_q)
+    assert lo_g < values.mean() < hi_g
+    # Every resample holds whole trajectories: each value an even number of times.
+    for v in seen[:20]:
+        _vals, counts = np.unique(v, return_counts=True)
+        assert (counts % 2 == 0).all() and len(v) == len(values)
+    with pytest.raises(ValueError, match="group labels for 100 rows"):
+        bootstrap_ci(values, np.mean, 10, seed=0, groups=groups[:-1])
+
+
+def test_headline_is_the_papers_generator_with_the_hybrid_and_the_harder_queries_beside():
+    rng = np.random.default_rng(2)
+    n = 40
+    full = rng.uniform(0.01, 0.05, n)
+    costs = {
+        "full": full,
+        "generator": full + 0.006,
+        "generator+contact": full + 0.002,
+        "contact": full + 0.003,
+    }
+    times = {"full": [4.0] * n, "generator": [2.0] * n, "generator+contact": [2.5] * n}
+    times["contact"] = [1.0] * n
+    rows = _rows({m: list(v) for m, v in costs.items()}, times)
+    for r in rows:
+        r["query_id"] = f"test-{int(r['query_id'][1:]) // 2}-{int(r['query_id'][1:]) % 2}"
+        r["nothing_cost"] = 0.1 if r["query_id"].endswith("-1") else 0.01  # the odd are harder
+    nothing = {r["query_id"]: r["nothing_cost"] for r in rows}
+    head = headline(
+        paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"), nothing
+    )
+    assert head["speedup"] == pytest.approx(2.0) and head["cost_gap"] == pytest.approx(0.006)
+    assert head["generator_minus_contact"] == pytest.approx(0.003)
+    hybrid = head["hybrid"]
+    assert hybrid["speedup"] == pytest.approx(1.6) and hybrid["cost_gap"] == pytest.approx(0.002)
+    assert hybrid["generator_minus_contact"] == pytest.approx(-0.001)
+    assert hybrid["gap_ci_high"] == pytest.approx(hybrid["cost_gap_ci"][1])
+    hard = head["hard"]
+    assert hard["n"] == n // 2 and hard["threshold"] == pytest.approx(0.055)
+    assert hard["generator"]["cost_gap"] == pytest.approx(0.006)
+    assert hard["generator+contact"]["n"] == n // 2

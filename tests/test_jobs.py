@@ -104,7 +104,7 @@ def test_ray_job_submit_runs_a_tiny_generation_to_succeeded(head, tmp_path):
 
     address, env, home = head
     out = tmp_path / "run"
-    job_args = ["--preset", "tiny", "--out", str(out), "--set", "queries.n_trajectories=2"]
+    job_args = ["--preset", "tiny", "--out", str(out), "--set", "queries.n_train_trajectories=2"]
     job_args += ["--set", "interactions.n_interactions=40"]
     cmd = submit_command("sample_queries", job_args, address, wait=True)
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)

@@ -18,11 +18,16 @@ import pytest
 from qgmg import config as C
 from qgmg import orchestrate as O
 from qgmg import pipeline as P
+from qgmg.records import episode_id
 from qgmg.store import Run, StoreError
 
 ray = pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
-OVERRIDES = ["queries.n_trajectories=4", "interactions.n_interactions=120"]
+OVERRIDES = [
+    "queries.n_train_trajectories=3",
+    "queries.n_test_trajectories=1",
+    "interactions.n_interactions=120",
+]
 
 
 def _cfg() -> C.Config:
@@ -38,7 +43,7 @@ def built(tmp_path_factory):
     """
     faults = tmp_path_factory.mktemp("faults")
     os.environ["QGMG_FAULT_DIR"] = str(faults)  # inherited by the local Ray's workers
-    (faults / "die-q00000").write_text("1")  # the first queries shard kills its worker once
+    (faults / "die-q-train-00000").write_text("1")  # the first queries shard kills its worker once
     O.init_ray("local", num_cpus=2, object_store_gib=0.3)
     out = tmp_path_factory.mktemp("runs") / "tiny"
     cfg = _cfg()
@@ -93,12 +98,18 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
 
     ctx, train = built.ctx, built.train
     run, cfg = ctx.run, ctx.cfg
-    # The queries a fresh world samples for the same trajectories, each exactly once.
+    # The queries a fresh world samples for the same trajectories of each stream, each exactly
+    # once, in the split of its stream; the validation stream is not stored.
     world = World(make_tree(cfg.tree), cfg.sim, cfg.ray.trajectories_per_task)
-    expected = sample_queries(world, cfg, cfg.seed, range(cfg.queries.n_trajectories))
-    ids = run.read_table("queries").column("query_id").to_pylist()
+    q = cfg.queries
+    expected = sample_queries(world, cfg, cfg.seed, range(q.n_train_trajectories), "train")
+    expected.extend(sample_queries(world, cfg, cfg.seed, range(q.n_test_trajectories), "test"))
+    table = run.read_table("queries", columns=["query_id", "split"]).to_pylist()
+    ids = [r["query_id"] for r in table]
     assert sorted(ids) == sorted(q.query_id for q in expected.queries)
     assert len(set(ids)) == len(ids)
+    assert all(r["query_id"].startswith(r["split"] + "-") for r in table)
+    assert {r["split"] for r in table} == {"train", "test"}
     # Stage 1 and 2: every training query once (the one whose stage 1 raised, after its retry).
     s1 = run.read_table("stage1").column("query_id").to_pylist()
     s2 = run.read_table("stage2").column("query_id").to_pylist()
@@ -117,6 +128,12 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
         twins = [x for x in fixed if x["query_id"] == r["query_id"] and x["omega"] == r["omega"]]
         assert len({(x["traj_shard"], x["final_cost"], x["planning_s"]) for x in twins}) == 1
     assert len(run.committed("trajectories")) == len({(r["traj_shard"]) for r in rows})
+    # The hybrid plans with the paper's generator's very sample plus the contact segment.
+    omega = {(r["query_id"], r["method"]): np.array(r["omega"]) for r in rows}
+    for q in test:
+        union = omega[q, "generator"] | omega[q, "contact"]
+        np.testing.assert_array_equal(omega[q, "generator+contact"], union)
+        assert omega[q, "contact"].sum() == 1
 
 
 @pytest.mark.parametrize(
@@ -159,7 +176,7 @@ def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, r
         [len(episodes) // 2 % 3] if len(episodes) // 2 % 3 else []
     )
     assert all(
-        i == f"{p['episodes'][0]['query_id']}--{p['episodes'][0]['method']}" for i, p in items
+        i == episode_id(p["episodes"][0]["query_id"], p["episodes"][0]["method"]) for i, p in items
     )
 
 
@@ -208,22 +225,30 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
         assert f"{cost:.4f}" in line and f"{plan:.3f}" in line
     for png in ("cost_time.png", "resolution_by_class.png", "tree.png"):
         assert (out / "eval" / "plots" / png).stat().st_size > 1000
-    assert "Sanity" in text and "Headline" in text
+    assert "Sanity" in text and "Headline (`generator`)" in text and "Hybrid" in text
+    assert "its ω always contains `contact`'s" in text and "resample" in text
+    assert "test stream" in text and "test queries of the same class" in text
     assert "one sample of 10 respaced reverse steps of the 20 trained" in text  # how ω was drawn
 
 
-def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(built):
+def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     from benchmarks.fresh_queries import main
 
     ctx, out = built.ctx, built.out
-    n = ctx.cfg.queries.n_trajectories
-    with pytest.raises(SystemExit, match=f"expected --first >= {n}"):
-        main(["--run", str(out), "--first", str(n - 1)])
+    with pytest.raises(SystemExit, match="expected an index >= 0"):
+        main(["--run", str(out), "--first", "-1"])
     res = main(["--run", str(out), "--trajectories", "2", "--json"])
-    assert res["trajectories"] == [n, n + 2] and res["failed_trajectories"] == 0
-    assert res["n_queries"] >= 1
-    assert set(res["methods"]) == {"full", "minimal", "mode", "generator", "contact"}
+    assert res["stream"] == "validation" and res["trajectories"] == [0, 2]
+    assert res["failed_trajectories"] == 0 and res["n_queries"] >= 1
+    assert set(res["methods"]) == set(P.METHODS)
     assert res["speedup"] > 0 and np.isfinite(res["cost_gap"])
+    assert res["hybrid"]["speedup"] > 0 and np.isfinite(res["hybrid"]["cost_gap"])
+    # The test stream re-drawn is the run's own test queries, to the cost.
+    test = main(["--run", str(out), "--stream", "test", "--methods", "full,contact", "--json"])
+    stored = ctx.run.read_table("eval").to_pylist()
+    for m in ("full", "contact"):
+        mean = np.mean([r["final_cost"] for r in stored if r["method"] == m])
+        assert test["methods"][m]["cost_mean"] == pytest.approx(mean, rel=1e-9)
     omegas = P.fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
     for twin in ("full", "minimal"):  # the same omega plans the same episode
         if omegas["mode"] == omegas[twin]:
@@ -231,12 +256,30 @@ def test_fresh_queries_evaluate_the_runs_models_on_trajectories_it_never_drew(bu
     # The run's models planned another way; settings that would change the models are refused.
     with pytest.raises(SystemExit, match="generator.votes"):
         main(["--run", str(out), "--set", "model.latent=8"])
-    sets = ["--set", "generator.votes=3", "--set", "generator.keep_contact=true"]
-    sets += ["--set", "plan.samples=4"]
+    sets = ["--set", "generator.votes=3", "--set", "plan.samples=4"]
     other = main(["--run", str(out), "--trajectories", "1", "--methods", "full,generator", *sets])
-    assert other["set"] == ["generator.votes=3", "generator.keep_contact=true", "plan.samples=4"]
+    assert other["set"] == ["generator.votes=3", "plan.samples=4"]
     assert set(other["methods"]) == {"full", "generator"}
     assert np.isfinite(other["cost_gap"])
+
+
+def test_generator_seeds_retrain_on_the_runs_labels_and_pair_with_its_episodes(built, tmp_path):
+    from benchmarks.generator_seeds import main
+
+    out = built.out
+    res = main(["--run", str(out), "--seeds", "2", "--out", str(tmp_path), "--json"])
+    assert res["bench"] == "generator_seeds" and res["seeds"] == 2
+    assert (tmp_path / f"seed-{built.ctx.cfg.seed + 1}" / "best.pt").exists()
+    for part in (res, res["hybrid"]):
+        assert np.isfinite(part["speedup_mean"]) and part["speedup_sd"] >= 0
+        assert np.isfinite(part["cost_gap_mean"]) and part["cost_gap_sd"] >= 0
+    # The curve: nested shares of the labels on the validation stream, the run's model at 1.
+    curve = main(["--run", str(out), "--fractions", "0.5,1", "--trajectories", "1", "--json"])
+    assert curve["bench"] == "generator_curve" and curve["fractions"] == [0.5, 1.0]
+    assert curve["labels"][0] < curve["labels"][1] == built.ctx.run.training_view().num_rows
+    assert all(np.isfinite(v) for v in curve["generator_minus_contact"])
+    with pytest.raises(SystemExit, match=r"numbers in \(0, 1\]"):
+        main(["--run", str(out), "--fractions", "0,1"])
 
 
 def _manifest_times(out: Path) -> dict[str, float]:

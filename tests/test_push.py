@@ -78,10 +78,15 @@ def test_interaction_pushes_are_the_previous_draws(name):
 
 
 @pytest.mark.parametrize("name", ["tiny", "local"])
-def test_query_trajectories_are_the_previous_draws(name):
+def test_query_trajectories_are_the_previous_draws(name, monkeypatch):
+    from qgmg import queries
     from qgmg.queries import plan_trajectory
     from qgmg.sim.tree import make_tree
 
+    # The draws pinned here were made from the Generator of (seed, trajectory id), before the
+    # three query streams seeded their own: given that Generator, a trajectory is what it was.
+    old_rng = lambda seed, tid, stream="train": np.random.default_rng([seed, tid])  # noqa: E731
+    monkeypatch.setattr(queries, "trajectory_rng", old_rng)
     cfg = C.preset(name)
     tree = make_tree(cfg.tree)
     plans = [plan_trajectory(tree, cfg, 3, t) for t in range(4)]

@@ -61,7 +61,7 @@ def test_queries_are_well_formed(sample, cfg, tree):
         assert q_cfg.t_window_min <= q.t_window <= q_cfg.t_window_max
         assert q.actions.shape == (q.t_window, 3) and q.actions.dtype == np.float32
         assert np.abs(q.actions).max() <= cfg.sim.max_action
-        assert q.query_id == f"{q.trajectory_id}-{q.t_window}"
+        assert q.query_id == f"train-{q.trajectory_id}-{q.t_window}" and q.split == "train"
         assert len(q.s1) == 1 and len(q.sg) == 1
         # s1 is trajectory step 0: the tree at rest, the capsule clear of every particle.
         np.testing.assert_array_equal(q.s1.pos[0], tree.rest)
@@ -110,6 +110,25 @@ def test_deterministic_and_independent_of_batching(sample, world1, world2, cfg):
         np.testing.assert_array_equal(a.sg.pos, b.sg.pos)
     a, b = (plan_trajectory(world1.tree, cfg, s, 2) for s in (SEED, SEED + 1))
     assert not np.array_equal(a.start, b.start) and not np.array_equal(a.actions, b.actions)
+
+
+def test_the_three_streams_draw_different_trajectories_whatever_the_counts(world1, cfg):
+    from qgmg.queries import STREAMS, stream_size, trajectory_of
+
+    plans = {s: plan_trajectory(world1.tree, cfg, SEED, 1, s) for s in STREAMS}
+    for s, t in [("train", "validation"), ("train", "test"), ("validation", "test")]:
+        assert not np.array_equal(plans[s].actions, plans[t].actions), (s, t)
+    # Trajectory i of a stream is the same whatever any stream's count is.
+    more = C.override(cfg, {"queries.n_train_trajectories": 40, "queries.n_test_trajectories": 9})
+    again = plan_trajectory(world1.tree, more, SEED, 1, "test")
+    np.testing.assert_array_equal(again.actions, plans["test"].actions)
+    assert stream_size(more, "test") == 9 and stream_size(more, "validation") == 1
+    test = sample_trajectory_queries(world1, cfg, SEED, 1, "test")
+    assert all(q.query_id.startswith("test-1-") and q.split == "test" for q in test.queries)
+    assert {trajectory_of(q.query_id) for q in test.queries} <= {"test-1"}
+    assert trajectory_of("12-17") == "12"  # a query id of a run from before the streams
+    with pytest.raises(ValueError, match="expected one of train, validation, test"):
+        plan_trajectory(world1.tree, cfg, SEED, 1, "holdout")
 
 
 def test_still_goals_are_dropped_and_counted(world1, cfg):
@@ -187,9 +206,7 @@ def test_a_trajectory_that_yields_no_queries_is_an_empty_shard(world2, cfg, tmp_
     from qgmg.store import Run
 
     run = Run.create(str(tmp_path / "run"), C.to_dict(cfg), seed=SEED)
-    rows, arrays = records.query_shard(
-        [], "q00007", {7: "train"}, 0, cfg.plan.delta, world2.get_state()
-    )
+    rows, arrays = records.query_shard([], "q00007", 0, cfg.plan.delta, world2.get_state())
     assert rows == [] and arrays["s1_pos"].shape == (0, world2.n_particles, 3)
     run.write_arrays("queries", "q00007", arrays)
     run.write_rows("queries", "q00007", rows)

@@ -37,8 +37,9 @@ def test_moved_fraction_counts_the_particles_displaced_more_than_plan_delta():
         target=3,
         seed=0,
     )
-    rows, _ = records.query_shard([query], "q00000", {0: "train"}, 0, 0.01, query.s1)
+    rows, _ = records.query_shard([query], "q00000", 0, 0.01, query.s1)
+    assert rows[0]["split"] == "train"
     assert rows[0]["moved_fraction"] == pytest.approx(4 / 10)  # 0.0101, 0.011, 0.05, 0.3
     assert rows[0]["max_displacement"] == pytest.approx(0.3, rel=1e-5)
-    rows, _ = records.query_shard([query], "q00000", {0: "train"}, 0, 0.0, query.s1)
+    rows, _ = records.query_shard([query], "q00000", 0, 0.0, query.s1)
     assert rows[0]["moved_fraction"] == pytest.approx(7 / 10)  # every particle that moved

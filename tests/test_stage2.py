@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 
 import numpy as np
@@ -74,7 +76,13 @@ def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: C.Stage2Config) 
         assert stop == last, f"step {i}: the stopping rule {'fired' if stop else 'did not fire'}"
     assert np.array_equal(res.omega_star, star)
     assert res.c_star == best
-    reason = {"all_zero": not star.any(), "grace": run >= cfg.i_grace}
+    # A stop by grace is "exhausted" exactly when the rejections that ended it were all repeats.
+    streak_reused = run > 0 and all(s.reused for s in res.history[-run:])
+    reason = {
+        "all_zero": not star.any(),
+        "grace": star.any() and run >= cfg.i_grace and not streak_reused,
+        "exhausted": star.any() and run >= cfg.i_grace and streak_reused,
+    }
     assert reason.get(res.stop_reason, True)
 
 
@@ -151,6 +159,70 @@ def test_a_repeated_candidate_reuses_its_cost_and_runs_no_episode():
     assert [s.reused for s in res.history] == [False, False, True, True]
     assert all(s.cost == 1.0 and not s.accepted for s in res.history[1:])
     assert res.stop_reason == "grace" and np.array_equal(res.omega_star, prior)
+
+
+FEW = np.array([1, 0, 0, 1, 1, 0, 0, 0], np.int8)  # of the needed segments, only 4
+
+
+def test_a_grace_stop_with_only_repeats_left_is_exhausted():
+    # From FEW, needed_cost accepts dropping 0 and 3 and rejects dropping 4. With seed 0 the
+    # all-zero candidate is tried (and rejected) early; once omega* = {4}, its one reduction is
+    # that repeat, so the grace period runs out on repeats alone: "exhausted".
+    cfg = cfg2()
+    res = stage2(needed_cost, FEW, cfg, seed=0)
+    check_invariants(res, FEW, cfg)
+    assert res.stop_reason == "exhausted" and tuple(np.flatnonzero(res.omega_star)) == (4,)
+    assert [s.reused for s in res.history[-cfg.i_grace :]] == [True] * cfg.i_grace
+    assert res.n_mpc == 4 and len(res.history) == 7
+    # With seed 6 the all-zero candidate is first drawn (untried) after omega* = {4}: the
+    # rejections that end it include an untried candidate, so it is a plain "grace".
+    res = stage2(needed_cost, FEW, cfg, seed=6)
+    check_invariants(res, FEW, cfg)
+    assert res.stop_reason == "grace"
+    assert [s.reused for s in res.history[-cfg.i_grace :]] == [False, True, True]
+
+
+def _digest(res: Stage2Result) -> str:
+    """Every bit of Algorithm 1's outcome but the stop reason and the wall time."""
+    steps = [
+        [s.omega.tolist(), float(s.cost).hex(), s.accepted, s.reused, s.k_max, s.c_star.hex()]
+        for s in res.history
+    ]
+    out = [steps, res.omega_star.tolist(), res.c_star.hex(), res.cost_star.hex(), res.n_mpc]
+    return hashlib.sha256(json.dumps(out).encode()).hexdigest()[:16]
+
+
+# (cost, prior, config changes, seed) -> (digest, stop reason). The digests were taken before the
+# stop reason "exhausted" existed (it was "grace" then): a label only, the run is unchanged.
+PINNED = [
+    ("noisy0", "ones", {}, 0, "727a3286647ed1bb", "grace"),
+    ("noisy1", "ones", {}, 1, "dc09c9b07a8e32cf", "grace"),
+    ("noisy2", "ones", {"redraws": 0, "i_grace": 4}, 2, "688c7ed0cd5025b6", "grace"),
+    ("needed", "ones", {"i_grace": 12, "max_iterations": 80}, 3, "7feac3199540497a", "grace"),
+    ("needed", "few", {}, 0, "aadf33a1af3f374b", "exhausted"),
+    ("needed", "few", {}, 6, "c1baa7ad187f6c41", "grace"),
+    (
+        "noisy0",
+        "ones",
+        {"max_iterations": 5, "i_grace": 50},
+        0,
+        "66e91758628525d0",
+        "max_iterations",
+    ),
+    ("free", "ones", {}, 0, "4148ebe83df43dc7", "all_zero"),
+]
+
+
+@pytest.mark.parametrize("cost, prior, change, seed, digest, reason", PINNED)
+def test_histories_are_pinned(cost, prior, change, seed, digest, reason):
+    evaluate = {
+        "needed": needed_cost,
+        "free": lambda om: 0.1,
+        **{f"noisy{i}": NoisyCost(i) for i in range(3)},
+    }[cost]
+    omega = np.ones(K, np.int8) if prior == "ones" else FEW
+    res = stage2(evaluate, omega, cfg2(**change), seed=seed)
+    assert (_digest(res), res.stop_reason) == (digest, reason)
 
 
 def test_max_iterations_caps_the_episodes():

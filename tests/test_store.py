@@ -118,12 +118,12 @@ def sample_arrays(group: str, dims: dict, seed: int = 0, n: int | None = None) -
 
 
 def test_schema_declares_every_table_and_group_with_version():
-    assert SCHEMA.version == SCHEMA_VERSION == 2
+    assert SCHEMA.version == SCHEMA_VERSION == 3
     assert list(SCHEMA.tables) == ["queries", "stage1", "stage2", "eval", "interactions"]
     assert list(SCHEMA.groups) == ["interactions", "queries", "trajectories"]
     for spec in SCHEMA.tables.values():
         meta = spec.arrow_schema().metadata
-        assert meta[b"qgmg.schema_version"] == b"2"
+        assert meta[b"qgmg.schema_version"] == b"3"
     omega = SCHEMA.table("stage2").column("omega_star")
     assert omega.arrow_type == pa.list_(pa.int8())
     assert omega.checks[0].length == "K" and omega.checks[0].allowed == (0, 1)
@@ -151,15 +151,15 @@ def test_type_strings_parse_and_reject_garbage():
 
 
 def test_schema_with_another_version_is_refused(tmp_path):
-    d = tmp_path / "v2"
+    d = tmp_path / "v3"
     (d / "tables").mkdir(parents=True)
     index = json.loads((schema_dir() / "index.json").read_text())
-    index["schema_version"] = 3
+    index["schema_version"] = 4
     (d / "index.json").write_text(json.dumps(index))
-    with pytest.raises(SchemaError, match="index.json: schema_version 3, expected 2"):
+    with pytest.raises(SchemaError, match="index.json: schema_version 4, expected 3"):
         load_schema(d)
-    with pytest.raises(SchemaError, match="schema_version 3: this qgmg reads 1, 2"):
-        load_schema(version=3)
+    with pytest.raises(SchemaError, match="schema_version 4: this qgmg reads 1, 2, 3"):
+        load_schema(version=4)
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,7 +179,7 @@ def test_every_table_round_trips(run, table):
     assert back.schema.equals(SCHEMA.table(table).arrow_schema(), check_metadata=False)
     assert back.to_pylist() == rows
     meta = pq.read_schema(run.path(rec.path)).metadata
-    assert meta[b"qgmg.schema_version"] == b"2" and meta[b"qgmg.shard_id"] == b"s0"
+    assert meta[b"qgmg.schema_version"] == b"3" and meta[b"qgmg.shard_id"] == b"s0"
     assert run.rows(table) == 5 and run.committed(table, "table") == {"s0", "s1"}
 
 
@@ -262,6 +262,7 @@ def _stage2_row(k: int, **kw) -> dict:
         "seeds": 1,
         "prior_cost": 0.1,
         "nothing_cost": 0.2,
+        "stop_reason": "grace",
         "n_mpc": 2,
         "wall_s": 1.5,
         "traj_shard": None,
@@ -286,6 +287,7 @@ def _stage2_row(k: int, **kw) -> dict:
         ({"query_id": None}, r"column 'query_id': null at row 0"),
         ({"history": [{"omega": [1] * 8, "cost": 0.1}]}, r"column 'history\[\]'.*struct fields"),
         ({"surprise": 1}, r"unknown columns \['surprise'\]"),
+        ({"stop_reason": "tired"}, r"stop_reason.*value 'tired' not in"),
     ],
 )
 def test_bad_rows_are_refused_naming_the_column(run, change, message):
@@ -369,9 +371,9 @@ def test_run_of_another_schema_version_or_config_is_refused(tmp_path, run):
     more_cpus["ray"]["num_cpus"] = 64  # how to compute, not what: resuming is fine
     assert Run.create(run.uri, more_cpus, seed=3).config["ray"]["num_cpus"] == 2
     meta = json.loads(open(run.path("run.json")).read())
-    meta["schema_version"] = 3
+    meta["schema_version"] = 4
     open(run.path("run.json"), "w").write(json.dumps(meta))
-    with pytest.raises(StoreError, match=r"run.json: schema_version 3, this qgmg reads 1, 2"):
+    with pytest.raises(StoreError, match=r"run.json: schema_version 4, this qgmg reads 1, 2, 3"):
         Run.open(run.uri)
 
 
@@ -379,11 +381,11 @@ def test_parquet_file_of_another_version_is_refused(run):
     rec = run.write_rows("eval", "e0", sample_rows("eval", 2, run.dims))
     path = run.path(rec.path)
     table = pq.read_table(path)
-    table = table.replace_schema_metadata({"qgmg.schema_version": "3"})
+    table = table.replace_schema_metadata({"qgmg.schema_version": "2"})
     pq.write_table(table, path)
     _rewrite_record(run, "table", "eval", "e0", path)
     with pytest.raises(
-        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '3', the run's is 2"
+        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '2', the run's is 3"
     ):
         run.read_table("eval")
 
@@ -765,7 +767,7 @@ def test_qgmg_info_prints_what_the_run_holds(run, cli, capsys):
     run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims))
     assert cli(["info", run.uri, "--verify"]) == 0
     out = capsys.readouterr().out
-    assert "schema    v2" in out and "preset=tiny" in out and "K=8" in out
+    assert "schema    v3" in out and "preset=tiny" in out and "K=8" in out
     assert "eval.planned_alone: 3 true / 0 false" in out  # boolean columns counted
     line = next(ln for ln in out.splitlines() if ln.startswith("eval "))
     assert line.split()[1:3] == ["2", "3"]  # shards, rows
@@ -1021,14 +1023,18 @@ def test_writers_of_one_zarr_shard_never_fail_and_one_consistent_shard_wins(run)
 # runs of schema v1 (written by an earlier qgmg) stay readable
 # --------------------------------------------------------------------------------------------
 
-V1_RUN = os.path.join(os.path.dirname(__file__), "data", "run_v1")
+
+def _old_run(tmp_path, name: str) -> Run:
+    """A copy of the stored run ``tests/data/<name>`` (written by an earlier qgmg)."""
+    import shutil
+
+    src = os.path.join(os.path.dirname(__file__), "data", name)
+    return Run.open(str(shutil.copytree(src, tmp_path / name)))
 
 
 @pytest.fixture
 def v1_run(tmp_path) -> Run:
-    import shutil
-
-    return Run.open(str(shutil.copytree(V1_RUN, tmp_path / "run_v1")))
+    return _old_run(tmp_path, "run_v1")
 
 
 def test_a_v1_run_reads_with_its_own_schema(v1_run, cli, capsys):
@@ -1055,3 +1061,41 @@ def test_a_v1_run_is_never_written(v1_run):
     with pytest.raises(StoreError, match="does not write"):
         Run.create(v1_run.uri, v1_run.config, seed=v1_run.seed)  # no resuming into it either
     assert v1_run.committed("eval") == {"s0"}
+
+
+# --------------------------------------------------------------------------------------------
+# runs of schema v2 (written by the qgmg before stop reasons and three query streams)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def v2_run(tmp_path) -> Run:
+    return _old_run(tmp_path, "run_v2")
+
+
+def test_a_v2_run_reads_with_its_own_schema(v2_run, cli, capsys):
+    assert v2_run.version == 2 and v2_run.read_only and v2_run.verify().ok
+    stage2 = v2_run.read_table("stage2")
+    assert "stop_reason" not in stage2.column_names and "feasible" in stage2.column_names
+    assert stage2.column("feasible").to_pylist() == [True, False]
+    view = v2_run.training_view()  # the feasible rows only, as v2 wrote them
+    assert view.column("query_id").to_pylist() == ["q0"]
+    assert view.column("omega_star").to_pylist() == [[0, 1, 0, 0, 1, 1, 0, 0]]
+    assert set(v2_run.read_table("queries").column("split").to_pylist()) == {"train", "test"}
+    assert v2_run.load_query("q1")["actions"].shape == (4, 3)
+    assert len(v2_run.read_table("eval", filters="method = 'full'")) == 1
+    assert cli(["info", v2_run.uri, "--verify"]) == 0
+    out = capsys.readouterr().out
+    assert "schema    v2" in out and "stage2.feasible: 1 true / 1 false" in out
+    assert "stop reasons" not in out  # v2 has no stop_reason column
+    assert cli(["query", v2_run.uri, "SELECT count(*) AS n FROM stage2"]) == 0
+
+
+def test_a_v2_run_is_never_written(v2_run):
+    with pytest.raises(StoreError, match=r"schema v2, which this qgmg reads but does not write"):
+        row = _stage2_row(8)
+        del row["stop_reason"]  # a row as v2 declares it: refused all the same
+        v2_run.write_rows("stage2", "s9", [row])
+    with pytest.raises(StoreError, match="does not write"):
+        Run.create(v2_run.uri, v2_run.config, seed=v2_run.seed)  # no resuming into it either
+    assert v2_run.committed("stage2") == {"s0"}

@@ -2,13 +2,17 @@
 
 Paper, "Query-Guided Model Generator / Training": t ~ U{1..T}, ε ~ N(0, I), x_0 = 2ω* - 1, loss
 ||ε - ε_θ(√ᾱ_t x_0 + √(1-ᾱ_t) ε, s_1, s_G, t)||², batches of 64, 10% held out, stop once the
-validation loss rises (here: ``patience`` epochs without a new best). The validation loss uses the
-same seeded (t, ε) draws every epoch, so epochs are compared on equal terms. The loop itself
-(checkpoints, resume, early stop, ``loss.png``) is ``qgmg.models.training``.
+validation loss rises (here: ``patience`` epochs without a new best). The held-out queries are
+whole push trajectories where the data says which (``GeneratorData.groups``): queries cut from
+one trajectory share s1 and the push, and a sibling on the training side would flatter the
+validation loss. The validation loss uses the same seeded (t, ε) draws every epoch, so epochs
+are compared on equal terms. The loop itself (checkpoints, resume, early stop, ``loss.png``) is
+``qgmg.models.training``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import zlib
@@ -42,7 +46,6 @@ RESUMABLE = (
     "generator.patience",
     "generator.plot_every",
     "generator.votes",
-    "generator.keep_contact",
     "generator.sample_steps",
 )
 
@@ -57,6 +60,9 @@ class GeneratorData:
     eeg: np.ndarray  # (N, 3) float32 goal end-effector positions
     omega_star: np.ndarray  # (N, K) int8 in {0, 1}
     labels: np.ndarray | None = None  # (N,) int query class: stratifies the validation split
+    # (N,) int64 id of the push trajectory each query was cut from: the validation split holds
+    # out whole trajectories (sibling queries share s1 and the push). None: split by query.
+    groups: np.ndarray | None = None
 
     def check(self, n_particles: int, k: int) -> None:
         """Raise ValueError naming the first array whose shape, dtype or values are wrong."""
@@ -84,25 +90,64 @@ class GeneratorData:
             raise ValueError("omega_star must hold only 0/1 values")
         if self.labels is not None and np.asarray(self.labels).shape != (n,):
             raise ValueError(f"labels must be (N,) = ({n},), got {np.asarray(self.labels).shape}")
+        if self.groups is not None:
+            groups = np.asarray(self.groups)
+            if groups.shape != (n,):
+                raise ValueError(f"groups must be (N,) = ({n},), got {groups.shape}")
+            if not np.issubdtype(groups.dtype, np.integer):
+                raise ValueError(f"groups must be integer trajectory ids, got dtype {groups.dtype}")
 
     def __len__(self) -> int:
         return int(np.asarray(self.s1).shape[0])
 
     def fingerprint(self) -> int:
-        """A CRC of ω* and the shapes: a resume must see the same examples."""
+        """A CRC of ω* and the shapes, and of the trajectory ids where there are some: a resume
+        must see the same examples, cut from the same trajectories (its stored split holds out
+        whole ones). Without ``groups`` it is the CRC it always was."""
         om = np.ascontiguousarray(np.asarray(self.omega_star, dtype=np.int8))
         head = json.dumps([list(np.asarray(self.s1).shape), list(om.shape)]).encode()
-        return zlib.crc32(om.tobytes(), zlib.crc32(head))
+        crc = zlib.crc32(om.tobytes(), zlib.crc32(head))
+        if self.groups is not None:
+            crc = zlib.crc32(np.ascontiguousarray(self.groups, dtype="<i8").tobytes(), crc)
+        return crc
+
+    def take(self, rows: np.ndarray) -> GeneratorData:
+        """The examples ``rows`` (in that order), with their labels and trajectory ids."""
+        rows = np.asarray(rows, dtype=np.int64)
+
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else np.asarray(a)[rows]
+
+        return GeneratorData(
+            s1=pick(self.s1),
+            sg=pick(self.sg),
+            ee1=pick(self.ee1),
+            eeg=pick(self.eeg),
+            omega_star=pick(self.omega_star),
+            labels=pick(self.labels),
+            groups=pick(self.groups),
+        )
 
 
 def split_indices(
-    n: int, val_frac: float, seed: int, labels: np.ndarray | None = None
+    n: int,
+    val_frac: float,
+    seed: int,
+    labels: np.ndarray | None = None,
+    groups: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded train/validation split of round(val_frac * n) examples; with labels, the held-out
+    """Seeded train/validation split of about round(val_frac * n) examples (sorted row indices).
+
+    Without ``groups``, by example: exactly that many held out; with labels, the held-out
     count is shared over the classes in proportion (largest remainder), one kept for training each.
+
+    With ``groups`` ((N,) ids, e.g. the push trajectory each query was cut from), whole groups are
+    held out, so no group is on both sides (``_split_groups``).
     """
     if not 0.0 <= val_frac < 1.0:
         raise ValueError(f"val_frac must be in [0, 1), got {val_frac}")
+    if groups is not None:
+        return _split_groups(n, val_frac, seed, labels, groups)
     rng = np.random.default_rng(seed)
     lab = np.zeros(n, dtype=np.int64) if labels is None else np.asarray(labels)
     classes = np.unique(lab)
@@ -119,6 +164,110 @@ def split_indices(
     val_idx = np.sort(np.concatenate(val)).astype(np.int64)
     train_idx = np.setdiff1d(np.arange(n), val_idx).astype(np.int64)
     return train_idx, val_idx
+
+
+def _split_groups(
+    n: int, val_frac: float, seed: int, labels: np.ndarray | None, groups: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``split_indices`` by whole groups, stratified by class as far as whole groups allow.
+
+    Each group counts for the class most of its examples have (ties: the lowest class). Each
+    class's groups are drawn in a seeded order; groups are then held out one at a time, each from
+    the class whose held-out examples fall furthest below its share (val_frac x the examples of
+    its groups), and only while that brings the held-out total nearer round(val_frac * n) (if the
+    neediest class's next group overshoots, the next neediest is tried). Each class keeps at
+    least its last group for training, so every class with a group of its own keeps training
+    examples (a class that is the majority of no group may end up held out entirely). The split
+    depends only on the seed and on which examples each group holds, not on the rows' order.
+    """
+    g = np.asarray(groups)
+    if g.shape != (n,):
+        raise ValueError(f"groups must be (N,) = ({n},), got {g.shape}")
+    lab = np.zeros(n, dtype=np.int64) if labels is None else np.asarray(labels)
+    if lab.shape != (n,):
+        raise ValueError(f"labels must be (N,) = ({n},), got {lab.shape}")
+    _, of_group = np.unique(g, return_inverse=True)
+    classes, of_class = np.unique(lab, return_inverse=True)
+    n_groups, n_classes = int(of_group.max(initial=-1)) + 1, len(classes)
+    sizes = np.bincount(of_group, minlength=n_groups)
+    counts = np.zeros((n_groups, n_classes), dtype=np.int64)
+    np.add.at(counts, (of_group, of_class), 1)
+    group_class = counts.argmax(axis=1)  # majority class of each group (ties: the lowest)
+    rng = np.random.default_rng(seed)
+    queues = [rng.permutation(np.flatnonzero(group_class == c)) for c in range(n_classes)]
+    share = val_frac * np.bincount(group_class, weights=sizes, minlength=n_classes)
+    held = np.zeros(n_classes)
+    taken = np.zeros(n_classes, dtype=np.int64)  # groups held out per class (queue prefixes)
+    target, total = int(round(val_frac * n)), 0
+    while True:
+        room = [c for c in range(n_classes) if taken[c] < len(queues[c]) - 1]
+        room.sort(key=lambda c: held[c] - share[c])  # neediest first (stable: ties by class)
+        for c in room:
+            size = int(sizes[queues[c][taken[c]]])
+            if abs(total + size - target) < abs(total - target):
+                taken[c] += 1
+                held[c] += size
+                total += size
+                break
+        else:
+            break
+    out = np.concatenate([q[:t] for q, t in zip(queues, taken, strict=True)] + [np.empty(0, int)])
+    is_val = np.isin(of_group, out)
+    return np.flatnonzero(~is_val).astype(np.int64), np.flatnonzero(is_val).astype(np.int64)
+
+
+# The stream of the label subset's draws (``trajectory_subset``): apart from the split's.
+_SUBSET_STREAM = 0x5B5E7
+
+
+def trajectory_subset(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """Sorted rows of a seeded subset of whole groups (trajectories) holding about ``fraction``
+    of the rows; ``fraction`` 1.0 is every row.
+
+    The groups are put in one seeded order (it depends only on the seed and the set of group
+    ids), and the subset is the prefix of that order whose row count is nearest fraction * N (at
+    least one group; ties: the shorter). Subsets are nested: for one seed, the groups of a smaller
+    fraction are among those of a larger one. Another seed draws another order.
+    """
+    g = np.asarray(groups)
+    if g.ndim != 1 or len(g) == 0:
+        raise ValueError(f"groups must be a non-empty (N,) array, got shape {g.shape}")
+    fraction = check_fraction(fraction, len(g))
+    if fraction == 1.0:
+        return np.arange(len(g), dtype=np.int64)
+    ids, of_group = np.unique(g, return_inverse=True)
+    order = np.random.default_rng([int(seed), _SUBSET_STREAM]).permutation(len(ids))
+    cum = np.cumsum(np.bincount(of_group, minlength=len(ids))[order])
+    k = int(np.argmin(np.abs(cum - fraction * len(g)))) + 1  # first minimum: the shorter prefix
+    return np.flatnonzero(np.isin(of_group, order[:k])).astype(np.int64)
+
+
+def check_fraction(fraction: float, n: int | None = None) -> float:
+    """``fraction`` as a float in (0, 1] (that leaves at least one of ``n`` labels, if given), or
+    ValueError naming it."""
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float, np.floating)):
+        raise ValueError(f"fraction must be a number in (0, 1], got {fraction!r}")
+    fraction = float(fraction)
+    if not 0.0 < fraction <= 1.0:  # NaN fails too
+        raise ValueError(f"fraction must be in (0, 1] (1.0 = all labels), got {fraction!r}")
+    if n is not None and fraction * n < 1.0:
+        raise ValueError(
+            f"fraction={fraction!r} of {n} labels leaves less than one label to train on; "
+            f"the smallest fraction for {n} labels is {1.0 / n:.3g}"
+        )
+    return fraction
+
+
+def check_seed(seed: Any) -> int:
+    """``seed`` as an int in the config's seed range, or ValueError naming it."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if not 0 <= int(seed) <= _MAX_SEED:
+        raise ValueError(f"seed must be in [0, {_MAX_SEED}], got {seed}")
+    return int(seed)
+
+
+_MAX_SEED = 2**31 - 1  # the range of Config.seed
 
 
 def diffusion_loss(
@@ -160,7 +309,9 @@ class GeneratorTask:
         self.positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # once
         self.x0 = to_signed(np.asarray(data.omega_star, dtype=np.int8))
         self._fingerprint = data.fingerprint()
-        train_idx, val_idx = split_indices(len(data), gcfg.val_frac, cfg.seed, data.labels)
+        train_idx, val_idx = split_indices(
+            len(data), gcfg.val_frac, cfg.seed, data.labels, data.groups
+        )
         scales = QueryScales.fit(layout, self.positions[train_idx])
         self.gen = ModelGenerator.create(layout, scales, cfg, device, seed=cfg.seed)
         self.rng = torch.Generator().manual_seed(cfg.seed)
@@ -310,11 +461,18 @@ def train_generator(
     *,
     device: str | torch.device = "cpu",
     progress: bool = True,
+    seed: int | None = None,
 ) -> TrainResult:
     """Train ε_θ on ``data`` (resuming from ``out_dir/last.pt`` if there); returns the best model.
 
-    ``tree_or_layout`` is the Tree the examples come from (or its ``QueryLayout``).
+    ``tree_or_layout`` is the Tree the examples come from (or its ``QueryLayout``). ``seed``, if
+    given, is the training seed instead of ``cfg.seed`` (the network's initial weights, the split,
+    the batches' and the validation's draws): it replaces ``cfg.seed`` in the config the
+    checkpoints record, so a resume with another seed is refused. None (or ``cfg.seed``) trains
+    exactly what ``cfg`` alone does.
     """
+    if seed is not None and check_seed(seed) != cfg.seed:
+        cfg = dataclasses.replace(cfg, seed=int(seed))
     layout = _layout(tree_or_layout, cfg)
     data.check(layout.n_particles, layout.n_segments)
     task = GeneratorTask(data, layout, cfg, resolve_device(device))

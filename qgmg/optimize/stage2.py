@@ -31,7 +31,15 @@ RunCandidates = Callable[[list[tuple[int, np.ndarray]]], list[tuple[float, float
 """Runs the episodes of (query index, candidate omega) pairs, all together; returns for each its
 (task cost, do-nothing cost): the cost the mean over the query's R seeds (m)."""
 
-STOP_REASONS = ("grace", "all_zero", "max_iterations", "infeasible")
+STOP_REASONS = (
+    "grace",  # i_grace rejections in a row, at least one of them of an untried candidate
+    "exhausted",  # i_grace rejections in a row, all repeats: no untried candidate within redraws
+    "all_zero",  # omega* reached all zeros: nothing left to simplify
+    "max_iterations",  # the cap of max_iterations iterations (repeats included)
+    "infeasible",  # stopped after the prior by the caller: the query is no label
+)
+"""Why Algorithm 1 stopped (``Stage2Result.stop_reason``, the ``stage2.stop_reason`` column).
+"exhausted" is only a finer label of a stop by grace: the run itself is the same."""
 
 
 @dataclass(frozen=True)
@@ -165,7 +173,10 @@ class Algorithm1:
         if not self.omega_star.any():
             self.stop_reason = "all_zero"
         elif self.rejections >= cfg.i_grace:
-            self.stop_reason = "grace"
+            # The rejections that ended it were all repeats (propose found no untried candidate
+            # within its redraws): "exhausted". A label only; the stop is the grace rule's.
+            streak = self.history[-self.rejections :]
+            self.stop_reason = "exhausted" if all(s.reused for s in streak) else "grace"
         elif len(self.history) >= cfg.max_iterations:
             self.stop_reason = "max_iterations"
         else:

@@ -109,9 +109,37 @@ def info_text(run: Any, skip: set[str] = frozenset()) -> str:
         lines.append("  ".join(cells).rstrip())
     lines += [f"unreadable: {msg}" for msg in unreadable]
     flags = _flag_counts(run, skip) if not unreadable else []
+    stops = _stop_reasons(run, skip) if not unreadable else None
+    if flags or stops:
+        lines.append("")
     if flags:
-        lines += ["", "flags     " + "; ".join(flags)]
+        lines.append("flags     " + "; ".join(flags))
+    if stops:
+        lines.append(f"stage2 stop reasons: {stops}")
     return "\n".join(lines)
+
+
+def _stop_reasons(run: Any, skip: set[str]) -> str | None:
+    """``grace 120, max_iterations 30, ...``: why stage 2's Algorithm 1 stopped, counted over
+    the run's queries (in the order the schema lists the reasons, those that occur); None for a
+    run whose stage2 table has no ``stop_reason`` (schema v1, v2) or no rows."""
+    import pyarrow.compute as pc
+
+    if "stage2" not in run.tables():
+        return None
+    spec = run.schema.table("stage2")
+    if "stop_reason" not in spec.column_names or not run.rows("stage2"):
+        return None
+    if "stage2" in skip:
+        return "not counted (a bad shard)"
+    try:
+        column = run.read_table("stage2", columns=["stop_reason"]).column("stop_reason")
+    except StoreError as e:  # a bad shard: verify names it
+        return f"not counted ({e})"
+    counts = {c["values"]: c["counts"] for c in pc.value_counts(column).to_pylist()}
+    allowed = next((c.allowed for c in spec.column("stop_reason").checks if c.allowed), ())
+    order = [r for r in allowed if r in counts] + sorted(set(counts) - set(allowed), key=str)
+    return ", ".join(f"{r} {counts[r]}" for r in order)
 
 
 def _flag_counts(run: Any, skip: set[str]) -> list[str]:

@@ -22,10 +22,10 @@ import pyarrow as pa
 
 from qgmg.store.errors import StoreError
 
-SCHEMA_VERSION = 2  # what this qgmg writes
-# Versions this qgmg reads: a run of an older one opens read-only (see data_schema/README.md,
-# "Versions", for what changed and how a reader of v1 fills in the difference).
-READABLE_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3  # what this qgmg writes
+# Versions this qgmg reads: a run of an older one (v1, v2) opens read-only (see
+# data_schema/README.md, "Versions", for what changed and how a reader fills in the difference).
+READABLE_VERSIONS = (1, 2, 3)
 
 # Metadata keys written into every Parquet file and Zarr group.
 META_VERSION = "qgmg.schema_version"
