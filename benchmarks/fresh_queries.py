@@ -20,6 +20,8 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
+from typing import Any
 
 from benchmarks import require_at_least_one
 from benchmarks.workers import run_on_workers
@@ -40,6 +42,54 @@ PLANNING_KEYS = (
     "plan.iters_first",
     "plan.iters_after",
 )
+
+
+def stream_items(
+    cfg: C.Config,
+    run: Run,
+    stream: str,
+    ids: Sequence[int],
+    methods: Sequence[str],
+    timed: int,
+    generator: str | None = None,
+    tag: str = "t",
+) -> list[tuple[str, dict]]:
+    """``Worker.fresh_queries`` items: one per trajectory of ``ids`` in ``stream``, each running
+    ``methods`` (those with one omega share an episode) on its queries; the first trajectories'
+    episodes, holding ``timed`` queries, are planned alone. ``generator`` is a checkpoint file the
+    generator methods sample from instead of the run's."""
+    omegas = method_omegas(run, cfg.tree.n_segments)
+    groups = episode_groups(methods, omegas)
+    fixed = {m: o for m, o in omegas.items() if o is not None}
+    n_alone = -(-timed // cfg.queries.queries_per_trajectory)  # trajectories planned alone
+    return [
+        (
+            f"{tag}{tid}",
+            {
+                "trajectory_id": tid,
+                "stream": stream,
+                "groups": groups,
+                "omegas": fixed,
+                "alone": i < n_alone,
+                "generator": generator,
+            },
+        )
+        for i, tid in enumerate(ids)
+    ]
+
+
+def summarise(rows: list[dict], cfg: C.Config) -> dict[str, Any]:
+    """The queries counted, each method's mean cost and planning time, and the report's
+    headline figures (``qgmg.evaluate.headline``) over ``Worker.fresh_queries`` rows."""
+    cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
+    return {
+        "n_queries": len({r["query_id"] for r in rows}),
+        "methods": {
+            r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
+            for r in method_table(cost, time_)
+        },
+        **headline(cost, time_, cfg, nothing_costs(rows)),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -99,47 +149,25 @@ def main(argv: list[str] | None = None) -> dict:
             f"--methods {args.methods!r}: expected full plus any of {others}"
             f"{f' (unknown: {unknown})' if unknown else ''}"
         )
-    omegas = method_omegas(run, cfg.tree.n_segments)
-    groups = episode_groups(methods, omegas)  # methods with one omega share an episode
-    fixed = {m: o for m, o in omegas.items() if o is not None}
-
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
     timed = cfg.eval.n_timed if args.timed is None else args.timed
-    n_alone = -(-timed // cfg.queries.queries_per_trajectory)  # trajectories planned alone
-    items = [
-        (
-            f"t{tid}",
-            {
-                "trajectory_id": tid,
-                "stream": args.stream,
-                "groups": groups,
-                "omegas": fixed,
-                "alone": i < n_alone,
-            },
-        )
-        for i, tid in enumerate(ids)
-    ]
+    items = stream_items(cfg, run, args.stream, ids, methods, timed)
     outcomes = run_on_workers(cfg, run.uri, "fresh_queries", items, args.workers)
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         print(f"{o.item_id}: {o.error}", file=sys.stderr)
     rows = [r for o in outcomes if o.ok for r in o.result]
-    cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
-    head = headline(cost, time_, cfg, nothing_costs(rows))
+    figures = summarise(rows, cfg)
     out = {
         "bench": "fresh_queries",
         "run": str(args.run),
         "stream": args.stream,
         "trajectories": [first, first + args.trajectories],
-        "n_queries": len({r["query_id"] for r in rows}),
+        "n_queries": figures.pop("n_queries"),
         "failed_trajectories": len(failed),
         "set": list(args.set),
-        "methods": {
-            r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
-            for r in method_table(cost, time_)
-        },
-        **head,
+        **figures,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     if args.json:

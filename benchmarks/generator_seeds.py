@@ -34,10 +34,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks import require_at_least_one
+from benchmarks.fresh_queries import stream_items, summarise
 from benchmarks.workers import run_on_workers
 from qgmg import config as C
-from qgmg.evaluate import GENERATORS, headline, method_table, nothing_costs, paired
-from qgmg.pipeline import episode_groups, method_omegas
+from qgmg.evaluate import GENERATORS
 from qgmg.queries import stream_size
 from qgmg.store import Run
 
@@ -57,24 +57,13 @@ def _episodes(
 ) -> dict[str, list[dict]]:
     """Rows per job ``{name: (methods, generator checkpoint or None: the run's)}`` on the
     queries of the stream's first ``n_traj`` trajectories, the first ``timed`` queries' episodes
-    planned alone (``Worker.fresh_queries``); every job in one fan-out, one pool of workers."""
-    omegas = method_omegas(run, cfg.tree.n_segments)
-    fixed = {m: o for m, o in omegas.items() if o is not None}
-    n_alone = -(-timed // cfg.queries.queries_per_trajectory)
+    planned alone; every job in one fan-out, one pool of workers."""
     items = [
-        (
-            f"{name}:{stream}-{tid}",
-            {
-                "trajectory_id": tid,
-                "stream": stream,
-                "groups": episode_groups(methods, omegas),
-                "omegas": fixed,
-                "alone": tid < n_alone,
-                "generator": ckpt,
-            },
-        )
+        item
         for name, (methods, ckpt) in jobs.items()
-        for tid in range(n_traj)
+        for item in stream_items(
+            cfg, run, stream, range(n_traj), methods, timed, ckpt, tag=f"{name}:"
+        )
     ]
     outcomes = run_on_workers(cfg, run.uri, "fresh_queries", items, workers)
     rows: dict[str, list[dict]] = {name: [] for name in jobs}
@@ -88,28 +77,26 @@ def _episodes(
 
 def _figures(rows: list[dict], cfg: C.Config) -> dict[str, Any]:
     """The headline figures of both generator methods over ``rows``."""
-    cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
-    head = headline(cost, time_, cfg, nothing_costs(rows))
-    hybrid = head.get("hybrid", {})
+    figures = summarise(rows, cfg)
+    hybrid = figures.get("hybrid", {})
     return {
-        **{k: head.get(k) for k in FIGURES},
-        "minimal_over_full_cost": head.get("minimal_over_full_cost"),
-        "n_queries": len({r["query_id"] for r in rows}),
-        "methods": {
-            r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
-            for r in method_table(cost, time_)
-        },
+        **{k: figures.get(k) for k in FIGURES},
+        "minimal_over_full_cost": figures.get("minimal_over_full_cost"),
+        "n_queries": figures["n_queries"],
+        "methods": figures["methods"],
         "hybrid": {k: hybrid.get(k) for k in FIGURES},
     }
 
 
-def _train(cfg: C.Config, run: Run, folder: Path, seed: int, fraction: float) -> dict:
+def _train(cfg: C.Config, run: Run, folder: Path, seed: int, fraction: float) -> tuple[dict, str]:
+    """Train a generator into ``folder``; its trainer summary and its checkpoint file."""
     from qgmg.orchestrate import cap_threads
-    from qgmg.trainers import train_generator
+    from qgmg.trainers import generator_checkpoint, train_generator
 
     cap_threads(cfg.ray.trainer_cpus)
     folder.mkdir(parents=True, exist_ok=True)
-    return train_generator(cfg, run, seed=seed, fraction=fraction, out=folder)
+    summary = train_generator(cfg, run, seed=seed, fraction=fraction, out=folder)
+    return summary, str(generator_checkpoint(folder))
 
 
 def _mean_sd(values: list[float]) -> tuple[float, float]:
@@ -136,8 +123,7 @@ def seed_spread(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) ->
     retrain = seeds[1:] if own else seeds  # the run's own model: its evaluation episodes
     jobs = {}
     for seed in retrain:
-        _train(cfg, run, out / f"seed-{seed}", seed, 1.0)
-        jobs[f"seed-{seed}"] = (GENERATORS, str(out / f"seed-{seed}" / "best.pt"))
+        jobs[f"seed-{seed}"] = (GENERATORS, _train(cfg, run, out / f"seed-{seed}", seed, 1.0)[1])
     n_traj, timed = stream_size(cfg, "test"), cfg.eval.n_timed
     found = _episodes(cfg, run, "test", n_traj, jobs, timed, args.workers) if jobs else {}
     per_seed = []
@@ -179,9 +165,8 @@ def curve(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) -> dict:
         if f == 1.0 and not args.retrain:  # the run's own model was trained on every label
             jobs[f"{f:g}"], labels[f] = (GENERATORS, None), run.training_view().num_rows
         else:
-            folder = out / f"fraction-{f:g}"
-            labels[f] = int(_train(cfg, run, folder, cfg.seed, f)["examples"])
-            jobs[f"{f:g}"] = (GENERATORS, str(folder / "best.pt"))
+            summary, ckpt = _train(cfg, run, out / f"fraction-{f:g}", cfg.seed, f)
+            jobs[f"{f:g}"], labels[f] = (GENERATORS, ckpt), int(summary["examples"])
     found = _episodes(cfg, run, "validation", n_traj, jobs, timed, args.workers)
     points = []
     for f in fractions:

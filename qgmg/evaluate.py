@@ -23,8 +23,8 @@ from qgmg.store import Run
 # point alone does.
 METHODS = ("full", "minimal", "mode", "generator", "generator+contact", "contact")
 # The methods that choose omega per query (the others plan every query at one omega).
-PER_QUERY = ("generator", "generator+contact", "contact")
 GENERATORS = ("generator", "generator+contact")
+PER_QUERY = (*GENERATORS, "contact")
 
 
 def _plt():
@@ -121,6 +121,17 @@ def method_table(cost: dict, time_: dict) -> list[dict[str, Any]]:
     return rows
 
 
+def difference(
+    cost: dict, a: str, b: str, n: int, seed: int, among: list[str] | None = None
+) -> tuple[float, tuple[float, float], int]:
+    """Mean of cost(a) − cost(b) over the queries both have (of ``among``, if given), its paired
+    bootstrap 95% interval resampling trajectories, and the number of queries."""
+    q = sorted(set(cost[a]) & set(cost[b]) & (set(among) if among is not None else set(cost[a])))
+    d = np.array([cost[a][k] - cost[b][k] for k in q])
+    ci = bootstrap_ci(d, np.mean, n, seed, groups=trajectories(q))
+    return (float(d.mean()) if len(q) else math.nan), ci, len(q)
+
+
 def versus(cost: dict, time_: dict, method: str, n: int, seed: int) -> dict[str, Any]:
     """One generator method against ``full`` and ``contact``: speedup full/method, cost gap
     method − full and method − contact, each with a paired bootstrap 95% interval that
@@ -142,19 +153,13 @@ def versus(cost: dict, time_: dict, method: str, n: int, seed: int) -> dict[str,
             groups=trajectories(timed),
         )
         out["n_timed"] = len(timed)
-    q = sorted(set(cost["full"]) & set(cost[method]))
-    d = np.array([cost[method][k] - cost["full"][k] for k in q])
-    out["cost_gap"] = float(d.mean())
-    out["cost_gap_ci"] = bootstrap_ci(d, np.mean, n, seed + 1, groups=trajectories(q))
+    out["cost_gap"], out["cost_gap_ci"], out["n_cost"] = difference(
+        cost, method, "full", n, seed + 1
+    )
     out["gap_ci_high"] = out["cost_gap_ci"][1]
-    out["n_cost"] = len(q)
     if "contact" in cost:
-        q = sorted(set(cost[method]) & set(cost["contact"]))
-        d = np.array([cost[method][k] - cost["contact"][k] for k in q])
-        out["generator_minus_contact"] = float(d.mean())
-        out["generator_minus_contact_ci"] = bootstrap_ci(
-            d, np.mean, n, seed + 3, groups=trajectories(q)
-        )
+        mean, ci, _n = difference(cost, method, "contact", n, seed + 3)
+        out["generator_minus_contact"], out["generator_minus_contact_ci"] = mean, ci
     return out
 
 
@@ -184,18 +189,15 @@ def headline(
         gaps: dict[str, Any] = {"threshold": threshold, "n": len(hard)}
         for m in GENERATORS:
             if "full" in cost and m in cost:
-                q = [k for k in hard if k in cost["full"] and k in cost[m]]
-                d = np.array([cost[m][k] - cost["full"][k] for k in q])
-                if len(q):
-                    ci = bootstrap_ci(d, np.mean, n, seed + 4, groups=trajectories(q))
-                    gaps[m] = {"cost_gap": float(d.mean()), "cost_gap_ci": ci, "n": len(q)}
+                mean, ci, n_q = difference(cost, m, "full", n, seed + 4, among=hard)
+                if n_q:
+                    gaps[m] = {"cost_gap": mean, "cost_gap_ci": ci, "n": n_q}
         out["hard"] = gaps
     if "full" in cost and "minimal" in cost:
         q = sorted(set(cost["full"]) & set(cost["minimal"]))
-        cf = np.array([cost["full"][k] for k in q])
-        cm = np.array([cost["minimal"][k] for k in q])
-        ratio = float(cm.mean() / cf.mean()) if cf.mean() > 0 else math.inf
-        ci = bootstrap_ci(cm - cf, np.mean, n, seed + 2, groups=trajectories(q))
+        cf = np.mean([cost["full"][k] for k in q])
+        ratio = float(np.mean([cost["minimal"][k] for k in q]) / cf) if cf > 0 else math.inf
+        _mean, ci, _n = difference(cost, "minimal", "full", n, seed + 2)
         out["minimal_over_full_cost"] = ratio
         out["minimal_minus_full_ci"] = ci
         out["resolution_matters"] = bool(ratio >= cfg.eval.matters_ratio and ci[0] > 0)

@@ -159,12 +159,16 @@ def train_generator(
     )
 
 
-def load_generator(folder: str | Path, device: str = "cpu"):
-    """The best generator in a local folder that ``train_generator(..., out=folder)`` wrote.
-
-    The folder stands for a run's ``models/generator``: the file is ``GENERATOR_CKPT``'s name
-    (``best.pt``) in it."""
+def generator_checkpoint(folder: str | Path) -> Path:
+    """The best model's file in a local folder that ``train_generator(..., out=folder)`` wrote:
+    the folder stands for a run's ``models/generator``, so it is ``GENERATOR_CKPT``'s name."""
     from qgmg.models.checkpoint import GENERATOR_CKPT
+
+    return Path(folder) / PurePosixPath(GENERATOR_CKPT).name
+
+
+def load_generator(folder: str | Path, device: str = "cpu"):
+    """The best generator in a local folder that ``train_generator(..., out=folder)`` wrote."""
     from qgmg.models.generator import ModelGenerator
 
-    return ModelGenerator.load(Path(folder) / PurePosixPath(GENERATOR_CKPT).name, device=device)
+    return ModelGenerator.load(generator_checkpoint(folder), device=device)

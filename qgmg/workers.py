@@ -68,15 +68,24 @@ class Worker:
             )
         return out
 
-    def _load(self, name: str, rel: str, loader):
-        stamp = self.run.stamp(rel)  # a retrained model replaces the cached one
-        if stamp is None:
-            raise FileNotFoundError(f"{rel} is missing from the run: train that model first")
+    def _cached(self, name: str, stamp: Any, load):
+        """``load()``'s model, kept under ``name`` until ``stamp`` changes (a retrained model
+        replaces the cached one)."""
         cached = self._models.get(name)
         if cached is None or cached[0] != stamp:
-            with self.run.local_file(rel) as path:  # the file itself, or a copy from S3
-                self._models[name] = (stamp, loader(path))
+            self._models[name] = (stamp, load())
         return self._models[name][1]
+
+    def _load(self, name: str, rel: str, loader):
+        stamp = self.run.stamp(rel)
+        if stamp is None:
+            raise FileNotFoundError(f"{rel} is missing from the run: train that model first")
+
+        def load():
+            with self.run.local_file(rel) as path:  # the file itself, or a copy from S3
+                return loader(path)
+
+        return self._cached(name, stamp, load)
 
     def dynamics(self, bf16: bool | None = None):
         """The trained GNN behind the planner's Dynamics interface, one copy per precision
@@ -108,14 +117,11 @@ class Worker:
             return self._load(
                 "generator", GENERATOR_CKPT, lambda p: ModelGenerator.load(p, device=self.device)
             )
-        stamp = (path, os.stat(path).st_mtime_ns)
-        cached = self._models.get("generator " + path)
-        if cached is None or cached[0] != stamp:
-            self._models["generator " + path] = (
-                stamp,
-                ModelGenerator.load(path, device=self.device),
-            )
-        return self._models["generator " + path][1]
+        return self._cached(
+            f"generator {path}",
+            os.stat(path).st_mtime_ns,
+            lambda: ModelGenerator.load(path, device=self.device),
+        )
 
     def close(self) -> None:
         """End this worker's Taichi cleanly: only then does it write the kernels it compiled to
@@ -347,16 +353,17 @@ class Worker:
         ]
 
     def fresh_queries(self, payload: dict) -> list[dict]:
-        """Every method on the queries of one trajectory of a stream (``validation`` unless the
-        payload names another; drawn from the run's seed): one row per (query, method), nothing
+        """Every method on the queries of one trajectory of the payload's stream (drawn from the
+        run's seed): one row per (query, method), nothing
         stored. The episodes are planned alone (``alone``: planning times) or in lockstep (costs
         only); the generators sample from the payload's ``generator`` checkpoint, if it names one.
         """
         from qgmg.queries import sample_trajectory_queries
 
         tid = int(payload["trajectory_id"])
-        stream = payload.get("stream", "validation")
-        sample = sample_trajectory_queries(self.world(1), self.cfg, self.run.seed, tid, stream)
+        sample = sample_trajectory_queries(
+            self.world(1), self.cfg, self.run.seed, tid, payload["stream"]
+        )
         plan = [(q, m, also) for q in sample.queries for m, also in payload["groups"]]
         gen = payload.get("generator")
         specs = [self.episode_spec(q, m, payload["omegas"].get(m), gen) for q, m, _also in plan]

@@ -108,64 +108,57 @@ def info_text(run: Any, skip: set[str] = frozenset()) -> str:
         ]
         lines.append("  ".join(cells).rstrip())
     lines += [f"unreadable: {msg}" for msg in unreadable]
-    flags = _flag_counts(run, skip) if not unreadable else []
-    stops = _stop_reasons(run, skip) if not unreadable else None
-    if flags or stops:
+    flags, kinds = _column_counts(run, skip) if not unreadable else ([], [])
+    if flags or kinds:
         lines.append("")
     if flags:
         lines.append("flags     " + "; ".join(flags))
-    if stops:
-        lines.append(f"stage2 stop reasons: {stops}")
+    lines += kinds
     return "\n".join(lines)
 
 
-def _stop_reasons(run: Any, skip: set[str]) -> str | None:
-    """``grace 120, max_iterations 30, ...``: why stage 2's Algorithm 1 stopped, counted over
-    the run's queries (in the order the schema lists the reasons, those that occur); None for a
-    run whose stage2 table has no ``stop_reason`` (schema v1, v2) or no rows."""
-    import pyarrow.compute as pc
-
-    if "stage2" not in run.tables():
-        return None
-    spec = run.schema.table("stage2")
-    if "stop_reason" not in spec.column_names or not run.rows("stage2"):
-        return None
-    if "stage2" in skip:
-        return "not counted (a bad shard)"
-    try:
-        column = run.read_table("stage2", columns=["stop_reason"]).column("stop_reason")
-    except StoreError as e:  # a bad shard: verify names it
-        return f"not counted ({e})"
-    counts = {c["values"]: c["counts"] for c in pc.value_counts(column).to_pylist()}
-    allowed = next((c.allowed for c in spec.column("stop_reason").checks if c.allowed), ())
-    order = [r for r in allowed if r in counts] + sorted(set(counts) - set(allowed), key=str)
-    return ", ".join(f"{r} {counts[r]}" for r in order)
+def _enumerated(spec: Any) -> dict[str, tuple]:
+    """The columns of a table spec whose values come from a declared list, with that list."""
+    return {
+        c.name: chk.allowed
+        for c in spec.columns
+        for chk in c.checks
+        if chk.allowed and chk.path == () and c.type_text == "string"
+    }
 
 
-def _flag_counts(run: Any, skip: set[str]) -> list[str]:
-    """``table.column: N true / M false`` for every boolean column with rows (e.g. stage 2's
-    ``feasible``: how many queries are labels; the evaluation's ``planned_alone``)."""
+def _column_counts(run: Any, skip: set[str]) -> tuple[list[str], list[str]]:
+    """Counts of every boolean and every enumerated column with rows, one read per table:
+    ``table.column: N true / M false`` (e.g. stage 2's ``feasible``: how many queries are
+    labels; the evaluation's ``planned_alone``), and a line per enumerated column in the order
+    the schema lists its values, those that occur (``stage2 stop reasons: grace 87, ...``,
+    ``queries splits: train 196, test 100``)."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    out = []
+    flags, kinds = [], []
     for name in run.tables():
         spec = run.schema.table(name)
-        cols = [c.name for c in spec.columns if pa.types.is_boolean(c.arrow_type)]
-        if not cols or not run.rows(name):
+        bools = [c.name for c in spec.columns if pa.types.is_boolean(c.arrow_type)]
+        enums = _enumerated(spec)
+        if not (bools or enums) or not run.rows(name):
             continue
         if name in skip:
-            out.append(f"{name}: not counted (a bad shard)")
+            flags.append(f"{name}: not counted (a bad shard)")
             continue
         try:
-            table = run.read_table(name, columns=cols)
+            table = run.read_table(name, columns=bools + list(enums))
         except StoreError as e:  # a bad shard: verify names it; the counts are left out
-            out.append(f"{name}: not counted ({e})")
+            flags.append(f"{name}: not counted ({e})")
             continue
-        for c in cols:
+        for c in bools:
             true = int(pc.sum(table.column(c)).as_py() or 0)
-            out.append(f"{name}.{c}: {true} true / {table.num_rows - true} false")
-    return out
+            flags.append(f"{name}.{c}: {true} true / {table.num_rows - true} false")
+        for c, allowed in enums.items():
+            counts = {v["values"]: v["counts"] for v in pc.value_counts(table[c]).to_pylist()}
+            listed = ", ".join(f"{v} {counts[v]}" for v in allowed if v in counts)
+            kinds.append(f"{name} {c.replace('_', ' ')}s: {listed}")
+    return flags, kinds
 
 
 def query_command(args: argparse.Namespace) -> int:
