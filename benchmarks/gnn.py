@@ -7,11 +7,18 @@ ms_per_step (a whole GNNDynamics rollout step: contacts, features, forward, inte
 ``gnn_ratio`` line per preset (full over minimal forward time at the preset's inference dtype).
 Models are untrained (timing does not depend on the weights); graphs are built from the tree's
 rest pose with the capsule touching a branch, so contact edges are present.
+
+``--flops`` times instead, on the same full-resolution graphs, the network with every MLP's first
+layer split by parts (``W_e e + W_s h_s + W_r h_r``: node products once per vertex, gathered per
+edge; what the model runs) against that layer as one matmul over the gathered concatenation
+[e, h_s, h_r] (the unsplit layer, same weights), checks that the two agree, and prints a
+``gnn_flops`` line per (preset, threads).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 
@@ -21,6 +28,7 @@ import torch
 from qgmg import config as C
 from qgmg.graph import make_graph, make_resolution
 from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+from qgmg.models.gnn import MLP
 from qgmg.sim.state import State
 from qgmg.sim.tree import make_tree
 
@@ -62,16 +70,35 @@ def _rest_state(tree, sim) -> State:
     )
 
 
-def bench_preset(
-    name: str, threads: list[int], repeats: int, min_time: float, overrides: list[str] | None = None
-) -> list[dict]:
-    """Rows for one preset (with optional ``section.key=value`` overrides)."""
+def bench_graphs(dyn: GNNDynamics, omega: np.ndarray, state: State, max_action: float) -> list:
+    """``GRAPHS`` graphs of ``state`` at ``omega``, in the chunks ``dyn`` runs them, the capsule
+    moving at half the action bound."""
+    chunk = min(dyn.chunk_for(dyn.resolution.n_vertices(omega)), GRAPHS)
+    graphs = []
+    for c0 in range(0, GRAPHS, chunk):
+        n = min(chunk, GRAPHS - c0)
+        batch = dyn.builder.repeated(omega, n)
+        pos, vel = dyn.builder.state_rows(batch, state)
+        act = torch.full((n, 3), 0.5 * max_action)
+        graphs.append(make_graph(batch, pos, vel, act, *dyn.geometry))
+    return graphs
+
+
+def _untrained(name: str, overrides: list[str] | None) -> tuple:
+    """(config, tree, resolution, untrained model in eval mode, rest state) of a preset."""
     cfg = C.preset(name, overrides or None)
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history).eval()
-    state = _rest_state(tree, cfg.sim)
+    return cfg, tree, res, model, _rest_state(tree, cfg.sim)
+
+
+def bench_preset(
+    name: str, threads: list[int], repeats: int, min_time: float, overrides: list[str] | None = None
+) -> list[dict]:
+    """Rows for one preset (with optional ``section.key=value`` overrides)."""
+    cfg, tree, res, model, state = _untrained(name, overrides)
     rows = []
     for dtype_name in ("fp32", "bf16"):
         dtype = torch.float32 if dtype_name == "fp32" else torch.bfloat16
@@ -81,14 +108,8 @@ def bench_preset(
         b = torch.randn(MATMUL_N, MATMUL_N, dtype=dtype)
         for om_name, om in _omegas(tree.n_segments).items():
             v = res.n_vertices(om)
-            chunk = min(dyn.chunk_for(v), GRAPHS)
-            graphs = []
-            for c0 in range(0, GRAPHS, chunk):
-                n = min(chunk, GRAPHS - c0)
-                batch = dyn.builder.repeated(om, n)
-                pos, vel = dyn.builder.state_rows(batch, state)
-                act = torch.full((n, 3), 0.5 * cfg.sim.max_action)
-                graphs.append(make_graph(batch, pos, vel, act, *dyn.geometry))
+            graphs = bench_graphs(dyn, om, state, cfg.sim.max_action)
+            chunk = graphs[0].batch.n_graphs
             n_nodes = sum(g.nodes.shape[0] for g in graphs)
             n_edges = sum(g.edges.shape[0] for g in graphs)
             flops = sum(
@@ -135,6 +156,70 @@ def bench_preset(
     return rows
 
 
+def concat_forward(self: MLP, *parts, bag=None) -> torch.Tensor:
+    """``MLP.forward`` with the first layer unsplit: gather every part onto the rows, concatenate,
+    one matmul with the parts' weights side by side (the layer before it was split)."""
+    del bag
+    parts = [p if isinstance(p, tuple) else (p, None) for p in parts]
+    x = torch.cat([t if idx is None else t.index_select(0, idx) for t, idx in parts], 1)
+    weight = torch.cat([lin.weight for lin in self.first], 1)
+    bias = next(lin.bias for lin in self.first if lin.bias is not None)
+    return self.finish(torch.nn.functional.linear(x, weight, bias))
+
+
+@contextlib.contextmanager
+def unsplit_first_layers():
+    """Every MLP runs ``concat_forward`` inside the block."""
+    split = MLP.forward
+    MLP.forward = concat_forward
+    try:
+        yield
+    finally:
+        MLP.forward = split
+
+
+def flops_rows(
+    name: str, threads: list[int], repeats: int, min_time: float, overrides: list[str] | None
+) -> list[dict]:
+    """``gnn_flops`` rows: split against unsplit first layers on the preset's full graphs."""
+    cfg, tree, res, model, state = _untrained(name, overrides)
+    dyn = GNNDynamics(model, res, cfg.sim, tree, device="cpu", bf16=False)
+    graphs = bench_graphs(dyn, np.ones(tree.n_segments, np.int8), state, cfg.sim.max_action)
+    n_nodes = sum(g.nodes.shape[0] for g in graphs)
+    n_edges = sum(g.edges.shape[0] for g in graphs)
+
+    def forward():
+        return [dyn.model.net_output(g) for g in graphs]
+
+    rows = []
+    with torch.inference_mode():
+        new = torch.cat(forward())
+        with unsplit_first_layers():
+            old = torch.cat(forward())
+        err = float((new - old).abs().max() / old.abs().max().clamp_min(1e-30))
+        for th in threads:
+            torch.set_num_threads(th)
+            t_new = _best(forward, repeats, min_time)
+            with unsplit_first_layers():
+                t_old = _best(forward, repeats, min_time)
+            t_new = min(t_new, _best(forward, repeats, min_time))  # both sides of the old one
+            rows.append(
+                {
+                    "bench": "gnn_flops",
+                    "preset": name,
+                    "dtype": "fp32",
+                    "threads": th,
+                    "graph_nodes": n_nodes,
+                    "graph_edges": n_edges,
+                    "us_per_vertex_old": round(t_old * 1e6 / n_nodes, 4),
+                    "us_per_vertex_new": round(t_new * 1e6 / n_nodes, 4),
+                    "ratio": round(t_old / t_new, 2),
+                    "max_rel_diff": float(f"{err:.2e}"),
+                }
+            )
+    return rows
+
+
 def ratio_rows(rows: list[dict]) -> list[dict]:
     """Full over minimal forward time per preset at its inference dtype, each at its best thread
     count (on a shared machine one of the counts can be starved; the best is what a run gets)."""
@@ -165,12 +250,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per figure (min taken)")
     ap.add_argument("--min-time", type=float, default=0.5, help="seconds per figure at least")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--flops", action="store_true", help="split against unsplit first layers")
     args = ap.parse_args(argv)
     threads = [int(t) for t in args.threads.split(",")]
     rows = []
     for name in args.presets.split(","):
-        rows += bench_preset(name, threads, args.repeats, args.min_time, args.overrides)
-    rows += ratio_rows(rows)
+        if args.flops:
+            rows += flops_rows(name, threads, args.repeats, args.min_time, args.overrides)
+        else:
+            rows += bench_preset(name, threads, args.repeats, args.min_time, args.overrides)
+    if not args.flops:
+        rows += ratio_rows(rows)
     for r in rows:
         if args.json:
             print(json.dumps(r))

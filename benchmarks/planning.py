@@ -9,6 +9,11 @@ push query from the world; each episode plans with MPPI and executes in the Taic
 
 Prints one JSON line per (preset, omega) and a ``planning_ratio`` line for the local preset.
 The paper preset is sized for GPUs; by default it runs one replan per episode (``--paper-steps``).
+
+    .venv/bin/python -m benchmarks.planning --sweep --run runs/demo --json --plot sweep.png
+
+is the closed-loop cost against rollouts per episode, white MPPI against the iCEM-style sampler,
+with the oracle and the run's trained GNN (``benchmarks.planning_sweep``).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import sys
 import numpy as np
 import torch
 
+from benchmarks import require_at_least_one
 from qgmg import config as C
 
 # Accelerations of an untrained model are O(1) m/step^2 in normalised units; real targets are
@@ -103,7 +109,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--seed", type=int, default=0)
+    sw = ap.add_argument_group("--sweep: closed-loop cost against rollouts (a trained run)")
+    sw.add_argument("--sweep", action="store_true", help="the sweep instead of the timings")
+    sw.add_argument("--run", help="a run folder with a trained dynamics model")
+    sw.add_argument("--trajectories", type=int, default=12, help="validation trajectories")
+    sw.add_argument(
+        "--grid",
+        default="32x4x2,16x4x2,16x2x1,8x4x2,8x2x1",
+        help="samples x iters_first x iters_after points (the run's own is always added)",
+    )
+    sw.add_argument("--dynamics", default="gnn,oracle", help="gnn, oracle or both")
+    sw.add_argument("--beta", type=float, default=2.0, help="new sampler: colored noise exponent")
+    sw.add_argument("--elite-frac", type=float, default=0.125, help="new sampler: elites/samples")
+    sw.add_argument("--decay", type=float, default=0.8, help="new sampler: noise decay")
+    sw.add_argument("--workers", type=int, default=2, help="processes (one thread each)")
+    sw.add_argument("--plot", help="draw the curves into this PNG")
     args = ap.parse_args(argv)
+    if args.sweep:
+        from benchmarks.planning_sweep import sweep
+
+        if not args.run:
+            ap.error("--sweep needs --run DIR: a run with a trained dynamics model")
+        require_at_least_one(ap, args, "trajectories", "workers")
+        return sweep(args)
 
     def emit(row: dict) -> None:
         print(json.dumps(row) if args.json else "  ".join(f"{k}={v}" for k, v in row.items()))

@@ -222,6 +222,12 @@ class PlanConfig:
     temperature: float = num(0.1, 1e-12, 1e6)
     cost_scale: str = choice("range", "range", "none")
     warm_fill: str = choice("zero", "zero", "repeat")  # the tail of a shifted plan (warm start)
+    # The sampler after iCEM (qgmg.planning.mppi); all off, MPPI as the paper writes it. beta:
+    # noise power ~ 1/f^beta along the horizon (0 white); elites: best samples carried into the
+    # next iteration and replan; decay: the noise std of a plan's i-th iteration is std*decay^i.
+    noise_beta: float = num(0.0, 0.0, 4.0)
+    elites: int = num(0, 0, 100_000)
+    noise_decay: float = num(1.0, 1e-3, 1.0)
     resample_omega: bool = False  # with a model generator: resample omega at every replan
     episode_steps: int = num(80, 1, 10_000)  # closed-loop steps per episode
     # The self-contained query of `qgmg show-episode` and the planning tests: a push of
@@ -491,7 +497,7 @@ class StoreConfig:
 class Config:
     """The whole configuration of a run."""
 
-    preset: str = choice("paper", "paper", "local", "tiny", "custom")
+    preset: str = choice("paper", "paper", "local", "local-large", "tiny", "custom")
     seed: int = num(0, 0, 2**31 - 1)
     tree: TreeConfig = field(default_factory=TreeConfig)
     sim: SimConfig = field(default_factory=SimConfig)
@@ -514,94 +520,105 @@ class Config:
 # Presets: differences from the paper, as dotted overrides (so a reader sees what was scaled).
 # --------------------------------------------------------------------------------------------
 
+# 2 CPU cores, whole pipeline in minutes: a smaller tree and net, fewer and shorter episodes.
+_LOCAL: dict[str, Any] = {
+    "tree.n_particles": 600,
+    # 20% of the particles, as the paper's 227 of 1317. Full/minimal forward time is bounded
+    # by the graph-size ratio (121 vs 9 nodes) and the per-op overhead of tiny graphs: ~9x
+    # here; even 200 vertices gave only ~12x, at +50% cost for every full-resolution step.
+    "graph.n_full_vertices": 120,
+    "model.latent": 48,
+    "model.mp_steps": 3,
+    # Many short pushes beat few long ones: 600 trajectories of 20 steps (~20 s per core).
+    # Model accuracy is what makes resolution matter: the data and epochs are the demo's
+    # largest share of time (8K samples and 8 epochs left the full model barely better
+    # than the minimal one at planning).
+    "interactions.n_interactions": 12_000,
+    "interactions.steps_per_trajectory": 20,
+    "interactions.shard_size": 1_000,
+    # Samples of one ω share their rest twin (train.omega_group): 4 per ω cut an epoch from
+    # ~33 s to ~24 s; with lr 1.5e-3, 12 epochs reach the validation loss 14 epochs at
+    # 3e-3 did (0.505 against 0.507 on one dataset), in half the CPU time.
+    "train.max_epochs": 12,
+    "train.lr": 1.5e-3,
+    "train.batch_graphs": 32,
+    "train.omega_group": 4,
+    "train.patience": 3,
+    # Planning dominates the demo's time: a shorter horizon and 20-step episodes toward goals
+    # 10-20 pushes away keep each stage-2 query to a few seconds of MPC per episode.
+    "plan.horizon": 8,
+    "plan.episode_steps": 20,
+    # The iCEM-style sampler (colored noise, elites, decaying noise) with 16 samples x (3 + 4 x 1)
+    # iterations: 112 rollouts per episode instead of white MPPI's 32 x (4 + 4 x 2) = 384, at no
+    # higher closed-loop cost (validation stream, 98 queries, trained GNN: 27.4 mm against
+    # 29.8; white MPPI at 112 rollouts: 34.6 mm). ``benchmarks.planning --sweep`` has the curve.
+    "plan.samples": 16,
+    "plan.iters_first": 3,
+    "plan.iters_after": 1,
+    "plan.noise_beta": 2.0,
+    "plan.elites": 2,
+    "plan.noise_decay": 0.8,
+    "plan.demo_push_steps": 16,
+    # 99 training trajectories give ~198 queries, ~80% of them feasible labels; 50 test and
+    # 50 validation trajectories give 100 queries each (the paper's test count).
+    "queries.n_train_trajectories": 99,
+    "queries.n_val_trajectories": 50,
+    "queries.n_test_trajectories": 50,
+    "queries.queries_per_trajectory": 2,
+    "queries.trajectory_steps": 24,
+    "queries.t_window_min": 10,
+    "queries.t_window_max": 20,
+    # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
+    # the tree than that cannot find contact at all, whatever the model.
+    "push.queries.gap_min": 0.005,
+    "push.queries.gap_max": 0.03,
+    "push.queries.clearance": 0.0025,  # half the smallest gap, as in the paper preset
+    # Goals a 20-step local episode can reach: 30 cm pushes (the paper's, over 80 steps) moved
+    # the whole tree ~25 cm, which every method missed alike.
+    "push.queries.depth_max": 0.2,
+    "stage1.max_generations": 6,
+    # Every label's prior holds the segment the capsule starts beside (docs/departures.md;
+    # the label audit, on training queries, found it lost in 33 of 122 local priors).
+    "stage1.keep_contact": True,
+    "stage2.max_iterations": 4,
+    "stage2.i_grace": 2,
+    # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):
+    # it would accept resolutions that barely improve on standing still.
+    "stage2.eps_tol": 0.003,
+    # Queries where MPC at the prior does not beat doing nothing are no labels (ω* would
+    # slide to zeros on them): stored as infeasible, left out of the generator's data.
+    "stage2.require_progress": True,
+    "generator.latent": 48,
+    "generator.mp_steps": 3,
+    "generator.lr": 1e-3,
+    # ~1 s per epoch on ~140 labels (it stopped early at epoch 45, best at 25); with ~45
+    # labels 40 epochs stopped at the cap with the validation loss still falling.
+    "generator.max_epochs": 150,
+    "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
+    "generator.patience": 20,
+    # Keep and sample the weights' moving average: the last step's weights swung between
+    # epochs from 2.8 full segments per sample to 1.2 (labels: 1.7). Validation figures in
+    # docs/departures.md (a draw from before the streams were split, never a test query).
+    "generator.ema_decay": 0.99,
+    # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
+    # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; on training
+    # queries, not validation ones: full-resolution segments 1.31 per sample against 1.47).
+    "generator.diffusion_steps": 50,
+    "generator.sample_steps": 10,
+    "eval.n_test": 100,
+    # Planning times from 30 test queries per method planned alone (the issue's minimum);
+    # the costs from all 100, planned in lockstep.
+    "eval.n_timed": 30,
+    "eval.bootstrap": 1000,
+}
+
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "paper": {},
-    # 2 CPU cores, whole pipeline in minutes: a smaller tree and net, fewer and shorter episodes.
-    "local": {
-        "tree.n_particles": 600,
-        # 20% of the particles, as the paper's 227 of 1317. Full/minimal forward time is bounded
-        # by the graph-size ratio (121 vs 9 nodes) and the per-op overhead of tiny graphs: ~9x
-        # here; even 200 vertices gave only ~12x, at +50% cost for every full-resolution step.
-        "graph.n_full_vertices": 120,
-        "model.latent": 48,
-        "model.mp_steps": 3,
-        # Many short pushes beat few long ones: 600 trajectories of 20 steps (~20 s per core).
-        # Model accuracy is what makes resolution matter: the data and epochs are the demo's
-        # largest share of time (8K samples and 8 epochs left the full model barely better
-        # than the minimal one at planning).
-        "interactions.n_interactions": 12_000,
-        "interactions.steps_per_trajectory": 20,
-        "interactions.shard_size": 1_000,
-        # Samples of one ω share their rest twin (train.omega_group): 4 per ω cut an epoch from
-        # ~33 s to ~24 s; with lr 1.5e-3, 12 epochs reach the validation loss 14 epochs at
-        # 3e-3 did (0.505 against 0.507 on one dataset), in half the CPU time.
-        "train.max_epochs": 12,
-        "train.lr": 1.5e-3,
-        "train.batch_graphs": 32,
-        "train.omega_group": 4,
-        "train.patience": 3,
-        # Planning dominates the demo's time: a shorter horizon and 20-step episodes toward goals
-        # 10-20 pushes away keep each stage-2 query to a few seconds of MPC per episode.
-        "plan.horizon": 8,
-        "plan.samples": 32,
-        "plan.episode_steps": 20,
-        # 4 + 4 x 2 MPPI iterations per episode instead of 5 + 4 x 3: 1.4x cheaper episodes for
-        # the demo's 196 stage-2 and 100 test queries (still ~25 min on 2 cores, see README).
-        "plan.iters_first": 4,
-        "plan.iters_after": 2,
-        "plan.demo_push_steps": 16,
-        # 99 training trajectories give ~198 queries, ~80% of them feasible labels; 50 test and
-        # 50 validation trajectories give 100 queries each (the paper's test count).
-        "queries.n_train_trajectories": 99,
-        "queries.n_val_trajectories": 50,
-        "queries.n_test_trajectories": 50,
-        "queries.queries_per_trajectory": 2,
-        "queries.trajectory_steps": 24,
-        "queries.t_window_min": 10,
-        "queries.t_window_max": 20,
-        # MPPI's samples reach ~2 cm in an 8-step horizon: a capsule that starts farther from
-        # the tree than that cannot find contact at all, whatever the model.
-        "push.queries.gap_min": 0.005,
-        "push.queries.gap_max": 0.03,
-        "push.queries.clearance": 0.0025,  # half the smallest gap, as in the paper preset
-        # Goals a 20-step local episode can reach: 30 cm pushes (the paper's, over 80 steps) moved
-        # the whole tree ~25 cm, which every method missed alike.
-        "push.queries.depth_max": 0.2,
-        "stage1.max_generations": 6,
-        # Every label's prior holds the segment the capsule starts beside (docs/departures.md;
-        # the label audit, on training queries, found it lost in 33 of 122 local priors).
-        "stage1.keep_contact": True,
-        "stage2.max_iterations": 4,
-        "stage2.i_grace": 2,
-        # The paper's 0.006 m is about a third of a local query's do-nothing cost (~0.02 m):
-        # it would accept resolutions that barely improve on standing still.
-        "stage2.eps_tol": 0.003,
-        # Queries where MPC at the prior does not beat doing nothing are no labels (ω* would
-        # slide to zeros on them): stored as infeasible, left out of the generator's data.
-        "stage2.require_progress": True,
-        "generator.latent": 48,
-        "generator.mp_steps": 3,
-        "generator.lr": 1e-3,
-        # ~1 s per epoch on ~140 labels (it stopped early at epoch 45, best at 25); with ~45
-        # labels 40 epochs stopped at the cap with the validation loss still falling.
-        "generator.max_epochs": 150,
-        "generator.batch": 16,  # ~125 training labels: 8 steps per epoch
-        "generator.patience": 20,
-        # Keep and sample the weights' moving average: the last step's weights swung between
-        # epochs from 2.8 full segments per sample to 1.2 (labels: 1.7). Validation figures in
-        # docs/departures.md (a draw from before the streams were split, never a test query).
-        "generator.ema_decay": 0.99,
-        # Sampling time is planning time: 50 denoising steps take half of the paper's 100, and
-        # planning samples 10 of them, respaced (~40 ms a sample instead of 320 ms; on training
-        # queries, not validation ones: full-resolution segments 1.31 per sample against 1.47).
-        "generator.diffusion_steps": 50,
-        "generator.sample_steps": 10,
-        "eval.n_test": 100,
-        # Planning times from 30 test queries per method planned alone (the issue's minimum);
-        # the costs from all 100, planned in lockstep.
-        "eval.n_timed": 30,
-        "eval.bootstrap": 1000,
-    },
+    "local": _LOCAL,
+    # The local tree, models and budgets with three times the training trajectories: ~460
+    # feasible labels (the generator's learning curve asked for ~450 to match ``contact``), the
+    # whole pipeline in about 45 minutes on 2 cores; ``make demo`` stays the quick one.
+    "local-large": {**_LOCAL, "queries.n_train_trajectories": 290},
     # Tests: everything as small as still meaningful.
     "tiny": {
         "tree.n_particles": 250,
@@ -901,6 +918,11 @@ def _check_cross_fields(cfg: Config) -> None:
         raise ConfigError(
             f"plan.replan_every={cfg.plan.replan_every} must be <= plan.horizon="
             f"{cfg.plan.horizon}: MPC executes that many steps of each plan"
+        )
+    if cfg.plan.elites >= cfg.plan.samples:
+        raise ConfigError(
+            f"plan.elites={cfg.plan.elites} must be < plan.samples={cfg.plan.samples}: sample 0 "
+            "is the plan itself, the elites fill the next ones"
         )
 
 

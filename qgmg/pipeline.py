@@ -211,8 +211,6 @@ def _finish(
 def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]], done: set[str]):
     """Run the items not yet committed on a fresh pool of workers; record failures (and clear
     the record of earlier ones when every item is now committed)."""
-    import ray
-
     cfg = ctx.cfg
     todo = [(i, p) for i, p in items if i not in done]
     progress = O.Progress(
@@ -224,10 +222,7 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
     progress.skip(len(items) - len(todo))
     outcomes: list[O.Outcome] = []
     if todo:
-        n_workers = ctx.workers or max(
-            1, int(ray.cluster_resources().get("CPU", 1) // cfg.ray.cpus_per_worker)
-        )
-        n_workers = min(n_workers, len(todo))
+        n_workers = pool_size(ctx, len(todo))
         device = "cuda" if cfg.ray.gpus_per_worker > 0 else "cpu"
         pool = O.make_pool(
             O.PoolSpec(
@@ -397,9 +392,29 @@ def stage_stage1(ctx: Context) -> dict:
     return _finish(ctx, "stage1", summary, planned=len(items), failed=failed)
 
 
-def lockstep_groups(items: list, size: int) -> list[list]:
-    """``items`` in order, in groups of ``size`` (the last may be smaller)."""
-    return [items[i : i + size] for i in range(0, len(items), max(1, size))]
+def lockstep_groups(items: list, size: int, workers: int = 1) -> list[list]:
+    """``items`` in order, in groups of at most ``size`` sized to the work left: each group takes
+    at most 1/(2 * ``workers``) of what remains, so a stage's last groups are small and the
+    workers finish together instead of idling behind a few large ones (guided scheduling)."""
+    size, share = max(1, int(size)), 2 * max(1, int(workers))
+    out, i = [], 0
+    while i < len(items):
+        n = min(size, max(1, -(-(len(items) - i) // share)))
+        out.append(items[i : i + n])
+        i += n
+    return out
+
+
+def pool_size(ctx: Context, n_items: int) -> int:
+    """The worker actors a fan-out of ``n_items`` gets: ``ctx.workers``, else the CPUs Ray has
+    over ``ray.cpus_per_worker`` (one without a Ray connection); never more than the items."""
+    import ray
+
+    n = ctx.workers
+    if not n:
+        cpus = ray.cluster_resources().get("CPU", 1) if ray.is_initialized() else 1
+        n = max(1, int(cpus // ctx.cfg.ray.cpus_per_worker))
+    return max(1, min(n, n_items))
 
 
 def stage_stage2(ctx: Context) -> dict:
@@ -414,7 +429,7 @@ def stage_stage2(ctx: Context) -> dict:
     per = max(1, ctx.cfg.ray.lockstep_episodes // ctx.cfg.stage2.seeds)
     items = [
         (g[0], {"queries": [{"query_id": q, "omega_prior": prior[q]} for q in g]})
-        for g in lockstep_groups(todo, per)
+        for g in lockstep_groups(todo, per, pool_size(ctx, len(todo)))
     ]
     _, failed = _fan_out(ctx, "stage2", "stage2", items, set())
     t2 = ctx.run.read_table("stage2", columns=["omega_star", "n_mpc", "feasible"])
@@ -541,7 +556,8 @@ def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
     done = ctx.run.committed("eval", "table")
     todo = [e for e in eval_episodes(ctx) if episode_id(e["query_id"], e["method"]) not in done]
     alone = [[e] for e in todo if e["alone"]]
-    together = lockstep_groups([e for e in todo if not e["alone"]], ctx.cfg.ray.lockstep_episodes)
+    rest = [e for e in todo if not e["alone"]]
+    together = lockstep_groups(rest, ctx.cfg.ray.lockstep_episodes, pool_size(ctx, len(todo)))
     return [
         (episode_id(g[0]["query_id"], g[0]["method"]), {"episodes": g, "alone": g[0]["alone"]})
         for g in alone + together

@@ -193,34 +193,53 @@ class Worker:
 
     def stage1(self, payload: dict) -> dict:
         """Stage 1 (CMA-ES on dynamics accuracy) for one query."""
-        from qgmg.optimize.stage1 import stage1
-
         qid = payload["query_id"]
         item_fault(qid)
-        query = records.query_from(self.run.load_query(qid))
+        res = self.prior(records.query_from(self.run.load_query(qid)))
+        self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
+        return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
+
+    def prior(self, query: Any) -> Any:
+        """Stage 1's ``Stage1Result`` for one ``Query``; nothing stored."""
+        from qgmg.optimize.stage1 import stage1
+
         keep = None
         if self.cfg.stage1.keep_contact:
             from qgmg.queries import contact_omega
 
             keep = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
-        seed = seeds.derive(self.run.seed, "stage1", qid)
-        res = stage1(query, self.stage1_dynamics(), self.cfg, seed, keep)
-        self.run.write_rows("stage1", qid, [records.stage1_row(qid, res)])
-        return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
+        seed = seeds.derive(self.run.seed, "stage1", query.query_id)
+        return stage1(query, self.stage1_dynamics(), self.cfg, seed, keep)
 
     def stage2(self, payload: dict) -> dict:
         """Stage 2 (Algorithm 1, closed-loop MPC in the world) for a group of queries side by
         side: each round runs every query's next candidate, R seeds each, in lockstep."""
-        from qgmg.optimize.stage2 import stage2_queries
-        from qgmg.planning.episode import EpisodeSpec
-
         items = payload["queries"]
         for it in items:
             item_fault(it["query_id"])
         ids = [it["query_id"] for it in items]
         queries = [records.query_from(self.run.load_query(q)) for q in ids]
         priors = [np.asarray(it["omega_prior"], np.int8) for it in items]
+        t0 = time.perf_counter()
+        labels = self.label(queries, priors)
         cfg = self.cfg.stage2
+        for q, label in zip(ids, labels, strict=True):
+            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.seeds)])
+        return {
+            "queries": ids,
+            "feasible": sum(lab.feasible for lab in labels),
+            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.seeds,
+            "work_s": time.perf_counter() - t0,
+        }
+
+    def label(self, queries: list, priors: list[np.ndarray]) -> list:
+        """Algorithm 1 for ``queries`` (``Query``) from their stage-1 ``priors``, side by side
+        (``stage2_queries``), every episode in lockstep; nothing stored."""
+        from qgmg.optimize.stage2 import stage2_queries
+        from qgmg.planning.episode import EpisodeSpec
+
+        cfg = self.cfg.stage2
+        ids = [q.query_id for q in queries]
         # Common random numbers: every candidate of a query plans with the same R MPPI seeds, so
         # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
         # episode per candidate always used.)
@@ -229,7 +248,6 @@ class Worker:
             + [seeds.derive(self.run.seed, "stage2-mpc", q, r) for r in range(1, cfg.seeds)]
             for q in ids
         ]
-        t0 = time.perf_counter()
 
         def run_candidates(asks: list[tuple[int, np.ndarray]]) -> list[tuple[float, float]]:
             specs = [
@@ -247,17 +265,9 @@ class Worker:
                 for j in range(len(asks))
             ]
 
-        labels = stage2_queries(
+        return stage2_queries(
             run_candidates, priors, cfg, [seeds.derive(self.run.seed, "stage2", q) for q in ids]
         )
-        for q, label in zip(ids, labels, strict=True):
-            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.seeds)])
-        return {
-            "queries": ids,
-            "feasible": sum(lab.feasible for lab in labels),
-            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.seeds,
-            "work_s": time.perf_counter() - t0,
-        }
 
     def episode_spec(
         self, query: Any, method: str, omega: Any = None, generator_ckpt: str | None = None

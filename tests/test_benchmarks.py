@@ -72,6 +72,17 @@ def test_gnn_prints_each_resolution(capsys):
             _positive(ln, "full_over_minimal")
 
 
+def test_gnn_flops_times_the_split_first_layers_against_the_concatenation_they_equal(capsys):
+    from benchmarks.gnn import main
+
+    args = ["--flops", "--presets", "tiny", "--threads", "1", "--repeats", "1", "--min-time", "0"]
+    main([*args, "--json"])
+    (line,) = _lines(capsys)
+    assert line["bench"] == "gnn_flops" and line["preset"] == "tiny" and line["threads"] == 1
+    assert line["max_rel_diff"] < 1e-5  # the same layer, computed two ways
+    _positive(line, "us_per_vertex_old", "us_per_vertex_new", "ratio")
+
+
 def test_planning_prints_each_resolution(capsys):
     from benchmarks.planning import main
 
@@ -123,3 +134,45 @@ def test_the_learning_curve_extrapolates_where_generator_minus_contact_would_rea
     assert _extrapolate(labels, diffs) == pytest.approx(40 * math.exp(3.0), rel=1e-6)
     assert _extrapolate(labels, [0.006, 0.007, 0.008]) is None  # more labels do not help
     assert _extrapolate([160], [0.004]) is None  # one point is no line
+
+
+def test_the_sweep_counts_rollouts_and_finds_the_fewest_that_match_white():
+    from benchmarks.planning_sweep import (
+        equal_cost_ratio,
+        parse_grid,
+        rollouts_per_episode,
+        sampler_plan,
+    )
+    from qgmg import config as C
+
+    assert parse_grid("32x4x2, 8x2x1") == [(32, 4, 2), (8, 2, 1)]
+    for bad in ("32x4", "0x1x1", "ax1x1"):
+        with pytest.raises(SystemExit, match="--grid"):
+            parse_grid(bad)
+    plan = C.preset("local").plan  # 20 steps, a replan every 4: 5 plans
+    icem = {"beta": 2.0, "elite_frac": 0.125, "decay": 0.8}
+    p = sampler_plan(plan, (32, 4, 2), icem)
+    assert (p.samples, p.iters_first, p.iters_after, p.elites) == (32, 4, 2, 4)
+    assert rollouts_per_episode(p) == 32 * (4 + 4 * 2)
+    assert sampler_plan(plan, (8, 2, 1), icem).elites == 1
+    white = {"rollouts": 384, "costs": [0.03, 0.03]}
+    new = [
+        {"rollouts": 48, "costs": [0.04, 0.04]},  # cheaper but worse: no match
+        {"rollouts": 112, "costs": [0.02, 0.03]},
+        {"rollouts": 192, "costs": [0.01, 0.01]},
+    ]
+    ratio, best = equal_cost_ratio(white, new)
+    assert best["rollouts"] == 112 and ratio == pytest.approx(384 / 112)
+    assert equal_cost_ratio(white, new[:1]) == (None, {})
+
+
+def test_a_simulated_schedule_counts_work_over_the_workers_time():
+    from benchmarks.scaling import simulate
+
+    # 1 worker: busy = work / (work + overheads).
+    one = simulate([1.0], 0.5, labels=10, feasible=1.0, workers=1, group=5)
+    assert one["queries"] == 10
+    assert one["busy_fraction"] == pytest.approx(10 / (10 + 0.5 * 4), abs=1e-3)
+    # Many workers, equal times: the guided groups end together, nearly all time is work.
+    many = simulate([1.0, 1.2, 0.8], 0.0, labels=6000, feasible=0.8, workers=64, group=16)
+    assert many["queries"] == 7500 and many["busy_fraction"] > 0.95

@@ -125,7 +125,7 @@ def test_a_key_in_the_wrong_place_is_a_config_error(bad, words):
         ({"sim": 3}, ["sim=3", "sim is a section"]),
         ({"sim": {"dt": {"x": 1}}}, ["sim.dt=", "expected a number"]),
         ({"nope": {"a": 1}}, ["'nope'", "sections are"]),
-        ({"preset": "huge"}, ["preset='huge'", "paper, local, tiny, custom"]),
+        ({"preset": "huge"}, ["preset='huge'", "paper, local, local-large, tiny, custom"]),
         ({"preset": 3}, ["preset=3"]),
     ],
 )

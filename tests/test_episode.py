@@ -235,7 +235,10 @@ def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
         commands.show_episode(parser.parse_args(["show-episode", "--dynamics", "gnn"]))
 
 
-def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
+@pytest.mark.parametrize(
+    "sampler", [[], ["plan.noise_beta=2", "plan.elites=2", "plan.noise_decay=0.8"]]
+)
+def test_lockstep_episodes_are_the_episodes_planned_alone(setup, sampler):
     """Four episodes of different queries, resolutions and noise run side by side (one world of
     batch 4, one GNN call per MPPI iteration over every episode's samples) give each episode
     exactly what it gives alone: the world steps its envs independently, every planner has its
@@ -248,7 +251,7 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup):
     from qgmg.sim.world import World
 
     cfg, tree, res, world, _ = setup
-    plan = C.preset("tiny").plan
+    plan = C.preset("tiny", sampler).plan  # white MPPI, and the iCEM-style sampler
     torch.manual_seed(0)
     gnn = GNNDynamics(
         DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history),

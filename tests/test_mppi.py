@@ -8,7 +8,15 @@ import torch
 
 from qgmg import config as C
 from qgmg.planning.cost import discount_weights
-from qgmg.planning.mppi import MPPI, MPPIOptions, mppi_weights, range_scale, unit_scale
+from qgmg.planning.mppi import (
+    MPPI,
+    MPPIOptions,
+    colored_noise,
+    colored_weights,
+    mppi_weights,
+    range_scale,
+    unit_scale,
+)
 
 OPTS = MPPIOptions(
     horizon=8,
@@ -242,3 +250,102 @@ def test_double_integrator_comes_to_rest_at_the_goal():
     assert max(dist[30:]) < 0.008  # and it stayed there: no overshoot swings
     assert speed[-1] < 0.15 * max(speed)  # at rest, not passing through
     assert torch.equal(x, run(0)[0])
+
+
+# ------------------------------------------------------------------ the iCEM-style sampler
+
+ICEM = dataclasses.replace(OPTS, noise_beta=2.0, elites=4, noise_decay=0.8)
+
+
+@pytest.mark.parametrize("horizon", [8, 9])
+def test_colored_noise_has_unit_variance_and_correlates_with_beta(horizon):
+    gen = torch.Generator().manual_seed(0)
+    lag1 = []
+    for beta in (0.0, 1.0, 2.0):
+        x = colored_noise(gen, (8000, horizon, 3), torch.float64, colored_weights(horizon, beta))
+        assert x.shape == (8000, horizon, 3)
+        var = x.var(dim=(0, 2))
+        assert float((var - 1).abs().max()) < 0.05, (beta, var)  # every step: unit variance
+        a, b = x[:, :-1].reshape(-1), x[:, 1:].reshape(-1)
+        lag1.append(float(torch.corrcoef(torch.stack([a, b]))[0, 1]))
+    assert abs(lag1[0]) < 0.03  # beta = 0 is white
+    assert lag1[0] + 0.2 < lag1[1] < lag1[2] - 0.1  # smoother the larger beta
+
+
+def test_default_sampler_draws_what_white_mppi_always_drew():
+    mppi = MPPI(OPTS, seed=7)
+    mppi.plan[:] = 0.001
+    want = mppi.plan + torch.randn(
+        (OPTS.samples, OPTS.horizon, 3), generator=torch.Generator().manual_seed(7)
+    ) * (OPTS.noise_var**0.5)
+    want[0] = mppi.plan
+    assert torch.equal(mppi.sample(), want.clamp(-OPTS.max_action, OPTS.max_action))
+
+
+def test_elites_are_the_best_samples_and_enter_the_next_iteration_and_replan():
+    mppi = MPPI(ICEM, seed=1)
+    evaluate, _ = _point_mass_cost(torch.zeros(3), ICEM.horizon)
+    first = mppi.sample()
+    assert torch.equal(first[0], mppi.plan)  # cold: no elites yet, only plan + noise
+    costs = evaluate(first)
+    costs[5] = float("nan")  # a failed rollout is never an elite
+    mppi.update(first, costs)
+    best = torch.argsort(torch.where(torch.isfinite(costs), costs, torch.inf))[: ICEM.elites]
+    assert torch.equal(mppi.elites, first[best])
+    nxt = mppi.sample()
+    assert torch.equal(nxt[1 : 1 + ICEM.elites], first[best])
+    assert torch.equal(nxt[0], mppi.plan)
+    elites = mppi.elites.clone()
+    mppi.shift(3)  # the elites move with the plan, their tail filled like the plan's
+    assert torch.equal(mppi.elites[:, :-3], elites[:, 3:])
+    assert torch.equal(mppi.elites[:, -3:], torch.zeros(ICEM.elites, 3, 3))
+    mppi.reset()
+    assert len(mppi.elites) == 0
+
+
+def test_noise_decays_over_a_plans_iterations_and_restarts_at_the_next_plan():
+    opts = dataclasses.replace(ICEM, elites=0, samples=4000, noise_beta=0.0, max_action=1.0)
+    mppi = MPPI(opts, seed=2)
+    std = opts.noise_var**0.5
+
+    def spread() -> float:
+        s = mppi.sample()
+        return float((s[1:] - mppi.plan).std())
+
+    zeros = lambda a: torch.zeros(len(a))  # noqa: E731
+    n = mppi.begin()
+    seen = []
+    for _ in range(n):
+        seen.append(spread())
+        mppi.update(mppi.sample(), zeros(mppi.sample()))
+    for i, s in enumerate(seen):
+        assert abs(s / (std * opts.noise_decay**i) - 1) < 0.05, (i, s)
+    mppi.begin()
+    assert abs(spread() / std - 1) < 0.05  # a new plan starts wide again
+
+
+def test_icem_options_reach_the_goal_with_a_quarter_of_the_samples():
+    # The point mass closed loop with 8 samples instead of 32: colored noise, elites and decay
+    # end closer to the goal than white noise with the same rollouts, on every seed.
+    few = dataclasses.replace(OPTS, samples=8)
+    icem = dataclasses.replace(few, noise_beta=2.0, elites=2, noise_decay=0.8)
+    for seed in range(4):
+        white = float((_closed_loop(few, seed)[0] - GOAL).norm())
+        smart = float((_closed_loop(icem, seed)[0] - GOAL).norm())
+        assert smart < 0.01, (seed, smart)
+        assert smart <= white, (seed, smart, white)
+
+
+def test_icem_options_are_checked():
+    for bad, match in (
+        ({"noise_beta": -1.0}, "noise_beta"),
+        ({"elites": OPTS.samples}, "elites"),
+        ({"noise_decay": 0.0}, "noise_decay"),
+        ({"noise_decay": 1.5}, "noise_decay"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            MPPI(dataclasses.replace(OPTS, **bad))
+    with pytest.raises(C.ConfigError, match="plan.elites"):
+        C.preset("tiny", ["plan.elites=8"])
+    paper = MPPIOptions.from_config(C.preset("paper").plan, 0.02)
+    assert (paper.noise_beta, paper.elites, paper.noise_decay) == (0.0, 0, 1.0)  # as written

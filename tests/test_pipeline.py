@@ -156,7 +156,7 @@ def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, r
         committed=lambda name, kind=None: set(),
     )
     monkeypatch.setattr(P, "_query_ids", lambda run, split: ["q1", "q2"])
-    ctx = P.Context(cfg=cfg, run=run, log=lambda m: None)
+    ctx = P.Context(cfg=cfg, run=run, log=lambda m: None, workers=1)
     episodes = P.eval_episodes(ctx)
     assert len(episodes) == 2 * (len(P.METHODS) - sum(map(len, shared.values())))
     for q in ("q1", "q2"):
@@ -167,14 +167,15 @@ def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, r
         covered = sorted([*mine, *(m for a in also.values() for m in a)])
         assert covered == sorted(P.METHODS)
         assert all(e["alone"] == (q == "q1") for e in mine.values())  # eval.n_timed = 1
-    # Work items: each episode planned alone is its own item, the rest go 3 to a lockstep item.
+    # Work items: each episode planned alone is its own item, the rest go at most 3 to a
+    # lockstep item, in order, the groups shrinking with the work left (one worker here).
     items = P.eval_plan(ctx)
     alone = [p for _i, p in items if p["alone"]]
     together = [p for _i, p in items if not p["alone"]]
     assert all(len(p["episodes"]) == 1 for p in alone) and len(alone) == len(episodes) // 2
-    assert [len(p["episodes"]) for p in together] == [3] * (len(episodes) // 6) + (
-        [len(episodes) // 2 % 3] if len(episodes) // 2 % 3 else []
-    )
+    sizes = [len(p["episodes"]) for p in together]
+    assert sizes == [len(g) for g in P.lockstep_groups(list(range(len(episodes) // 2)), 3, 1)]
+    assert [e for p in together for e in p["episodes"]] == [e for e in episodes if not e["alone"]]
     assert all(
         i == episode_id(p["episodes"][0]["query_id"], p["episodes"][0]["method"]) for i, p in items
     )
@@ -397,3 +398,54 @@ def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(b
     after = {r.shard_id: r.time for r in run.shards("stage2")}
     assert sorted(after) == sorted(items)  # finished, each query once
     assert all(after[s] == t for s, t in done.items())  # committed shards were not redone
+
+
+@pytest.mark.parametrize(
+    "n,size,workers", [(0, 4, 2), (1, 4, 2), (7, 3, 1), (196, 16, 2), (50, 16, 8)]
+)
+def test_lockstep_groups_keep_order_and_shrink_with_the_work_left(n, size, workers):
+    items = list(range(n))
+    groups = P.lockstep_groups(items, size, workers)
+    assert [i for g in groups for i in g] == items  # every item once, in order
+    sizes = [len(g) for g in groups]
+    assert all(1 <= s <= size for s in sizes)
+    assert sizes == sorted(sizes, reverse=True)  # never a large group after a small one
+    left = n
+    for s in sizes:  # each takes at most its share of what remains (rounded up), or 1
+        assert s <= max(1, -(-left // (2 * workers)))
+        left -= s
+    if n >= 2 * workers * size:
+        assert sizes[0] == size  # while there is plenty of work the groups are full
+    if n:
+        assert sizes[-1] == 1  # the tail is single items, so workers finish together
+
+
+def test_the_planning_sweep_pairs_white_and_icem_on_the_validation_stream(built, tmp_path):
+    from benchmarks.planning import main
+
+    png = tmp_path / "sweep.png"
+    args = ["--sweep", "--run", str(built.out), "--trajectories", "1", "--grid", "4x1x1"]
+    res = main([*args, "--dynamics", "gnn,oracle", "--workers", "1", "--plot", str(png), "--json"])
+    assert res == 0 and png.stat().st_size > 1000
+    with pytest.raises(SystemExit, match="SAMPLESxITERS_FIRSTxITERS_AFTER"):
+        main(["--sweep", "--run", str(built.out), "--grid", "4x1"])
+    with pytest.raises(SystemExit):
+        main(["--sweep", "--grid", "4x1x1"])  # no run: nothing to plan with
+
+
+def test_throughput_labels_the_same_queries_with_both_settings_and_audits_each(built, capsys):
+    import json
+
+    from benchmarks.throughput import interleave, main
+
+    assert interleave([1, 2, 3], ["a"]) == [1, "a", 2, 3]
+    new = ["--new", "plan.samples=4", "--new", "plan.noise_beta=2", "--new", "plan.elites=1"]
+    args = ["--run", str(built.out), "--queries", "2", "--seeds", "1", "--workers", "1", "--json"]
+    res = main([*args, *new])
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert [ln["setting"] for ln in lines[:2]] == ["old", "new"] and lines[-1] == res
+    for ln in lines[:2]:
+        assert ln["queries"] == 2 and ln["stage1_cpu_s"] > 0 and ln["stage2_cpu_s"] > 0
+    assert res["old_overrides"][0] == "plan.samples=32" and res["new_overrides"] == new[1::2]
+    if res["ratio"] is not None:  # both settings made labels (the tiny model may make none)
+        assert res["ratio"] > 0 and np.isfinite(res["new_regret"])

@@ -163,6 +163,10 @@ class MLP(nn.Module):
             else:
                 # In-place ops are not autocast-aware: match y's dtype by hand.
                 y = y.addmm_(x.to(y.dtype), lin.weight.t().to(y.dtype))
+        return self.finish(y)
+
+    def finish(self, y: torch.Tensor) -> torch.Tensor:
+        """The rest of the MLP after its first layer's output ``y``: hidden layers, LayerNorm."""
         if self.hidden:
             y = torch.relu_(y)
             # Unpacked, not sliced: a ModuleList slice builds a new ModuleList on every call.

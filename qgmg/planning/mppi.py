@@ -6,6 +6,12 @@ one dynamics rollout for the whole batch). Sample 0 is always the current plan i
 plan's own cost is in every weighted average and one unlucky draw cannot pull it far away.
 The control-cost term of Williams et al. (lambda * u^T Sigma^-1 eps) is left out: the paper
 states no action penalty, and its task is reaching a goal shape, not saving effort.
+
+Three options after iCEM (Pinneri et al., CoRL 2020) make a rollout count for more; all are off in
+the paper's MPPI: time-correlated noise (power spectrum ~ 1/f^beta along the horizon: smooth
+pushes instead of jitter that cancels out), elites (the best samples of an iteration enter the
+next one, and, shifted with the plan, the next replan) and a noise scale that decays over a plan's
+iterations (wide first, fine after).
 """
 
 from __future__ import annotations
@@ -34,6 +40,9 @@ class MPPIOptions:
     iters_after: int  # ... of every later (warm-started) plan
     cost_scale: str = "none"  # "none": softmax(-c/lambda); "range": c divided by its spread first
     warm_fill: str = "zero"  # what enters the plan's tail when it is shifted: "zero" | "repeat"
+    noise_beta: float = 0.0  # colored noise exponent: PSD ~ 1/f^beta along the horizon (0 white)
+    elites: int = 0  # best samples carried into the next iteration and the next replan
+    noise_decay: float = 1.0  # noise std of a plan's i-th iteration: std * noise_decay^i
     action_dim: int = 3
 
     @classmethod
@@ -49,6 +58,9 @@ class MPPIOptions:
             iters_after=plan.iters_after,
             cost_scale=plan.cost_scale,
             warm_fill=plan.warm_fill,
+            noise_beta=plan.noise_beta,
+            elites=plan.elites,
+            noise_decay=plan.noise_decay,
         )
 
     def validate(self) -> MPPIOptions:
@@ -66,6 +78,15 @@ class MPPIOptions:
             raise ValueError(f"MPPIOptions.cost_scale must be one of {sorted(_SCALES)}")
         if self.warm_fill not in _FILLS:
             raise ValueError(f"MPPIOptions.warm_fill must be one of {sorted(_FILLS)}")
+        if not 0.0 <= self.noise_beta <= 4.0:
+            raise ValueError(f"MPPIOptions.noise_beta must be in [0, 4], got {self.noise_beta}")
+        if not 0 <= self.elites < self.samples:
+            raise ValueError(
+                f"MPPIOptions.elites must be in [0, samples - 1 = {self.samples - 1}] (sample 0 "
+                f"is the plan), got {self.elites}"
+            )
+        if not 0.0 < self.noise_decay <= 1.0:
+            raise ValueError(f"MPPIOptions.noise_decay must be in (0, 1], got {self.noise_decay}")
         return self
 
 
@@ -94,6 +115,61 @@ def _fill_zero(plan: torch.Tensor, n: int) -> None:
 
 def _fill_repeat(plan: torch.Tensor, n: int) -> None:
     plan[-n:] = plan[-n - 1]  # the last planned action (shift keeps n < horizon)
+
+
+def colored_weights(horizon: int, beta: float) -> torch.Tensor:
+    """Amplitudes of the rfft frequencies 0..horizon//2 for noise with power ~ 1/f^beta, scaled so
+    that every time step has unit variance (``colored_noise``); beta = 0 is white noise exactly.
+    The zero frequency gets the lowest one's amplitude (1/f^beta is infinite there)."""
+    f = torch.arange(horizon // 2 + 1, dtype=torch.float64)
+    f[0] = 1.0
+    amp = f ** (-beta / 2.0)
+    # Var(x_t) of an orthonormal inverse rfft with E|X_k|^2 = amp_k^2: (1/H) sum over all H
+    # frequencies, the interior ones counted twice (their conjugate mirror), 0 (and H/2) once.
+    power = amp.square()
+    twice = torch.ones_like(power) * 2.0
+    twice[0] = 1.0
+    if horizon % 2 == 0:
+        twice[-1] = 1.0
+    return amp / torch.sqrt((twice * power).sum() / horizon)
+
+
+def white_noise(gen: torch.Generator, shape: tuple, dtype: torch.dtype, _w) -> torch.Tensor:
+    """Independent N(0, 1) draws of ``shape`` (S, H, A)."""
+    return torch.randn(shape, generator=gen, dtype=dtype)
+
+
+def colored_noise(
+    gen: torch.Generator, shape: tuple, dtype: torch.dtype, weights: torch.Tensor
+) -> torch.Tensor:
+    """Unit-variance Gaussian noise of ``shape`` (S, H, A), correlated along H with the spectrum
+    ``weights`` (``colored_weights``): each (sample, axis) is an inverse rfft of weighted
+    complex Gaussians."""
+    s, h, a = shape
+    z = torch.randn((s, a, weights.numel(), 2), generator=gen, dtype=torch.float64)
+    # E|X_k|^2 = 1 per frequency: real and imaginary parts share it, except at 0 (and at H/2 for
+    # even H), which are real.
+    real = torch.ones(weights.numel(), dtype=torch.float64)
+    real[1:] = 0.5**0.5
+    imag = real.clone()
+    imag[0] = 0.0
+    if h % 2 == 0:
+        real[-1], imag[-1] = 1.0, 0.0
+    spec = torch.complex(z[..., 0] * real, z[..., 1] * imag) * weights
+    x = torch.fft.irfft(spec, n=h, dim=-1, norm="ortho")  # (S, A, H)
+    return x.transpose(1, 2).to(dtype).contiguous()
+
+
+def best_samples(actions: torch.Tensor, costs: torch.Tensor, n: int) -> torch.Tensor:
+    """The ``n`` samples of lowest finite cost (a failed rollout is no elite; ties: lower index)."""
+    finite = torch.isfinite(costs)
+    order = torch.argsort(torch.where(finite, costs, torch.inf), stable=True)
+    return actions[order[: min(n, int(finite.sum()))]].clone()
+
+
+def no_samples(actions: torch.Tensor, _costs: torch.Tensor, _n: int) -> torch.Tensor:
+    """No elites (elites = 0: white MPPI as written)."""
+    return actions[:0]
 
 
 _SCALES = {"none": unit_scale, "range": range_scale}
@@ -131,25 +207,39 @@ class MPPI:
         self._fill = _FILLS[options.warm_fill]
         self._shape = (options.samples, options.horizon, options.action_dim)
         self._gen = torch.Generator().manual_seed(int(seed))
+        # White MPPI draws exactly what it always drew (torch.randn of the whole batch).
+        self._noise = colored_noise if options.noise_beta > 0 else white_noise
+        self._spectrum = colored_weights(options.horizon, options.noise_beta)
+        self._decay = float(options.noise_decay)
+        self._n_elites = int(options.elites)
+        self._elites_of = best_samples if options.elites else no_samples
         self.plan = torch.zeros(options.horizon, options.action_dim, dtype=dtype)
+        self.elites = torch.zeros(0, *self.plan.shape, dtype=dtype)  # (n, H, A): none when cold
         self.iterations = 0  # refinement iterations run so far (each = one batched evaluation)
         self.last_costs: torch.Tensor | None = None
         self.last_weights: torch.Tensor | None = None
         self._warm = False
+        self._round = 0  # iterations of the current plan so far (the noise decays over them)
 
     def reset(self, seed: int | None = None) -> None:
-        """Zero plan, cold start; optionally reseed the sampler."""
+        """Zero plan, no elites, cold start; optionally reseed the sampler."""
         self.plan.zero_()
+        self.elites = self.elites[:0]
         self._warm = False
         self.iterations = 0
+        self._round = 0
         if seed is not None:
             self._gen.manual_seed(int(seed))
 
     def sample(self) -> torch.Tensor:
-        """S action sequences around the plan, clipped to the bounds; sample 0 is the plan."""
-        noise = torch.randn(self._shape, generator=self._gen, dtype=self.dtype) * self._std
+        """S action sequences around the plan, clipped to the bounds; sample 0 is the plan, the
+        next ones the carried elites (if any), the rest the plan plus noise."""
+        std = self._std * self._decay**self._round
+        noise = self._noise(self._gen, self._shape, self.dtype, self._spectrum) * std
         noise[0] = 0.0
-        return (self.plan + noise).clamp_(-self.options.max_action, self.options.max_action)
+        out = (self.plan + noise).clamp_(-self.options.max_action, self.options.max_action)
+        out[1 : 1 + len(self.elites)] = self.elites
+        return out
 
     def update(self, actions: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
         """One MPPI update from ``actions`` (drawn by ``sample``) and their costs (S,); returns
@@ -165,6 +255,8 @@ class MPPI:
         self.plan = torch.einsum("s,sha->ha", w, actions)
         self.last_costs, self.last_weights = costs, w
         self.iterations += 1
+        self._round += 1
+        self.elites = self._elites_of(actions, costs, self._n_elites)
         return self.plan
 
     def refine(self, evaluate: Evaluate, iterations: int) -> torch.Tensor:
@@ -179,6 +271,7 @@ class MPPI:
         iters_after once warm)."""
         n = self.options.iters_after if self._warm else self.options.iters_first
         self._warm = True
+        self._round = 0
         return n
 
     def command(self, evaluate: Evaluate) -> torch.Tensor:
@@ -194,6 +287,11 @@ class MPPI:
             return
         if n >= h:
             self.plan.zero_()
+            self.elites = self.elites[:0]
             return
         self.plan = torch.roll(self.plan, -n, dims=0)
         self._fill(self.plan, n)
+        # The elites move with the plan: what they still hold of the future is kept.
+        self.elites = torch.roll(self.elites, -n, dims=1)
+        for elite in self.elites:
+            self._fill(elite, n)

@@ -1,0 +1,244 @@
+"""Labels per core-hour: stage 1 + stage 2 with the settings before and after, in one run.
+
+    python -m benchmarks.throughput --run runs/demo --json [--queries 48] [--seeds 2]
+
+On the first ``--queries`` training queries of a finished run (its dynamics model for both), each
+setting labels every query: stage 1 (CMA-ES) then stage 2 (Algorithm 1, its episodes in
+lockstep), with nothing stored. ``old`` is the run's config with ``--old`` overrides (default:
+the local preset's planner before the iCEM-style sampler), ``new`` the run's config with
+``--new`` overrides (default: none). Items of the two alternate on ``--workers`` one-thread
+processes, so a machine that slows mid-run slows both alike. Core-hours are the processes' CPU
+time. Each label set is then audited as ``benchmarks.labels`` does: omega* against full
+resolution 1^K, each with ``--seeds`` fresh MPPI seeds under the planner that made the label;
+the regret is cost(omega*) - cost(1^K), with its 95% interval over trajectories. The last line:
+
+    {"bench": "throughput", "old_labels_per_core_hour": .., "new_labels_per_core_hour": ..,
+     "ratio": .., "new_regret": .., "new_regret_ci_high": .., "new_moved_over_unmoved": ..}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+from benchmarks import require_at_least_one
+from benchmarks.labels import class_ratio
+from qgmg import config as C
+
+# The local preset's planner before the iCEM-style sampler: white noise, 32 samples, 4 + 2.
+BEFORE = (
+    "plan.samples=32",
+    "plan.iters_first=4",
+    "plan.iters_after=2",
+    "plan.noise_beta=0",
+    "plan.elites=0",
+    "plan.noise_decay=1",
+)
+
+_WORKERS: dict[str, Any] = {}
+
+
+def _init(configs: dict[str, dict], run_uri: str) -> None:
+    import torch
+
+    from qgmg.workers import Worker
+
+    torch.set_num_threads(1)
+    for name, cfg_dict in configs.items():
+        _WORKERS[name] = Worker(cfg_dict, run_uri, threads=1)
+
+
+def _label(job: tuple[str, list[str]]) -> dict:
+    """One setting's stage 1 and stage 2 for a group of queries, and the CPU time they took."""
+    from qgmg import records
+
+    name, ids = job
+    w = _WORKERS[name]
+    queries = [records.query_from(w.run.load_query(q)) for q in ids]
+    c0, t0 = time.process_time(), time.perf_counter()
+    priors = [w.prior(q).omega_prior for q in queries]
+    c1 = time.process_time()
+    labels = w.label(queries, priors)
+    return {
+        "setting": name,
+        "query_ids": ids,
+        "feasible": [bool(lab.feasible) for lab in labels],
+        "omega_star": [lab.result.omega_star.tolist() for lab in labels],
+        "prior": [p.tolist() for p in priors],
+        "n_mpc": sum(lab.result.n_mpc for lab in labels) * w.cfg.stage2.seeds,
+        "stage1_cpu_s": c1 - c0,
+        "stage2_cpu_s": time.process_time() - c1,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _audit(job: tuple[str, list[str], dict[str, list[int]], int]) -> list[dict]:
+    """omega* and 1^K of each query, ``seeds`` fresh MPPI seeds each, with the setting's planner."""
+    from qgmg import records, seeds
+    from qgmg.planning.episode import EpisodeSpec
+
+    name, ids, stars, r = job
+    w = _WORKERS[name]
+    full = np.ones(w.tree.n_segments, np.int8)
+    plan = []
+    for q in ids:
+        query = records.query_from(w.run.load_query(q))
+        for which, omega in (("star", np.asarray(stars[q], np.int8)), ("full", full)):
+            for i in range(r):
+                seed = seeds.derive(w.run.seed, "audit-mpc", q, i)
+                plan.append((q, which, EpisodeSpec(query.s1, query.sg, omega, seed)))
+    eps = w.lockstep([sp for *_x, sp in plan])
+    return [
+        {"setting": name, "query_id": q, "omega": which, "final_cost": float(ep.final_cost)}
+        for (q, which, _sp), ep in zip(plan, eps, strict=True)
+    ]
+
+
+def interleave(a: list, b: list) -> list:
+    """a0, b0, a1, b1, ...: the two settings' items alternate, the longer list's rest last."""
+    out = []
+    for i in range(max(len(a), len(b))):
+        out += [x[i] for x in (a, b) if i < len(x)]
+    return out
+
+
+def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: C.Config, classes):
+    """A setting's line: labels, CPU, labels per core-hour, the audit's regret and class ratio."""
+    from qgmg.evaluate import bootstrap_ci
+
+    mine = [r for r in labelled if r["setting"] == name]
+    feasible = {
+        q: star
+        for r in mine
+        for q, ok, star in zip(r["query_ids"], r["feasible"], r["omega_star"], strict=True)
+        if ok
+    }
+    cpu1 = sum(r["stage1_cpu_s"] for r in mine)
+    cpu2 = sum(r["stage2_cpu_s"] for r in mine)
+    costs: dict[tuple[str, str], list[float]] = {}
+    for r in audited:
+        if r["setting"] == name:
+            costs.setdefault((r["query_id"], r["omega"]), []).append(r["final_cost"])
+    qs = sorted(q for q in feasible if (q, "star") in costs and (q, "full") in costs)
+    regret = np.array([np.mean(costs[(q, "star")]) - np.mean(costs[(q, "full")]) for q in qs])
+    groups = np.array([q.rsplit("-", 1)[0] for q in qs])
+    ci = bootstrap_ci(regret, np.mean, cfg.eval.bootstrap, cfg.seed, groups=groups)
+    hours = (cpu1 + cpu2) / 3600
+    return {
+        "bench": "throughput_setting",
+        "setting": name,
+        "queries": sum(len(r["query_ids"]) for r in mine),
+        "labels": len(feasible),
+        "mpc_episodes": sum(r["n_mpc"] for r in mine),
+        "stage1_cpu_s": round(cpu1, 1),
+        "stage2_cpu_s": round(cpu2, 1),
+        "labels_per_core_hour": round(len(feasible) / hours, 1) if hours else None,
+        "mean_full_segments": round(float(np.mean([sum(s) for s in feasible.values()])), 2)
+        if feasible
+        else None,
+        "regret_mm": round(1000 * float(regret.mean()), 2) if len(regret) else None,
+        "regret_ci_mm": [round(1000 * v, 2) for v in ci],
+        "moved_over_unmoved": round(
+            class_ratio(list(feasible.values()), [classes[q] for q in feasible]), 2
+        )
+        if feasible
+        else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="a run folder with a trained dynamics model")
+    ap.add_argument("--queries", type=int, default=48, help="training queries labelled")
+    ap.add_argument("--seeds", type=int, default=2, help="fresh MPPI seeds per omega (audit)")
+    ap.add_argument("--group", type=int, default=8, help="queries side by side per item")
+    ap.add_argument("--workers", type=int, default=2, help="processes (one thread each)")
+    ap.add_argument("--old", action="append", default=None, metavar="KEY=VALUE")
+    ap.add_argument("--new", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", action="store_true", help="JSON lines")
+    args = ap.parse_args(argv)
+    require_at_least_one(ap, args, "queries", "seeds", "group", "workers")
+
+    from qgmg.store import Run
+
+    run = Run.open(args.run)
+    base = run.config
+    old = C.override(C.from_dict(base), list(args.old or BEFORE))
+    new = C.override(C.from_dict(base), args.new)
+    configs = {"old": C.to_dict(old), "new": C.to_dict(new)}
+    qrows = run.read_table("queries", columns=["query_id", "split", "query_class"]).to_pylist()
+    train = sorted(r["query_id"] for r in qrows if r["split"] == "train")[: args.queries]
+    if not train:
+        raise SystemExit(f"{args.run}: no training queries")
+    classes = {r["query_id"]: r["query_class"] for r in qrows}
+    chunks = [train[i : i + args.group] for i in range(0, len(train), args.group)]
+
+    def emit(row: dict) -> None:
+        print(json.dumps(row) if args.json else row, flush=True)
+
+    ctx = get_context("spawn")
+    with ProcessPoolExecutor(
+        args.workers, mp_context=ctx, initializer=_init, initargs=(configs, run.uri)
+    ) as ex:
+        jobs = interleave([("old", c) for c in chunks], [("new", c) for c in chunks])
+        labelled = []
+        for i, res in enumerate(ex.map(_label, jobs)):
+            labelled.append(res)
+            print(f"[throughput] labelled {i + 1}/{len(jobs)} items", file=sys.stderr)
+        audits = []
+        for name in ("old", "new"):
+            stars = {
+                q: s
+                for r in labelled
+                if r["setting"] == name
+                for q, ok, s in zip(r["query_ids"], r["feasible"], r["omega_star"], strict=True)
+                if ok
+            }
+            ids = sorted(stars)
+            per = max(1, old.ray.lockstep_episodes // (2 * args.seeds))
+            audits += [(name, ids[i : i + per], stars, args.seeds) for i in range(0, len(ids), per)]
+        audited = []
+        for i, rows in enumerate(ex.map(_audit, interleave(*_split(audits)))):
+            audited += rows
+            print(f"[throughput] audited {i + 1}/{len(audits)} items", file=sys.stderr)
+    lines = {
+        n: summarise(n, labelled, audited, c, classes) for n, c in (("old", old), ("new", new))
+    }
+    for line in lines.values():
+        emit(line)
+    o, n = lines["old"], lines["new"]
+    out = {
+        "bench": "throughput",
+        "queries": len(train),
+        "old_labels_per_core_hour": o["labels_per_core_hour"],
+        "new_labels_per_core_hour": n["labels_per_core_hour"],
+        "ratio": round(n["labels_per_core_hour"] / o["labels_per_core_hour"], 2)
+        if o["labels_per_core_hour"] and n["labels_per_core_hour"]
+        else None,
+        "new_regret": n["regret_mm"] / 1000 if n["regret_mm"] is not None else None,
+        "new_regret_ci_high": n["regret_ci_mm"][1] / 1000,
+        "new_moved_over_unmoved": n["moved_over_unmoved"],
+        "eps_tol": new.stage2.eps_tol,
+        "old_regret": o["regret_mm"] / 1000 if o["regret_mm"] is not None else None,
+        "old_moved_over_unmoved": o["moved_over_unmoved"],
+        "new_overrides": args.new,
+        "old_overrides": list(args.old or BEFORE),
+    }
+    emit(out)
+    return out
+
+
+def _split(jobs: list[tuple]) -> tuple[list, list]:
+    """The audit items of ``old`` and of ``new``, apart (to interleave them)."""
+    return [j for j in jobs if j[0] == "old"], [j for j in jobs if j[0] == "new"]
+
+
+if __name__ == "__main__":
+    main()
