@@ -615,10 +615,11 @@ _LOCAL: dict[str, Any] = {
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "paper": {},
     "local": _LOCAL,
-    # The local tree, models and budgets with three times the training trajectories: ~460
-    # feasible labels (the generator's learning curve asked for ~450 to match ``contact``), the
-    # whole pipeline in about 45 minutes on 2 cores; ``make demo`` stays the quick one.
-    "local-large": {**_LOCAL, "queries.n_train_trajectories": 290},
+    # The local tree, models and budgets with three times the training labels (the generator's
+    # learning curve asked for ~450 to match ``contact``); ``make demo`` stays the quick one.
+    # 290 trajectories gave 578 queries, 442 labels (76% feasible) in 35 min on 2 Zen 2 cores;
+    # 305 make ~465 labels in ~37 min.
+    "local-large": {**_LOCAL, "queries.n_train_trajectories": 305},
     # Tests: everything as small as still meaningful.
     "tiny": {
         "tree.n_particles": 250,
