@@ -158,24 +158,32 @@ def bench_preset(
 
 def concat_forward(self: MLP, *parts, bag=None) -> torch.Tensor:
     """``MLP.forward`` with the first layer unsplit: gather every part onto the rows, concatenate,
-    one matmul with the parts' weights side by side (the layer before it was split)."""
+    one matmul with the parts' weights side by side (``unsplit_first_layers`` joins them once)."""
     del bag
     parts = [p if isinstance(p, tuple) else (p, None) for p in parts]
     x = torch.cat([t if idx is None else t.index_select(0, idx) for t, idx in parts], 1)
-    weight = torch.cat([lin.weight for lin in self.first], 1)
-    bias = next(lin.bias for lin in self.first if lin.bias is not None)
+    weight, bias = self.unsplit
     return self.finish(torch.nn.functional.linear(x, weight, bias))
 
 
 @contextlib.contextmanager
-def unsplit_first_layers():
-    """Every MLP runs ``concat_forward`` inside the block."""
+def unsplit_first_layers(net: torch.nn.Module):
+    """Every MLP of ``net`` runs ``concat_forward`` inside the block, its first layer's weights
+    joined into one matrix before the block, as an unsplit layer holds them."""
+    mlps = [m for m in net.modules() if isinstance(m, MLP)]
+    for m in mlps:
+        m.unsplit = (
+            torch.cat([lin.weight for lin in m.first], 1),
+            next(lin.bias for lin in m.first if lin.bias is not None),
+        )
     split = MLP.forward
     MLP.forward = concat_forward
     try:
         yield
     finally:
         MLP.forward = split
+        for m in mlps:
+            del m.unsplit
 
 
 def flops_rows(
@@ -194,13 +202,13 @@ def flops_rows(
     rows = []
     with torch.inference_mode():
         new = torch.cat(forward())
-        with unsplit_first_layers():
+        with unsplit_first_layers(dyn.model):
             old = torch.cat(forward())
         err = float((new - old).abs().max() / old.abs().max().clamp_min(1e-30))
         for th in threads:
             torch.set_num_threads(th)
             t_new = _best(forward, repeats, min_time)
-            with unsplit_first_layers():
+            with unsplit_first_layers(dyn.model):
                 t_old = _best(forward, repeats, min_time)
             t_new = min(t_new, _best(forward, repeats, min_time))  # both sides of the old one
             rows.append(

@@ -48,6 +48,16 @@ def class_ratio(omegas: list[list[int]], classes: list[list[int]]) -> float:
     return float(p_in / p_out) if p_out > 0 else float("inf")
 
 
+def label_regret(rows: list[dict]) -> tuple[list[str], np.ndarray]:
+    """(query ids, cost(omega*) - cost(1^K) of each) from ``Worker.audit`` rows, each cost the
+    mean over its seeds; a query missing either omega is left out."""
+    mean: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        mean.setdefault((r["query_id"], r["omega"]), []).append(r["final_cost"])
+    ids = sorted({q for q, _ in mean if (q, "star") in mean and (q, "full") in mean})
+    return ids, np.array([np.mean(mean[(q, "star")]) - np.mean(mean[(q, "full")]) for q in ids])
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with stage-2 labels and models")
@@ -98,12 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
         for i in range(0, len(ids), per)
     ]
     outcomes = run_on_workers(cfg, run.uri, "audit", items, args.workers)
-    rows = [r for o in outcomes if o.ok for r in o.result]
-    mean: dict[tuple[str, str], list[float]] = {}
-    for r in rows:
-        mean.setdefault((r["query_id"], r["omega"]), []).append(r["final_cost"])
-    audited = sorted({q for q, _ in mean if (q, "star") in mean and (q, "full") in mean})
-    regret = np.array([np.mean(mean[(q, "star")]) - np.mean(mean[(q, "full")]) for q in audited])
+    audited, regret = label_regret([r for o in outcomes if o.ok for r in o.result])
     eps = cfg.stage2.eps_tol
     ci = bootstrap_ci(regret, np.mean, cfg.eval.bootstrap, cfg.seed)
     classes = [r["query_class"] for r in view]

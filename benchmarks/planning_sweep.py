@@ -87,7 +87,7 @@ def _point(job: tuple[str, str, dict, tuple[int, int, int]]) -> dict:
     """Every query's closed-loop cost at one (dynamics, sampler, grid point)."""
     from qgmg import seeds
     from qgmg.planning.dynamics import OracleDynamics
-    from qgmg.planning.episode import EpisodeSpec, run_episodes
+    from qgmg.planning.episode import EpisodeSpec
 
     kind, name, sampler, point = job
     w, queries = _STATE["worker"], _STATE["queries"]
@@ -103,12 +103,7 @@ def _point(job: tuple[str, str, dict, tuple[int, int, int]]) -> dict:
         for q in queries
     ]
     t0 = time.perf_counter()
-    e_max = w.cfg.ray.lockstep_episodes
-    eps = []
-    for i in range(0, len(specs), e_max):
-        group = specs[i : i + e_max]
-        size = 1 << (len(group) - 1).bit_length()
-        eps += run_episodes(w.world(size), dyn, group, plan)
+    eps = w.lockstep(specs, dyn, plan)
     return {
         "dynamics": kind,
         "sampler": name,
@@ -170,7 +165,7 @@ def plot(points: list[dict], path: str, default: tuple[int, int, int] | None = N
 
 def sweep(args) -> int:
     """The ``--sweep`` mode of ``benchmarks.planning``."""
-    from qgmg.evaluate import bootstrap_ci
+    from qgmg.evaluate import bootstrap_ci, trajectories
     from qgmg.store import Run
 
     run = Run.open(args.run)
@@ -233,7 +228,7 @@ def sweep(args) -> int:
         }
         if best:
             diff = np.asarray(best["costs"]) - np.asarray(white["costs"])
-            groups = np.array([q.rsplit("-", 1)[0] for q in best["query_ids"]])
+            groups = trajectories(best["query_ids"])
             ci = bootstrap_ci(diff, np.mean, cfg.eval.bootstrap, cfg.seed, groups=groups)
             row |= {
                 "new_at_equal_cost": "x".join(map(str, best["point"])),

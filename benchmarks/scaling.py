@@ -60,7 +60,7 @@ def _setup(out: str, n_queries: int, preset: str):
     return cfg, run, ids
 
 
-def _time_stage2(cfg, run, ids, workers: int, group: int) -> dict:
+def _time_stage2(cfg, run, ids, workers: int, group: int) -> tuple[dict, list[float]]:
     import ray
 
     from qgmg import config as C
@@ -113,8 +113,7 @@ def _time_stage2(cfg, run, ids, workers: int, group: int) -> dict:
         "mpc_episodes": int(sum(o.result["n_mpc"] for o in outs)),
         "items": len(items),
         "item_overhead_s": round(max(0.0, workers * wall - work) / len(items), 4),
-        "_per_query_s": per_query,
-    }
+    }, per_query
 
 
 def simulate(
@@ -177,21 +176,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     O.init_ray("local", num_cpus=2, object_store_gib=0.5)
     with tempfile.TemporaryDirectory() as tmp:
         cfg, run, ids = _setup(tmp + "/run", args.queries, args.preset)
-        lines = [_time_stage2(cfg, run, ids, w, args.group) for w in (1, 2)]
-    lines.append(
-        {
-            "bench": "scaling_ratio",
-            "two_over_one": round(lines[1]["queries_per_min"] / lines[0]["queries_per_min"], 3),
-        }
-    )
-    one = lines[0]  # a single worker never idles: its overhead is dispatch and I/O alone
-    per_query = one.pop("_per_query_s")
-    lines[1].pop("_per_query_s")
+        (one, per_query), (two, _) = (_time_stage2(cfg, run, ids, w, args.group) for w in (1, 2))
+    ratio = round(two["queries_per_min"] / one["queries_per_min"], 3)
+    lines = [one, two, {"bench": "scaling_ratio", "two_over_one": ratio}]
     if args.simulate:
         lines.append(
             simulate(
                 per_query,
-                one["item_overhead_s"],
+                one["item_overhead_s"],  # one worker never idles: dispatch and I/O alone
                 args.labels,
                 args.feasible,
                 args.simulate,

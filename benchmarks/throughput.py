@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import require_at_least_one
-from benchmarks.labels import class_ratio
+from benchmarks.labels import class_ratio, label_regret
 from qgmg import config as C
 
 # The local preset's planner before the iCEM-style sampler: white noise, 32 samples, 4 + 2.
@@ -62,7 +62,7 @@ def _label(job: tuple[str, list[str]]) -> dict:
     name, ids = job
     w = _WORKERS[name]
     queries = [records.query_from(w.run.load_query(q)) for q in ids]
-    c0, t0 = time.process_time(), time.perf_counter()
+    c0 = time.process_time()
     priors = [w.prior(q).omega_prior for q in queries]
     c1 = time.process_time()
     labels = w.label(queries, priors)
@@ -71,34 +71,16 @@ def _label(job: tuple[str, list[str]]) -> dict:
         "query_ids": ids,
         "feasible": [bool(lab.feasible) for lab in labels],
         "omega_star": [lab.result.omega_star.tolist() for lab in labels],
-        "prior": [p.tolist() for p in priors],
         "n_mpc": sum(lab.result.n_mpc for lab in labels) * w.cfg.stage2.seeds,
         "stage1_cpu_s": c1 - c0,
         "stage2_cpu_s": time.process_time() - c1,
-        "wall_s": time.perf_counter() - t0,
     }
 
 
-def _audit(job: tuple[str, list[str], dict[str, list[int]], int]) -> list[dict]:
-    """omega* and 1^K of each query, ``seeds`` fresh MPPI seeds each, with the setting's planner."""
-    from qgmg import records, seeds
-    from qgmg.planning.episode import EpisodeSpec
-
-    name, ids, stars, r = job
-    w = _WORKERS[name]
-    full = np.ones(w.tree.n_segments, np.int8)
-    plan = []
-    for q in ids:
-        query = records.query_from(w.run.load_query(q))
-        for which, omega in (("star", np.asarray(stars[q], np.int8)), ("full", full)):
-            for i in range(r):
-                seed = seeds.derive(w.run.seed, "audit-mpc", q, i)
-                plan.append((q, which, EpisodeSpec(query.s1, query.sg, omega, seed)))
-    eps = w.lockstep([sp for *_x, sp in plan])
-    return [
-        {"setting": name, "query_id": q, "omega": which, "final_cost": float(ep.final_cost)}
-        for (q, which, _sp), ep in zip(plan, eps, strict=True)
-    ]
+def _audit(job: tuple[str, dict]) -> list[dict]:
+    """``Worker.audit`` of the setting's labels, with the setting's planner."""
+    name, payload = job
+    return [{**row, "setting": name} for row in _WORKERS[name].audit(payload)]
 
 
 def interleave(a: list, b: list) -> list:
@@ -111,7 +93,7 @@ def interleave(a: list, b: list) -> list:
 
 def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: C.Config, classes):
     """A setting's line: labels, CPU, labels per core-hour, the audit's regret and class ratio."""
-    from qgmg.evaluate import bootstrap_ci
+    from qgmg.evaluate import bootstrap_ci, trajectories
 
     mine = [r for r in labelled if r["setting"] == name]
     feasible = {
@@ -122,14 +104,8 @@ def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: C.Confi
     }
     cpu1 = sum(r["stage1_cpu_s"] for r in mine)
     cpu2 = sum(r["stage2_cpu_s"] for r in mine)
-    costs: dict[tuple[str, str], list[float]] = {}
-    for r in audited:
-        if r["setting"] == name:
-            costs.setdefault((r["query_id"], r["omega"]), []).append(r["final_cost"])
-    qs = sorted(q for q in feasible if (q, "star") in costs and (q, "full") in costs)
-    regret = np.array([np.mean(costs[(q, "star")]) - np.mean(costs[(q, "full")]) for q in qs])
-    groups = np.array([q.rsplit("-", 1)[0] for q in qs])
-    ci = bootstrap_ci(regret, np.mean, cfg.eval.bootstrap, cfg.seed, groups=groups)
+    qs, regret = label_regret([r for r in audited if r["setting"] == name])
+    ci = bootstrap_ci(regret, np.mean, cfg.eval.bootstrap, cfg.seed, groups=trajectories(qs))
     hours = (cpu1 + cpu2) / 3600
     return {
         "bench": "throughput_setting",
@@ -192,7 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
         for i, res in enumerate(ex.map(_label, jobs)):
             labelled.append(res)
             print(f"[throughput] labelled {i + 1}/{len(jobs)} items", file=sys.stderr)
-        audits = []
+        per = max(1, old.ray.lockstep_episodes // (2 * args.seeds))  # queries per item
+        audits = {}
         for name in ("old", "new"):
             stars = {
                 q: s
@@ -202,12 +179,19 @@ def main(argv: list[str] | None = None) -> dict:
                 if ok
             }
             ids = sorted(stars)
-            per = max(1, old.ray.lockstep_episodes // (2 * args.seeds))
-            audits += [(name, ids[i : i + per], stars, args.seeds) for i in range(0, len(ids), per)]
+            parts = [ids[i : i + per] for i in range(0, len(ids), per)]
+            audits[name] = [
+                (
+                    name,
+                    {"query_ids": c, "seeds": args.seeds, "omega_star": {q: stars[q] for q in c}},
+                )
+                for c in parts
+            ]
+        jobs = interleave(audits["old"], audits["new"])
         audited = []
-        for i, rows in enumerate(ex.map(_audit, interleave(*_split(audits)))):
+        for i, rows in enumerate(ex.map(_audit, jobs)):
             audited += rows
-            print(f"[throughput] audited {i + 1}/{len(audits)} items", file=sys.stderr)
+            print(f"[throughput] audited {i + 1}/{len(jobs)} items", file=sys.stderr)
     lines = {
         n: summarise(n, labelled, audited, c, classes) for n, c in (("old", old), ("new", new))
     }
@@ -233,11 +217,6 @@ def main(argv: list[str] | None = None) -> dict:
     }
     emit(out)
     return out
-
-
-def _split(jobs: list[tuple]) -> tuple[list, list]:
-    """The audit items of ``old`` and of ``new``, apart (to interleave them)."""
-    return [j for j in jobs if j[0] == "old"], [j for j in jobs if j[0] == "new"]
 
 
 if __name__ == "__main__":

@@ -52,20 +52,21 @@ class Worker:
             self._worlds[batch] = World(self.tree, self.cfg.sim, batch)
         return self._worlds[batch]
 
-    def lockstep(self, specs: list) -> list:
+    def lockstep(self, specs: list, dynamics: Any = None, plan: Any = None) -> list:
         """Closed-loop episodes of ``specs`` (``EpisodeSpec``), ``ray.lockstep_episodes`` at a
         time side by side, in that order. Worlds come in powers of two (each batch size is
-        compiled once), the envs beyond a group idling."""
+        compiled once), the envs beyond a group idling. ``dynamics`` and ``plan`` (a
+        ``PlanConfig``) default to the run's model and the config's planner."""
         from qgmg.planning.episode import run_episodes
 
+        dynamics = self.dynamics() if dynamics is None else dynamics
+        plan = self.cfg.plan if plan is None else plan
         e_max = self.cfg.ray.lockstep_episodes
         out = []
         for i in range(0, len(specs), e_max):
             group = specs[i : i + e_max]
             size = min(1 << (len(group) - 1).bit_length(), max(e_max, 1))
-            out += run_episodes(
-                self.world(max(size, len(group))), self.dynamics(), group, self.cfg.plan
-            )
+            out += run_episodes(self.world(max(size, len(group))), dynamics, group, plan)
         return out
 
     def _cached(self, name: str, stamp: Any, load):

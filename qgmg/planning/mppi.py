@@ -117,21 +117,30 @@ def _fill_repeat(plan: torch.Tensor, n: int) -> None:
     plan[-n:] = plan[-n - 1]  # the last planned action (shift keeps n < horizon)
 
 
-def colored_weights(horizon: int, beta: float) -> torch.Tensor:
-    """Amplitudes of the rfft frequencies 0..horizon//2 for noise with power ~ 1/f^beta, scaled so
-    that every time step has unit variance (``colored_noise``); beta = 0 is white noise exactly.
-    The zero frequency gets the lowest one's amplitude (1/f^beta is infinite there)."""
-    f = torch.arange(horizon // 2 + 1, dtype=torch.float64)
+def colored_weights(horizon: int, beta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The spectrum of noise with power ~ 1/f^beta along ``horizon`` steps, for
+    ``colored_noise``: the (F, 2) share of each rfft frequency's variance in its real and
+    imaginary parts, and the (F,) amplitudes, scaled so that every step has unit variance;
+    beta = 0 is white noise exactly. The zero frequency gets the lowest one's amplitude
+    (1/f^beta is infinite there). Computed once per planner, not per draw."""
+    n = horizon // 2 + 1
+    f = torch.arange(n, dtype=torch.float64)
     f[0] = 1.0
     amp = f ** (-beta / 2.0)
     # Var(x_t) of an orthonormal inverse rfft with E|X_k|^2 = amp_k^2: (1/H) sum over all H
     # frequencies, the interior ones counted twice (their conjugate mirror), 0 (and H/2) once.
-    power = amp.square()
-    twice = torch.ones_like(power) * 2.0
-    twice[0] = 1.0
+    interior = torch.ones(n, dtype=torch.bool)
+    interior[0] = False
     if horizon % 2 == 0:
-        twice[-1] = 1.0
-    return amp / torch.sqrt((twice * power).sum() / horizon)
+        interior[-1] = False
+    one = torch.ones(n, dtype=torch.float64)
+    twice = torch.where(interior, 2.0 * one, one)
+    amp = amp / torch.sqrt((twice * amp.square()).sum() / horizon)
+    # E|X_k|^2 = 1 before the amplitude: the real and imaginary parts share it, except at 0
+    # (and at H/2 for even H), which are real.
+    half = 0.5**0.5 * one
+    parts = torch.stack([torch.where(interior, half, one), torch.where(interior, half, 0 * one)], 1)
+    return parts, amp
 
 
 def white_noise(gen: torch.Generator, shape: tuple, dtype: torch.dtype, _w) -> torch.Tensor:
@@ -140,22 +149,17 @@ def white_noise(gen: torch.Generator, shape: tuple, dtype: torch.dtype, _w) -> t
 
 
 def colored_noise(
-    gen: torch.Generator, shape: tuple, dtype: torch.dtype, weights: torch.Tensor
+    gen: torch.Generator,
+    shape: tuple,
+    dtype: torch.dtype,
+    spectrum: tuple[torch.Tensor, torch.Tensor],
 ) -> torch.Tensor:
-    """Unit-variance Gaussian noise of ``shape`` (S, H, A), correlated along H with the spectrum
-    ``weights`` (``colored_weights``): each (sample, axis) is an inverse rfft of weighted
-    complex Gaussians."""
+    """Unit-variance Gaussian noise of ``shape`` (S, H, A), correlated along H with ``spectrum``
+    (``colored_weights``): each (sample, axis) is an inverse rfft of weighted complex Gaussians."""
     s, h, a = shape
-    z = torch.randn((s, a, weights.numel(), 2), generator=gen, dtype=torch.float64)
-    # E|X_k|^2 = 1 per frequency: real and imaginary parts share it, except at 0 (and at H/2 for
-    # even H), which are real.
-    real = torch.ones(weights.numel(), dtype=torch.float64)
-    real[1:] = 0.5**0.5
-    imag = real.clone()
-    imag[0] = 0.0
-    if h % 2 == 0:
-        real[-1], imag[-1] = 1.0, 0.0
-    spec = torch.complex(z[..., 0] * real, z[..., 1] * imag) * weights
+    parts, amp = spectrum
+    z = torch.randn((s, a, len(amp), 2), generator=gen, dtype=torch.float64) * parts
+    spec = torch.complex(z[..., 0], z[..., 1]) * amp
     x = torch.fft.irfft(spec, n=h, dim=-1, norm="ortho")  # (S, A, H)
     return x.transpose(1, 2).to(dtype).contiguous()
 
@@ -209,7 +213,9 @@ class MPPI:
         self._gen = torch.Generator().manual_seed(int(seed))
         # White MPPI draws exactly what it always drew (torch.randn of the whole batch).
         self._noise = colored_noise if options.noise_beta > 0 else white_noise
-        self._spectrum = colored_weights(options.horizon, options.noise_beta)
+        self._spectrum = (
+            colored_weights(options.horizon, options.noise_beta) if options.noise_beta > 0 else None
+        )
         self._decay = float(options.noise_decay)
         self._n_elites = int(options.elites)
         self._elites_of = best_samples if options.elites else no_samples
