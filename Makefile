@@ -29,10 +29,11 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-# Two test processes, one per core of a laptop-sized machine: much of the suite waits on Ray,
-# subprocesses and servers. One process per test file, so module fixtures are built once; the
-# longest files start first (tests/conftest.py orders them), in that order.
-TEST_WORKERS ?= 2
+# Three test processes on a 2-core machine: the longest files mostly wait on Ray clusters,
+# subprocesses and servers, so a third process fills the cores they leave idle (on a 2-core
+# Zen 2: 812 s with two, 711 s with three). One process per test file, so module fixtures are
+# built once; the longest files start first (tests/conftest.py orders them), in that order.
+TEST_WORKERS ?= 3
 test: lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from qgmg import config as C
 from qgmg import orchestrate as O
+from qgmg.card import CARD_FILE, write_card
 from qgmg.errors import QgmgError
 from qgmg.evaluate import METHODS
 from qgmg.records import episode_id
@@ -305,7 +306,16 @@ def stage_interactions(ctx: Context) -> dict:
         # collision-free capsule start was found).
         "dropped_this_run": _count(o.result["reasons"] for o in outcomes if o.ok),
     }
+    _write_stats(ctx)
     return _finish(ctx, "interactions", summary, planned=len(items), failed=failed)
+
+
+def _write_stats(ctx: Context) -> None:
+    """(Re)write the run's ``stats.json`` (``qgmg.data.stats``: exact statistics of what it
+    holds), after the interactions and again when the labels land."""
+    from qgmg.data.stats import write_stats
+
+    write_stats(ctx.run)
 
 
 def _count(counts) -> dict[str, int]:
@@ -443,6 +453,7 @@ def stage_stage2(ctx: Context) -> dict:
         "mean_full_segments": float(np.mean([sum(o) for o in stars])) if stars else 0.0,
         "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if t2.num_rows else 0,
     }
+    _write_stats(ctx)
     return _finish(ctx, "stage2", summary, planned=len(prior), failed=failed, committed=t2.num_rows)
 
 
@@ -623,7 +634,21 @@ def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = F
             summary = STAGE_FUNCS[stage](ctx)
             timings[stage] = round(time.perf_counter() - t0, 2)
             ctx.log(f"[{stage}] done in {timings[stage]:.1f} s: {summary}")
+            _note_time(ctx, stage, timings[stage])
+            write_card(ctx.run)  # the dataset card says what the run holds after each stage
+        if not ctx.run.exists(CARD_FILE):  # a run from before the card, every stage skipped
+            write_card(ctx.run)
     return {"stages": ctx.summaries, "stages_s": timings}
+
+
+def _note_time(ctx: Context, stage: str, wall_s: float) -> None:
+    """Add how long ``stage`` took and the CPUs Ray had to its marker (for the dataset card);
+    neither is part of what a rerun compares."""
+    import ray
+
+    name = f"stages/{stage}.json"
+    cores = ray.cluster_resources().get("CPU") if ray.is_initialized() else None
+    ctx.run.write_json(name, {**ctx.run.read_json(name), "wall_s": wall_s, "cores": cores})
 
 
 # --------------------------------------------------------------------------------------------

@@ -106,6 +106,23 @@ def query_from(record: dict[str, Any]) -> Query:
     )
 
 
+def interactions_row(
+    shard_id: str, n_trajectories: int, steps: int, dropped: int, seed: int, wall_s: float
+) -> dict[str, Any]:
+    """The interactions table's row of one array shard. ``path`` names the shard, not one write
+    of it: a write's folder carries a random commit id, and a healed shard must keep the table's
+    content (its digest, and so the identity of every stage built on it)."""
+    return {
+        "shard_id": shard_id,
+        "rows": int(n_trajectories * steps),
+        "path": f"interactions/{shard_id}",
+        "dropped_unstable": int(dropped),
+        "n_trajectories": int(n_trajectories),
+        "seed": int(seed),
+        "wall_s": float(wall_s),
+    }
+
+
 def stage1_row(query_id: str, res: Stage1Result) -> dict[str, Any]:
     """One ``stage1`` row."""
     return {
@@ -161,7 +178,24 @@ def episode_arrays(episodes: list[EpisodeResult]) -> dict[str, np.ndarray]:
         pos[i, : m + 1], ee[i, : m + 1], acts[i, :m] = e.positions, e.ee_path, e.actions
         cost[i, : m + 1] = e.cost_per_step
     length = np.array([len(e.actions) for e in episodes], np.int32)
-    return {"pos": pos, "ee_pos": ee, "actions": acts, "length": length, "cost": cost}
+    out = {"pos": pos, "ee_pos": ee, "actions": acts, "length": length, "cost": cost}
+    if all(e.plans is not None for e in episodes):  # what a viewer draws: the plan per replan
+        out.update(_plan_arrays(episodes))
+    return out
+
+
+def _plan_arrays(episodes: list[EpisodeResult]) -> dict[str, np.ndarray]:
+    """The optional plan arrays of a ``trajectories`` shard (padded to the most replans)."""
+    r = max(len(e.plans) for e in episodes)
+    n, h, k = len(episodes), episodes[0].plans.shape[1], episodes[0].omegas.shape[1]
+    plans = np.zeros((n, r, h, 3), np.float32)
+    steps = np.zeros((n, r), np.int32)
+    omega = np.zeros((n, r, k), np.int8)
+    for i, e in enumerate(episodes):
+        m = len(e.plans)
+        plans[i, :m], steps[i, :m], omega[i, :m] = e.plans, e.plan_steps, e.omegas
+    n_plans = np.array([len(e.plans) for e in episodes], np.int32)
+    return {"n_plans": n_plans, "plan_step": steps, "plans": plans, "plan_omega": omega}
 
 
 def eval_row(

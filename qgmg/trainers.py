@@ -47,18 +47,18 @@ def summary(res: TrainResult, device: str, **inputs: int | float) -> dict[str, A
 
 def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
     """Train the GNN dynamics model on every committed interaction shard of ``run``."""
+    from qgmg.data import InteractionDataset
     from qgmg.models.train_dynamics import train_dynamics as train
     from qgmg.sim.tree import make_tree
 
     shard_ids = sorted(run.committed("interactions"))
     if not shard_ids:
         raise QgmgError(f"{run.uri}: no interaction shards; run the interactions stage first")
-
-    def shards():
-        return (run.read_arrays("interactions", sid) for sid in shard_ids)
-
+    # The users' dataset, read a shard at a time (its batches draw from every trajectory at
+    # random, so the trainer keeps the samples in memory: InteractionSet).
+    data = InteractionDataset(run, shards=shard_ids, cache_shards=1)
     with run.local_dir("models/dynamics") as out:  # the run's folder, or a copy synced back
-        res = train(shards, make_tree(cfg.tree), cfg, out, device=device, progress=True)
+        res = train(data.shard_arrays, make_tree(cfg.tree), cfg, out, device=device, progress=True)
     return summary(res, device, shards=len(shard_ids))
 
 
@@ -78,28 +78,19 @@ def query_clouds(run: Run, rows: list[dict]) -> tuple[np.ndarray, ...]:
 
 
 def generator_data(run: Run):
-    """The generator's training examples: the training view's s1 and sG particle and effector
-    positions and their omega*, in the view's row order, with each query's class (``labels``)
-    and push trajectory (``groups``: the validation split holds out whole trajectories)."""
+    """The generator's training examples: the labels (``qgmg.data.LabelDataset``, the training
+    view's rows in its order): s1 and sG particle and effector positions and their omega*, with
+    each query's class (``labels``) and push trajectory (``groups``: the validation split holds
+    out whole trajectories)."""
+    from qgmg.data import LabelDataset
     from qgmg.models.train_generator import GeneratorData
 
-    view = run.training_view()
-    if view.num_rows == 0:
+    if run.rows("stage2") == 0:
         raise QgmgError(f"{run.uri}: no stage-2 rows; run stages 1 and 2 first")
-    columns = ["array_shard", "array_index", "query_class_label", "trajectory_id", "omega_star"]
-    rows = view.select(columns).to_pylist()
-    s1, sg, ee1, eeg = query_clouds(run, rows)
-    labels = [r["query_class_label"] for r in rows]
-    codes = {lab: i for i, lab in enumerate(sorted(set(labels)))}
-    return GeneratorData(
-        s1=s1,
-        sg=sg,
-        ee1=ee1,
-        eeg=eeg,
-        omega_star=np.asarray([r["omega_star"] for r in rows], np.int8),
-        labels=np.asarray([codes[lab] for lab in labels], np.int64),
-        groups=np.asarray([r["trajectory_id"] for r in rows], np.int64),
-    )
+    data = GeneratorData.from_labels(LabelDataset(run, cache_shards=4))
+    if len(data) == 0:
+        raise QgmgError(f"{run.uri}: no feasible stage-2 rows (labels) to train on")
+    return data
 
 
 def train_generator(

@@ -154,16 +154,9 @@ class Worker:
         no_start = int(arrays.pop("n_no_start"))
         dropped = int(arrays.pop("n_unstable")) + no_start
         n_traj, steps = arrays["actions"].shape[:2]
-        rec = self.run.write_arrays("interactions", sid, arrays)
-        row = {
-            "shard_id": sid,
-            "rows": int(n_traj * steps),
-            "path": rec.path,
-            "dropped_unstable": dropped,
-            "n_trajectories": int(n_traj),
-            "seed": seeds.derive(self.run.seed, "interactions", sid),
-            "wall_s": time.perf_counter() - t0,
-        }
+        self.run.write_arrays("interactions", sid, arrays)
+        seed = seeds.derive(self.run.seed, "interactions", sid)
+        row = records.interactions_row(sid, n_traj, steps, dropped, seed, time.perf_counter() - t0)
         self.run.write_rows("interactions", sid, [row])
         why = {**reasons, **({"no_start": no_start} if no_start else {})}
         return {"shard_id": sid, "rows": row["rows"], "dropped": dropped, "reasons": why}

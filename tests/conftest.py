@@ -76,9 +76,9 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
-# The longest test files (seconds alone on a 2-core machine), in the order `make test`'s two
-# worker processes take them: the two Ray-cluster files (multinode, jobs) then run one after
-# the other on one worker while the other works through the pipeline file.
+# The longest test files (seconds alone on a 2-core machine), in the order `make test`'s
+# worker processes take them: the Ray-cluster and pipeline files start at once, one a worker,
+# and the others work through the rest beside them.
 _LONG_FILES = (
     "test_multinode.py",  # ~150: a two-node cluster and S3, a node killed, a rerun
     "test_pipeline.py",  # ~330: a whole tiny run, then reruns and a killed driver

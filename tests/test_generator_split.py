@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import zlib
+from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
 import torch
 
@@ -23,6 +22,7 @@ from qgmg.models.train_generator import (
 )
 from qgmg.models.train_generator import train_generator as train_arrays
 from qgmg.sim.tree import make_tree
+from qgmg.store import Run
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -179,45 +179,49 @@ def test_label_fractions_are_nested_seeded_whole_trajectories():
 # ---- the trainer API over a run ------------------------------------------------------------
 
 
-class _Run:
-    """The two things ``trainers.generator_data`` reads from a run (its training view, the query
-    arrays), and the run's ``models/generator`` folder under ``root``."""
-
-    uri = "fake://run"
-
-    def __init__(self, data: GeneratorData, root) -> None:
-        self.data, self.root = data, root
-        n = len(data)
-        self.view = pa.table(
+def _stored(data: GeneratorData, folder, cfg: C.Config) -> Run:
+    """A run holding ``data`` as what ``trainers.generator_data`` reads (it reads a run through
+    ``qgmg.data.LabelDataset``): one queries shard, in order, and a feasible stage-2 row each
+    (the other state arrays zero); ``run.data`` keeps what it was built from."""
+    run = Run.create(str(folder / "run"), C.to_dict(cfg), seed=cfg.seed)
+    n, p = data.s1.shape[:2]
+    h = cfg.sim.velocity_history
+    arrays = {"s1_pos": data.s1, "sg_pos": data.sg, "s1_ee_pos": data.ee1, "sg_ee_pos": data.eeg}
+    for pre in ("s1", "sg"):
+        arrays[f"{pre}_vel"] = np.zeros((n, p, 3), np.float32)
+        arrays[f"{pre}_ee_hist"] = np.zeros((n, h, 3), np.float32)
+        arrays[f"{pre}_vel_hist"] = np.zeros((n, p, h, 3), np.float32)
+    arrays["actions"], arrays["action_len"] = np.zeros((n, 1, 3), np.float32), np.ones(n, np.int32)
+    run.write_arrays("queries", "a0", arrays)
+    rows, labels = [], []
+    for i in range(n):
+        qid, c = f"train-{i}-1", int(data.labels[i])
+        rows.append(
             {
-                "array_shard": ["a0" if i % 2 else "a1" for i in range(n)],
-                "array_index": list(range(n)),
-                "query_class_label": [f"class-{c}" for c in data.labels],
-                "trajectory_id": pa.array(data.groups, pa.int64()),
-                "omega_star": [row.tolist() for row in data.omega_star],
+                **{"query_id": qid, "run_seed": cfg.seed, "tree_id": 0, "t_window": 1},
+                **{"trajectory_id": int(data.groups[i]), "query_class": [c], "target": 0},
+                **{"query_class_label": f"class-{c}", "moved_fraction": 0.0, "split": "train"},
+                **{"max_displacement": 0.0, "array_shard": "a0", "array_index": i},
             }
         )
-
-    def training_view(self) -> pa.Table:
-        return self.view
-
-    def read_arrays(self, kind: str, shard: str, names: list[str]) -> dict[str, np.ndarray]:
-        assert kind == "queries"
-        d = self.data
-        every = {"s1_pos": d.s1, "sg_pos": d.sg, "s1_ee_pos": d.ee1, "sg_ee_pos": d.eeg}
-        return {k: every[k] for k in names}
-
-    @contextlib.contextmanager
-    def local_dir(self, name: str):
-        path = self.root / name
-        path.mkdir(parents=True, exist_ok=True)
-        yield path
+        labels.append(
+            {
+                **{"query_id": qid, "omega_star": data.omega_star[i].tolist(), "c_star": 0.0},
+                **{"history": [], "feasible": True, "reason": None, "seeds": 1, "n_mpc": 1},
+                **{"prior_cost": 0.0, "nothing_cost": 0.0, "stop_reason": "grace"},
+                **{"wall_s": 0.0, "traj_shard": None, "traj_index": None},
+            }
+        )
+    run.write_rows("queries", "a0", rows)
+    run.write_rows("stage2", "s0", labels)
+    run.data = data
+    return run
 
 
 @pytest.fixture(scope="module")
-def run(tree, tmp_path_factory):
+def run(cfg, tree, tmp_path_factory):
     data = _data(tree, _trajectories(16, seed=9), seed=10)
-    return _Run(data, tmp_path_factory.mktemp("run"))
+    return _stored(data, tmp_path_factory.mktemp("run"), cfg)
 
 
 @pytest.fixture(scope="module")
@@ -237,7 +241,7 @@ def test_generator_data_reads_each_querys_trajectory(run):
 
 
 def test_the_default_seed_is_the_configs_and_the_pipelines_model(cfg, run, pipeline, tmp_path):
-    own = run.root / "models/generator"
+    own = Path(run.root) / "models/generator"
     assert (own / "best.pt").exists()
     n = len(run.data)
     assert pipeline["seed"] == cfg.seed and pipeline["fraction"] == 1.0

@@ -29,11 +29,13 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("planning", ("qgmg.planning", "qgmg.queries")),  # a planning query is planning's input
     ("optimize", ("qgmg.optimize",)),
     ("data", ("qgmg.interactions", "qgmg.records")),  # what the workers compute and store
+    ("datasets", ("qgmg.data",)),  # the torch datasets and statistics over a stored run
     ("trainers", ("qgmg.trainers",)),
-    ("evaluate", ("qgmg.evaluate",)),
+    ("evaluate", ("qgmg.evaluate", "qgmg.viewer")),  # the viewer draws evaluation episodes
     ("workers", ("qgmg.workers",)),
-    ("pipeline", ("qgmg.pipeline",)),
-    ("entry", ("qgmg.commands", "qgmg.cli")),
+    ("pipeline", ("qgmg.pipeline", "qgmg.card")),  # the card names the pipeline's stages
+    # ``qgmg info`` renders the card and ``qgmg view`` the viewer: store.commands is an entry.
+    ("entry", ("qgmg.commands", "qgmg.cli", "qgmg.store.commands")),
 ]
 
 

@@ -23,7 +23,7 @@ from qgmg.store.schema import SchemaError, parse_type, schema_dir, types_match
 from qgmg.store.where import WhereError, parse_where
 
 SCHEMA = load_schema()
-FREE_DIMS = {"N": 3, "P": 7, "T": 4, "M": 5}
+FREE_DIMS = {"N": 3, "P": 7, "T": 4, "M": 5, "R": 2, "L": 3}
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,6 +22,25 @@ LAYOUT_VERSION = 1
 KEYS = ("particles", "pos", "vel_hist0", "ee_pos", "ee_hist0", "actions", "omega")
 
 
+def split_rng(seed: int) -> np.random.Generator:
+    """The dynamics trainer's generator: its first draw is the trajectory split."""
+    return np.random.default_rng([seed, 7])
+
+
+def trajectory_split(
+    n: int, val_frac: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The dynamics trainer's split of ``n`` trajectories (in shard order) into sorted
+    (train, validation) indices, drawn from ``split_rng(seed)``: round(val_frac * n) held out,
+    at least one of each when ``val_frac`` > 0 and n >= 2. ``qgmg.data.InteractionDataset``
+    splits the same way."""
+    order = rng.permutation(n)
+    n_val = int(round(val_frac * n))
+    if val_frac > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
 def check_shard(arrays: dict[str, np.ndarray]) -> tuple[int, int]:
     """Validate a shard's keys and shapes; returns (trajectories N, steps T)."""
     missing = [k for k in KEYS if k not in arrays]

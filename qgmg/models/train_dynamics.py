@@ -30,7 +30,7 @@ from qgmg.models.dynamics import (
     save_dynamics,
     step,
 )
-from qgmg.models.interaction_data import InteractionSet
+from qgmg.models.interaction_data import InteractionSet, split_rng, trajectory_split
 from qgmg.models.training import LoopSpec, TrainResult, fit, resolve_device
 
 # Config keys a resume may change: how long to train, and how inference and the physics run.
@@ -105,13 +105,8 @@ class DynamicsTask:
         b = self.builder
         self.geometry = (b.axis, b.half_length, b.contact_radius)
         n, t = data.n_trajectories, data.steps
-        rng = np.random.default_rng([cfg.seed, 7])
-        order = rng.permutation(n)
-        n_val = int(round(cfg.train.val_frac * n))
-        if cfg.train.val_frac > 0 and n >= 2:
-            n_val = min(max(n_val, 1), n - 1)
-        self.val_traj = np.sort(order[:n_val])
-        self.train_traj = np.sort(order[n_val:])
+        rng = split_rng(cfg.seed)  # the split first, then the validation subset
+        self.train_traj, self.val_traj = trajectory_split(n, cfg.train.val_frac, rng)
         grid = np.stack(np.meshgrid(self.train_traj, np.arange(t), indexing="ij"), -1)
         self.train_samples = grid.reshape(-1, 2)
         vgrid = np.stack(np.meshgrid(self.val_traj, np.arange(t), indexing="ij"), -1)

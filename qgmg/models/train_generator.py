@@ -100,6 +100,34 @@ class GeneratorData:
     def __len__(self) -> int:
         return int(np.asarray(self.s1).shape[0])
 
+    @classmethod
+    def from_labels(cls, labels: Any) -> GeneratorData:
+        """The examples of a ``qgmg.data.LabelDataset``, in its order: positions and ω* from its
+        items, the query class (coded in sorted order) and trajectory id from its table."""
+        names = ("s1_pos", "sg_pos", "s1_ee_pos", "sg_ee_pos", "omega_star")
+        cols: dict[str, list[np.ndarray]] = {n: [] for n in names}
+        for i in range(len(labels)):
+            item = labels[i]
+            for n in names:
+                cols[n].append(item[n].numpy())
+        table = labels.table
+        classes = table.column("query_class_label").to_pylist()
+        codes = {lab: i for i, lab in enumerate(sorted(set(classes)))}
+        k = labels.k
+
+        def stack(n: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+            return np.stack(cols[n]).astype(dtype) if cols[n] else np.zeros(shape, dtype)
+
+        return cls(
+            s1=stack("s1_pos", (0, 0, 3), np.float32),
+            sg=stack("sg_pos", (0, 0, 3), np.float32),
+            ee1=stack("s1_ee_pos", (0, 3), np.float32),
+            eeg=stack("sg_ee_pos", (0, 3), np.float32),
+            omega_star=stack("omega_star", (0, k), np.int8),
+            labels=np.asarray([codes[c] for c in classes], np.int64),
+            groups=np.asarray(table.column("trajectory_id").to_pylist(), np.int64),
+        )
+
     def fingerprint(self) -> int:
         """A CRC of ω* and the shapes, and of the trajectory ids where there are some: a resume
         must see the same examples, cut from the same trajectories (its stored split holds out

@@ -46,6 +46,10 @@ class EpisodeResult:
     wall_s: float  # the whole call, execution and the reference included (shared: / batch)
     unstable: bool  # the executing world went unstable (the episode stops there)
     batch: int = 1  # episodes run together in lockstep (planning_s is measured alone at 1)
+    # The MPPI plan made at each replan, (n_replans, horizon, 3) end-effector displacements, and
+    # the executed step each was made at (n_replans,): what a viewer draws as the planned path.
+    plans: np.ndarray | None = None
+    plan_steps: np.ndarray | None = None
 
     @property
     def relative_cost(self) -> float:
@@ -185,6 +189,8 @@ def run_episodes(
     costs = [[task_cost(state.pos[e], goals[e], moved[e])] for e in range(e_all)]
     actions: list[list[np.ndarray]] = [[] for _ in range(e_all)]
     used: list[list[np.ndarray]] = [[] for _ in range(e_all)]
+    planned: list[list[np.ndarray]] = [[] for _ in range(e_all)]
+    plan_steps: list[list[int]] = [[] for _ in range(e_all)]
     planning_s = np.zeros(e_all)
     generator_s = np.zeros(e_all)
     active = list(range(e_all))
@@ -215,6 +221,9 @@ def run_episodes(
             plans[e] = mppis[e].plan.numpy()
             planning_s[e] += shared
             used[e].append(np.asarray(omegas[e]).copy())
+            # Kept outside the timed region: a copy for the record, not part of planning.
+            planned[e].append(np.array(plans[e], dtype=np.float32, copy=True))
+            plan_steps[e].append(t)
 
         n = min(plan_cfg.replan_every, plan_cfg.episode_steps - t)
         for j in range(n):
@@ -253,6 +262,8 @@ def run_episodes(
             wall_s=wall / e_all,
             unstable=bool(unstable[e]),
             batch=e_all,
+            plans=np.stack(planned[e]),
+            plan_steps=np.asarray(plan_steps[e], dtype=np.int32),
         )
         for e in range(e_all)
     ]

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 from typing import Any
 
 from qgmg.errors import UsageError
-from qgmg.store.errors import StoreError
 
 DEFAULT_LIMIT = 50  # rows printed by `qgmg query` unless --limit says otherwise
 
@@ -16,6 +16,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("info", help="what a run holds: rows per table, schema, config, sizes")
     p.add_argument("run", help="run directory or URI")
     p.add_argument("--verify", action="store_true", help="also recompute every shard checksum")
+    p.add_argument("--json", action="store_true", help="print the dataset card's facts as JSON")
     p.add_argument(
         "--repair",
         action="store_true",
@@ -43,16 +44,42 @@ def register(sub: Any) -> None:
     q.add_argument("--limit", type=int, default=DEFAULT_LIMIT, help="rows to print (0 = all)")
     q.set_defaults(func=query_command)
 
+    v = sub.add_parser(
+        "view",
+        help="a Rerun recording (.rrd) and/or GIF of a stored query or evaluation episode",
+        description=(
+            "Draw a stored evaluation episode (--method M: the executed states, the capsule, the "
+            "goal and the MPPI plan at each replan) or, without --method, a stored query (its "
+            "actions replayed from s1 in the simulator). Open the .rrd with `rerun FILE.rrd`."
+        ),
+    )
+    v.add_argument("run", help="run directory or URI")
+    v.add_argument("query_id", help="the query, e.g. test-3-17")
+    v.add_argument("--method", default=None, help="the evaluation episode of this method")
+    v.add_argument("--out", default=None, help="recording to write (default: <episode>.rrd)")
+    v.add_argument("--gif", default=None, help="also (or with --out omitted: only) write a GIF")
+    v.add_argument(
+        "--threads", type=int, default=None, help="CPU threads to replay a query (sim.threads)"
+    )
+    v.set_defaults(func=view_command)
+
 
 def info_command(args: argparse.Namespace) -> int:
     """Print a run's summary; with --verify exit 1 if any shard fails its checksum."""
     from qgmg.store.run import Run
 
+    if args.repair and not args.verify:
+        raise UsageError("--repair needs --verify")
+    if args.json and args.verify:
+        raise UsageError("--json prints the card's facts; run --verify on its own")
     run = Run.open(args.run)
     if not args.verify:
-        if args.repair:
-            raise UsageError("--repair needs --verify")
-        print(info_text(run))
+        if args.json:
+            from qgmg import card
+
+            print(json.dumps(card.gather(run), indent=2, sort_keys=True))
+        else:
+            print(info_text(run))
         return 0
     # Verify first: the summary then leaves out (and so never reads) the tables it found bad.
     report = run.verify(repair=args.repair)
@@ -70,95 +97,11 @@ def info_command(args: argparse.Namespace) -> int:
 
 
 def info_text(run: Any, skip: set[str] = frozenset()) -> str:
-    """The text of ``qgmg info`` for an open run (``skip``: tables not to read for counts)."""
-    meta = run.meta
-    git = meta.get("git") or {}
-    commit = git.get("commit", "unknown")[:12] + (" (dirty)" if git.get("dirty") else "")
-    versions = ", ".join(f"{k} {v}" for k, v in sorted(meta.get("versions", {}).items()))
-    dims = ", ".join(f"{d.name}={run.dims[d.name]} ({d.config_key})" for d in run.schema.dims)
-    lines = [
-        f"run       {run.uri}",
-        f"schema    v{meta['schema_version']} ({meta.get('schema_digest', '?')[:19]})",
-        f"created   {meta.get('created', '?')}  git {commit}",
-        f"config    preset={run.config.get('preset', '?')}  seed={run.seed}  {dims}",
-        f"sections  {', '.join(k for k, v in run.config.items() if isinstance(v, dict))}",
-        f"versions  {versions}",
-        f"disk      {_size(run.disk_usage())}",
-        "",
-    ]
-    unreadable: list[str] = []
+    """The text of ``qgmg info`` for an open run (``skip``: tables not to read for counts):
+    the dataset card's facts (``qgmg.card``), which ``RUN/README.md`` also renders."""
+    from qgmg import card
 
-    def line(name: str, kind: str) -> tuple:
-        try:
-            shards = run.shards(name, kind)
-        except StoreError as e:  # a corrupt record: say so, and show the rest
-            unreadable.append(str(e))
-            return (name, "?", "?", "?")
-        return (name, len(shards), sum(s.rows for s in shards), _size(sum(s.bytes for s in shards)))
-
-    rows = [("table", "shards", "rows", "bytes")]
-    rows += [line(name, "table") for name in run.tables()]
-    rows.append(("", "", "", ""))
-    rows.append(("array group", "shards", "samples", "bytes"))
-    rows += [line(name, "arrays") for name in run.groups()]
-    widths = [max(len(str(r[i])) for r in rows) for i in range(4)]
-    for r in rows:
-        cells = [str(r[0]).ljust(widths[0])] + [
-            str(c).rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)
-        ]
-        lines.append("  ".join(cells).rstrip())
-    lines += [f"unreadable: {msg}" for msg in unreadable]
-    flags, kinds = _column_counts(run, skip) if not unreadable else ([], [])
-    if flags or kinds:
-        lines.append("")
-    if flags:
-        lines.append("flags     " + "; ".join(flags))
-    lines += kinds
-    return "\n".join(lines)
-
-
-def _enumerated(spec: Any) -> dict[str, tuple]:
-    """The columns of a table spec whose values come from a declared list, with that list."""
-    return {
-        c.name: chk.allowed
-        for c in spec.columns
-        for chk in c.checks
-        if chk.allowed and chk.path == () and c.type_text == "string"
-    }
-
-
-def _column_counts(run: Any, skip: set[str]) -> tuple[list[str], list[str]]:
-    """Counts of every boolean and every enumerated column with rows, one read per table:
-    ``table.column: N true / M false`` (e.g. stage 2's ``feasible``: how many queries are
-    labels; the evaluation's ``planned_alone``), and a line per enumerated column in the order
-    the schema lists its values, those that occur (``stage2 stop reasons: grace 87, ...``,
-    ``queries splits: train 196, test 100``)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    flags, kinds = [], []
-    for name in run.tables():
-        spec = run.schema.table(name)
-        bools = [c.name for c in spec.columns if pa.types.is_boolean(c.arrow_type)]
-        enums = _enumerated(spec)
-        if not (bools or enums) or not run.rows(name):
-            continue
-        if name in skip:
-            flags.append(f"{name}: not counted (a bad shard)")
-            continue
-        try:
-            table = run.read_table(name, columns=bools + list(enums))
-        except StoreError as e:  # a bad shard: verify names it; the counts are left out
-            flags.append(f"{name}: not counted ({e})")
-            continue
-        for c in bools:
-            true = int(pc.sum(table.column(c)).as_py() or 0)
-            flags.append(f"{name}.{c}: {true} true / {table.num_rows - true} false")
-        for c, allowed in enums.items():
-            counts = {v["values"]: v["counts"] for v in pc.value_counts(table[c]).to_pylist()}
-            listed = ", ".join(f"{v} {counts[v]}" for v in allowed if v in counts)
-            kinds.append(f"{name} {c.replace('_', ' ')}s: {listed}")
-    return flags, kinds
+    return card.text(card.gather(run, skip))
 
 
 def query_command(args: argparse.Namespace) -> int:
@@ -213,9 +156,25 @@ def sql_query(run: Any, sql: str):
         con.close()
 
 
-def _size(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} TiB"
+def view_command(args: argparse.Namespace) -> int:
+    """Write the recording (and GIF) of one stored query or evaluation episode."""
+    from qgmg import config as C
+    from qgmg.store.run import Run
+    from qgmg.viewer import episode_name, view
+
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    for flag, path, ext in (("--out", args.out, ".rrd"), ("--gif", args.gif, ".gif")):
+        if path is not None and not path.endswith(ext):
+            raise UsageError(f"{flag} {path!r}: expected a file name ending in {ext}")
+    run = Run.open(args.run)
+    out = args.out
+    if out is None and args.gif is None:
+        out = episode_name(args.query_id, args.method) + ".rrd"
+    threads = args.threads or C.section("sim", run.config.get("sim", {})).threads
+    written = view(run, args.query_id, args.method, out=out, gif=args.gif, threads=threads)
+    for kind, path in written.items():
+        print(f"wrote {kind}: {path}")
+    if "rrd" in written:
+        print(f"open it with: rerun {written['rrd']}")
+    return 0

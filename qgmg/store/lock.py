@@ -36,6 +36,10 @@ class RunLockedError(StoreError):
     """Another driver holds the run; the message names it."""
 
 
+class LockLostError(StoreError):
+    """This driver's lock was taken over (it stalled past the stale time): it must stop writing."""
+
+
 @dataclass
 class _Held:
     """A lock this process holds: how many times, and what releases it."""
@@ -43,6 +47,21 @@ class _Held:
     count: int
     release: Any
     holder: dict[str, Any] = field(default_factory=dict)
+    # On S3: raises LockLostError if the lock is no longer this driver's (None elsewhere: a
+    # kernel lock cannot be taken from a live holder, however long it stalls).
+    confirm: Any = None
+
+
+def ensure_held(root: str) -> None:
+    """LockLostError if this process held the lock of the run at ``root`` and lost it since; a
+    no-op if it holds none (a worker writes under its driver's lock) or holds it still.
+
+    A driver stopped (SIGSTOP, a frozen VM, a long GC pause) past the lock's stale time may have
+    been replaced by another driver; the first write after it resumes finds that out here, before
+    it writes, instead of a heartbeat later."""
+    held = _HELD.get(sfs.join(root, LOCK_FILE))
+    if held is not None and held.confirm is not None:
+        held.confirm()
 
 
 _HELD: dict[str, _Held] = {}
@@ -99,6 +118,7 @@ class RunLock:
         self.path = sfs.join(root, LOCK_FILE)
         self.heartbeat_s, self.stale_s = heartbeat_s, stale_s
         self.took_over: dict[str, Any] | None = None  # the gone holder this lock replaced
+        self._confirm: Any = None  # on S3: raises LockLostError once the lock is another's
 
     def __enter__(self) -> RunLock:
         self.acquire()
@@ -121,13 +141,15 @@ class RunLock:
             if held is not None:
                 held.count += 1
                 return
+            self._confirm = None
             if sfs.is_local(self.fs):
                 release, holder = self._acquire_local()
             elif self.objects is not None:
                 release, holder = self._acquire_conditional()
             else:
                 release, holder = self._acquire_object()
-            _HELD[self.path] = _Held(1, self._with_hook(release), holder)
+            confirm = self._confirm
+            _HELD[self.path] = _Held(1, self._with_hook(release, confirm), holder, confirm)
 
     def release(self) -> None:
         """Let go of one hold; the last one frees the lock."""
@@ -140,13 +162,18 @@ class RunLock:
                 del _HELD[self.path]
                 held.release()
 
-    def _with_hook(self, release):
+    def _with_hook(self, release, confirm=None):
         hook = self.on_release
         if hook is None:
             return release
 
         def run_hook_then_release() -> None:
             try:
+                if confirm is not None:
+                    try:
+                        confirm()
+                    except LockLostError:
+                        return  # the hook writes: not over a successor's run
                 hook()
             finally:
                 release()
@@ -215,19 +242,45 @@ class RunLock:
                 etag = objects.replace(self.path, body(), got[1])  # only over what we judged
                 if etag is None:
                     raise RunLockedError(f"{self.uri}: another driver took the run's lock first")
-        state = {"etag": etag}
+        # The ETag of our last write, when it was confirmed (monotonic clock: it runs on while
+        # the process is stopped), and who took the lock over once a beat found it gone.
+        state: dict[str, Any] = {"etag": etag, "confirmed": time.monotonic(), "lost": None}
         stop = threading.Event()
+        beating = threading.Lock()  # one rewrite at a time: a beat or a writer's confirmation
+
+        def renew() -> None:
+            """Rewrite the lock over our last ETag; marks it lost if another driver's it is."""
+            with beating:
+                if state["lost"] is not None:
+                    return
+                me["heartbeat"] = time.time()
+                new = objects.replace(self.path, body(), state["etag"])
+                if new is None:
+                    got = objects.get(self.path)
+                    state["lost"] = _parse(got[0]) if got is not None else {}
+                    return
+                state["etag"], state["confirmed"] = new, time.monotonic()
 
         def beat() -> None:
             while not stop.wait(self.heartbeat_s):
-                me["heartbeat"] = time.time()
                 try:
-                    new = objects.replace(self.path, body(), state["etag"])
+                    renew()
                 except OSError:
                     continue  # the store is unreachable for now: beat again later
-                if new is None:
+                if state["lost"] is not None:
                     return  # taken over: this driver's writes are no longer the run's
-                state["etag"] = new
+
+        def confirm() -> None:
+            # Beats more than half the stale time late mean this process may have stalled past
+            # it: renew before writing, which finds a successor if there is one.
+            if state["lost"] is None and time.monotonic() - state["confirmed"] > self.stale_s / 2:
+                renew()
+            if state["lost"] is not None:
+                raise LockLostError(
+                    f"{self.uri}: this driver lost the run's lock to another "
+                    f"({holder_text(state['lost'])}) while it was stalled past the lock's stale "
+                    f"time ({self.stale_s:g} s); it stops writing (the other driver goes on)"
+                )
 
         thread = threading.Thread(target=beat, name="qgmg-run-lock", daemon=True)
         thread.start()
@@ -235,8 +288,10 @@ class RunLock:
         def release() -> None:
             stop.set()
             thread.join(timeout=5)
-            objects.delete(self.path, state["etag"])  # not a successor's lock
+            if state["lost"] is None:
+                objects.delete(self.path, state["etag"])  # not a successor's lock
 
+        self._confirm = confirm  # ensure_held's check, for the writes made under this lock
         return release, me
 
     # ---------------------------------------------------------------- other file systems

@@ -29,6 +29,17 @@ _CONFLICT = ("ConditionalRequestConflict", "409")
 _MISSING = ("NoSuchKey", "404", "NotFound")
 _UNSUPPORTED = ("NotImplemented", "501", "InvalidArgument", "InvalidRequest")
 _CONFLICT_TRIES = 5
+_BACKOFF_S, _BACKOFF_CAP_S = 0.1, 5.0  # our own retries (a body lost mid-read): base, cap
+# The client's retry budget and timeouts. These are settings of the machine a driver runs on (as
+# AWS_* are), not of a run: the client exists before run.json is read, so they are read from the
+# environment, with these defaults. Each failed request is retried with botocore's standard
+# mode (exponential backoff with jitter, capped at 20 s) up to ``max_attempts`` tries in all,
+# drawing on a per-client token bucket that stops retrying when most recent requests failed.
+S3_ENV = {
+    "max_attempts": ("QGMG_S3_MAX_ATTEMPTS", 8),  # tries per request, the first included
+    "connect_timeout_s": ("QGMG_S3_CONNECT_TIMEOUT_S", 10.0),
+    "read_timeout_s": ("QGMG_S3_READ_TIMEOUT_S", 30.0),  # a stalled answer is retried after it
+}
 
 
 def is_s3(fs: Any) -> bool:
@@ -87,8 +98,12 @@ class ObjectStore:
         factory.set_parser_defaults(timestamp_parser=lambda text: text)
         if os.environ.get("AWS_PROFILE"):
             session.set_config_variable("profile", os.environ["AWS_PROFILE"])
+        settings = client_settings()
         config = botocore.config.Config(
-            retries={"mode": "standard", "max_attempts": 5}, max_pool_connections=16
+            retries={"mode": "standard", "total_max_attempts": settings["max_attempts"]},
+            connect_timeout=settings["connect_timeout_s"],
+            read_timeout=settings["read_timeout_s"],
+            max_pool_connections=16,
         )
         return cls(session.create_client("s3", config=config, **kwargs), uri)
 
@@ -97,13 +112,21 @@ class ObjectStore:
     def get(self, path: str) -> tuple[bytes, str] | None:
         """(content, ETag) of an object, or None if there is none."""
         bucket, key = split(path)
-        try:
-            resp = self.client.get_object(Bucket=bucket, Key=key)
-        except Exception as e:
-            if _code(e) in _MISSING:
-                return None
-            raise self._error("GET", path, e) from None
-        return resp["Body"].read(), resp["ETag"]
+        tries = client_settings()["max_attempts"]
+        for attempt in range(tries):
+            try:
+                resp = self.client.get_object(Bucket=bucket, Key=key)
+                # botocore retries a request until its answer's headers arrive; a connection
+                # lost while the body streams surfaces here, past its retries: read again.
+                return resp["Body"].read(), resp["ETag"]
+            except Exception as e:
+                if _code(e) in _MISSING:
+                    return None
+                if attempt + 1 < tries and _broken_stream(e):
+                    time.sleep(min(_BACKOFF_CAP_S, _BACKOFF_S * 2**attempt))
+                    continue
+                raise self._error("GET", path, e) from None
+        return None  # unreachable: the last try returns or raises above
 
     def head(self, path: str) -> str | None:
         """The ETag of an object, or None if there is none."""
@@ -232,6 +255,34 @@ class ObjectStore:
 
     def _error(self, what: str, path: str, e: Exception) -> OSError:
         return OSError(f"{self.uri}: S3 {what} {path} failed: {e}")
+
+
+def client_settings() -> dict[str, Any]:
+    """The S3 client's retry budget and timeouts: ``S3_ENV``'s defaults or the environment's."""
+    out: dict[str, Any] = {}
+    for name, (var, default) in S3_ENV.items():
+        raw = os.environ.get(var)
+        if raw is None or not raw.strip():
+            out[name] = default
+            continue
+        try:
+            value = type(default)(raw)
+        except ValueError:
+            value = None
+        if value is None or value <= 0 or (name == "max_attempts" and value > 50):
+            kind = "an integer in 1..50" if name == "max_attempts" else "a positive number"
+            raise StoreError(f"{var}={raw!r}: expected {kind} (default {default})")
+        out[name] = value
+    return out
+
+
+def _broken_stream(e: Exception) -> bool:
+    """Whether ``e`` is a connection lost while an answer's body was read (safe to re-read)."""
+    import botocore.exceptions as bx
+    import urllib3.exceptions as ux
+
+    kinds = (bx.HTTPClientError, bx.ConnectionError, bx.IncompleteReadError, ux.HTTPError)
+    return isinstance(e, (*kinds, ConnectionError))
 
 
 def _code(e: Exception) -> str | None:

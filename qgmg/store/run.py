@@ -41,7 +41,7 @@ from qgmg.faults import crash_point
 from qgmg.store import fs as sfs
 from qgmg.store import zarr_io
 from qgmg.store.errors import StoreError
-from qgmg.store.lock import LOCK_FILE, RunLock
+from qgmg.store.lock import LOCK_FILE, RunLock, ensure_held
 from qgmg.store.manifest import (
     INDEX_FILE,
     RecordError,
@@ -323,7 +323,9 @@ class Run:
             raise StoreError(f"{self._abs(name)}: not valid JSON ({e})") from None
 
     def _writable(self) -> None:
-        """StoreError unless this run may be written (it is of the current schema version)."""
+        """StoreError unless this run may be written (it is of the current schema version, and
+        a driver that held its lock still does)."""
+        ensure_held(self.root)  # a driver stalled past its lock's stale time stops writing
         if self.read_only:
             raise StoreError(
                 f"{self.uri}: a run of schema v{self.version}, which this qgmg reads but does not "
@@ -573,17 +575,22 @@ class Run:
         out["actions"] = out["actions"][: int(out["action_len"])]
         return out
 
-    def training_view(self) -> pa.Table:
+    def training_view(self, feasible_only: bool = True, extra: tuple[str, ...] = ()) -> pa.Table:
         """The labels: queries joined with stage 2 on query_id, every queries column plus
         omega_star and c_star, for the feasible queries only (an infeasible one has a stage-2
-        row but no label; schema v1 knew no such thing, so all of a v1 run's rows are labels)."""
+        row but no label; schema v1 knew no such thing, so all of a v1 run's rows are labels).
+
+        Only table rows are read, never arrays (``qgmg.data.LabelDataset`` reads those lazily
+        over this view). ``feasible_only`` False keeps the infeasible queries too; ``extra``
+        appends those stage-2 columns the run's schema has (e.g. ``prior_cost``)."""
         queries = self.read_table("queries")
         spec = self._table_spec("stage2")
         feasible = "feasible" in spec.column_names
+        more = [c for c in extra if c in spec.column_names and c not in ("omega_star", "c_star")]
         stage2 = self.read_table(
             "stage2",
-            columns=["query_id", "omega_star", "c_star"],
-            filters=pc.field("feasible") if feasible else None,
+            columns=["query_id", "omega_star", "c_star", *more],
+            filters=pc.field("feasible") if feasible and feasible_only else None,
         )
         keys = stage2.column("query_id")
         if pc.count_distinct(keys).as_py() != len(keys):
@@ -595,7 +602,7 @@ class Run:
         keep = pc.is_valid(idx)
         view = queries.filter(keep)
         take = idx.filter(keep)
-        for col in ("omega_star", "c_star"):
+        for col in ("omega_star", "c_star", *more):
             view = view.append_column(stage2.schema.field(col), stage2.column(col).take(take))
         return view
 
