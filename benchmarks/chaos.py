@@ -46,6 +46,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
@@ -366,7 +367,7 @@ def store_storm(
             run_store_storm(storm, uri, storm_env, log, stall=True, **opts)
             proxy.enabled = False
             storm.faults.update({f"s3_{k}": v for k, v in proxy.counts.items()})
-            with _env(s3.env):
+            with mock.patch.dict(os.environ, s3.env):  # this process reads the run too
                 storm.problems += check(uri, clean)
         finally:
             if proxy is not None:
@@ -392,24 +393,6 @@ def store_storm(
                 subprocess.run(["umount", "-l", str(folder)], capture_output=True)
     storm.wall_s = time.perf_counter() - t0
     return storm
-
-
-class _env:
-    """Set environment variables for a block (this process reads the run too)."""
-
-    def __init__(self, values: dict[str, str]):
-        self.values, self.saved = values, {}
-
-    def __enter__(self):
-        self.saved = {k: os.environ.get(k) for k in self.values}
-        os.environ.update(self.values)
-
-    def __exit__(self, *exc):
-        for k, v in self.saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _mount_tmpfs(folder: Path, size: str) -> bool:
@@ -577,7 +560,7 @@ def generate_storm(
         if proxy is not None:
             proxy.enabled = False
             storm.faults.update({f"s3_{k}": v for k, v in proxy.counts.items()})
-        with _env(s3.env if s3 is not None else {}):
+        with mock.patch.dict(os.environ, s3.env if s3 is not None else {}):
             if not storm.problems:
                 storm.problems += check(uri, clean)
     finally:
