@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint format bench clean
+.PHONY: install demo test test-quick test-storm lint format bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -35,7 +35,15 @@ format: $(STAMP)
 # built once; the longest files start first (tests/conftest.py orders them), in that order.
 TEST_WORKERS ?= 3
 test: lint
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15 -m "not storm"
+
+# The tests not marked slow (no whole pipeline runs, clusters or storms): a change's first check.
+test-quick: lint
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not slow and not storm"
+
+# One generation storm on a two-node cluster over a faulting S3 (benchmarks.chaos runs many).
+test-storm: $(STAMP)
+	$(BIN)/python -m pytest -q -m storm
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.sim --json

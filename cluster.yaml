@@ -9,7 +9,7 @@
 # Outputs must go to shared or object storage (s3://..., or the EFS mount below), never to a
 # node-local path: workers on different nodes write the shards of one run.
 #
-# Security (README, "Running on a cluster"): the job server runs any code it is sent, so it
+# Security (docs/cluster.md): the job server runs any code it is sent, so it
 # listens on the head's loopback only and is reached through `ray dashboard`'s SSH tunnel; every
 # Ray connection needs the cluster's auth token, which `ray up` copies from this machine
 # (RAY_AUTH_TOKEN_PATH, else ~/.ray/auth_token); and the nodes sit in one security group of
@@ -34,7 +34,7 @@ provider:
 auth:
   ssh_user: ubuntu
 
-# Every node type names the same security group (created once, README "Running on a cluster"):
+# Every node type names the same security group (created once, docs/cluster.md):
 # inbound SSH (tcp/22) from your CIDR, and all traffic from members of the group itself. Without
 # SecurityGroupIds the launcher makes its own group, which admits SSH from anywhere (0.0.0.0/0).
 available_node_types:

@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     from qgmg.graph import make_resolution
     from qgmg.models.checkpoint import DYNAMICS_CKPT
-    from qgmg.models.dynamics import GNNDynamics, load_dynamics
+    from qgmg.models.dynamics import load_dynamics
+    from qgmg.models.gnn_dynamics import GNNDynamics
     from qgmg.planning.push_query import sample_push_query
     from qgmg.sim.runtime import init_taichi
     from qgmg.sim.tree import make_tree

@@ -84,7 +84,7 @@ def main() -> None:
         "n_train_labels": labels.get("labels"),
         "n_infeasible": labels.get("infeasible"),
         "n_test": report.get("n_cost"),
-        "n_timed": report.get("n_timed"),
+        "n_alone": report.get("n_alone"),
         # The paper's generator (its sample alone); the hybrid generator+contact beside it.
         **{k: report.get(k) for k in HEADLINE_KEYS},
         "hybrid": {k: hybrid.get(k) for k in HEADLINE_KEYS},

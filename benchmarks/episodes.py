@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from benchmarks import require_at_least_one
-from qgmg import config as C
+from qgmg import config
 
 # Accelerations of an untrained model are O(1) in normalised units; real targets are about a
 # millimetre per step per step. Only the scale matters for keeping rollouts in the tree's range.
@@ -56,14 +56,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     require_at_least_one(ap, args, "episodes", "rounds")
 
     from qgmg.graph import make_resolution
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
     from qgmg.planning.episode import EpisodeSpec, run_episodes
     from qgmg.planning.push_query import sample_push_query
     from qgmg.sim.runtime import init_taichi
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset(args.preset)
+    cfg = config.preset(args.preset)
     init_taichi("cpu", args.threads)
     torch.set_num_threads(args.threads)
     tree = make_tree(cfg.tree)

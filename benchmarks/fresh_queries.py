@@ -25,9 +25,16 @@ from typing import Any
 
 from benchmarks import require_at_least_one
 from benchmarks.workers import run_on_workers
-from qgmg import config as C
-from qgmg.evaluate import METHODS, headline, method_table, nothing_costs, paired
-from qgmg.pipeline import episode_groups, method_omegas
+from qgmg import config
+from qgmg.evaluate import (
+    METHODS,
+    episode_groups,
+    headline,
+    method_omegas,
+    method_table,
+    nothing_costs,
+    paired,
+)
 from qgmg.queries import stream_size
 from qgmg.store import Run
 
@@ -44,8 +51,40 @@ PLANNING_KEYS = (
 )
 
 
+def fresh_query_rows(worker: Any, payload: dict) -> list[dict]:
+    """Every method on the queries of one trajectory of the payload's stream (drawn from the
+    run's seed) on ``worker`` (the run's ``Worker``): one row per (query, method), nothing
+    stored. The episodes are planned alone (``alone``: planning times) or in lockstep (costs
+    only); the generators sample from the payload's ``generator`` checkpoint, if it names one.
+    """
+    from qgmg.queries import sample_trajectory_queries
+
+    tid = int(payload["trajectory_id"])
+    sample = sample_trajectory_queries(
+        worker.world(1), worker.cfg, worker.run.seed, tid, payload["stream"]
+    )
+    plan = [(q, m, also) for q in sample.queries for m, also in payload["groups"]]
+    gen = payload.get("generator")
+    specs = [worker.episode_spec(q, m, payload["omegas"].get(m), gen) for q, m, _also in plan]
+    alone = bool(payload.get("alone", True))
+    rows = []
+    for (query, method, also), ep in zip(plan, worker.episodes(specs, alone), strict=True):
+        rows += [
+            {
+                "query_id": query.query_id,
+                "method": m,
+                "omega": [int(v) for v in ep.omegas[0]],
+                "final_cost": float(ep.final_cost),
+                "nothing_cost": float(ep.nothing_cost),
+                "planning_s": float(ep.planning_s) if alone else None,
+            }
+            for m in (method, *also)
+        ]
+    return rows
+
+
 def stream_items(
-    cfg: C.Config,
+    cfg: config.Config,
     run: Run,
     stream: str,
     ids: Sequence[int],
@@ -54,7 +93,7 @@ def stream_items(
     generator: str | None = None,
     tag: str = "t",
 ) -> list[tuple[str, dict]]:
-    """``Worker.fresh_queries`` items: one per trajectory of ``ids`` in ``stream``, each running
+    """``fresh_query_rows`` items: one per trajectory of ``ids`` in ``stream``, each running
     ``methods`` (those with one omega share an episode) on its queries; the first trajectories'
     episodes, holding ``timed`` queries, are planned alone. ``generator`` is a checkpoint file the
     generator methods sample from instead of the run's."""
@@ -78,9 +117,9 @@ def stream_items(
     ]
 
 
-def summarise(rows: list[dict], cfg: C.Config) -> dict[str, Any]:
+def summarise(rows: list[dict], cfg: config.Config) -> dict[str, Any]:
     """The queries counted, each method's mean cost and planning time, and the report's
-    headline figures (``qgmg.evaluate.headline``) over ``Worker.fresh_queries`` rows."""
+    headline figures (``qgmg.evaluate.headline``) over ``fresh_query_rows`` rows."""
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
     return {
         "n_queries": len({r["query_id"] for r in rows}),
@@ -116,7 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--timed",
         type=int,
         default=None,
-        help="queries planned alone for their planning times (default: the run's eval.n_timed); "
+        help="queries planned alone for their planning times (default: the run's eval.n_alone); "
         "the first trajectories' queries, the rest in lockstep",
     )
     ap.add_argument(
@@ -130,11 +169,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
     run = Run.open(args.run)
-    cfg = C.from_dict(run.config)
+    cfg = config.from_dict(run.config)
     bad = [s for s in args.set if s.split("=", 1)[0].strip() not in PLANNING_KEYS]
     if bad:
         raise SystemExit(f"--set {bad[0]!r}: expected KEY=VALUE with KEY one of {PLANNING_KEYS}")
-    cfg = C.override(cfg, args.set)
+    cfg = config.override(cfg, args.set)
     if args.trajectories is None:
         args.trajectories = stream_size(cfg, args.stream)
     require_at_least_one(ap, args, "trajectories")
@@ -151,7 +190,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
-    timed = cfg.eval.n_timed if args.timed is None else args.timed
+    timed = cfg.eval.n_alone if args.timed is None else args.timed
     items = stream_items(cfg, run, args.stream, ids, methods, timed)
     outcomes = run_on_workers(cfg, run.uri, "fresh_queries", items, args.workers)
     failed = [o for o in outcomes if not o.ok]

@@ -20,7 +20,7 @@ import time
 import numpy as np
 import torch
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.models.generator import ModelGenerator
 from qgmg.models.query_graph import QueryLayout, QueryScales
 from qgmg.sim.tree import make_tree
@@ -28,7 +28,7 @@ from qgmg.sim.tree import make_tree
 
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    C.add_arguments(ap)
+    config.add_arguments(ap)
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--queries", type=int, default=8, help="Q of the flat multi-query batch")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    cfg = C.from_arguments(args)
+    cfg = config.from_arguments(args)
     tree = make_tree(cfg.tree)
     layout = QueryLayout.from_tree(tree, cfg)
     rng = np.random.default_rng(0)

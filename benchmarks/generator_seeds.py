@@ -36,9 +36,10 @@ import numpy as np
 from benchmarks import require_at_least_one
 from benchmarks.fresh_queries import stream_items, summarise
 from benchmarks.workers import run_on_workers
-from qgmg import config as C
+from qgmg import config
 from qgmg.evaluate import GENERATORS
 from qgmg.queries import stream_size
+from qgmg.records import labels_view
 from qgmg.store import Run
 
 # What one generator method's line holds (qgmg.evaluate.versus's figures).
@@ -47,7 +48,7 @@ FIXED = ("full", "minimal", "mode", "contact")
 
 
 def _episodes(
-    cfg: C.Config,
+    cfg: config.Config,
     run: Run,
     stream: str,
     n_traj: int,
@@ -75,7 +76,7 @@ def _episodes(
     return rows
 
 
-def _figures(rows: list[dict], cfg: C.Config) -> dict[str, Any]:
+def _figures(rows: list[dict], cfg: config.Config) -> dict[str, Any]:
     """The headline figures of both generator methods over ``rows``."""
     figures = summarise(rows, cfg)
     hybrid = figures.get("hybrid", {})
@@ -88,7 +89,9 @@ def _figures(rows: list[dict], cfg: C.Config) -> dict[str, Any]:
     }
 
 
-def _train(cfg: C.Config, run: Run, folder: Path, seed: int, fraction: float) -> tuple[dict, str]:
+def _train(
+    cfg: config.Config, run: Run, folder: Path, seed: int, fraction: float
+) -> tuple[dict, str]:
     """Train a generator into ``folder``; its trainer summary and its checkpoint file."""
     from qgmg.orchestrate import cap_threads
     from qgmg.trainers import generator_checkpoint, train_generator
@@ -110,7 +113,7 @@ def _print(line: dict, as_json: bool) -> None:
     print(json.dumps(line) if as_json else line, flush=True)
 
 
-def seed_spread(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) -> dict:
+def seed_spread(args: argparse.Namespace, cfg: config.Config, run: Run, out: Path) -> dict:
     """A line per training seed on the run's test queries, then their mean and spread."""
     rows = run.read_table("eval").to_pylist()
     if not rows:
@@ -124,7 +127,7 @@ def seed_spread(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) ->
     jobs = {}
     for seed in retrain:
         jobs[f"seed-{seed}"] = (GENERATORS, _train(cfg, run, out / f"seed-{seed}", seed, 1.0)[1])
-    n_traj, timed = stream_size(cfg, "test"), cfg.eval.n_timed
+    n_traj, timed = stream_size(cfg, "test"), cfg.eval.n_alone
     found = _episodes(cfg, run, "test", n_traj, jobs, timed, args.workers) if jobs else {}
     per_seed = []
     for seed in seeds:
@@ -152,18 +155,18 @@ def seed_spread(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) ->
     return last
 
 
-def curve(args: argparse.Namespace, cfg: C.Config, run: Run, out: Path) -> dict:
+def curve(args: argparse.Namespace, cfg: config.Config, run: Run, out: Path) -> dict:
     """The paper's generator and the hybrid on validation queries, trained on growing shares
     of the labels; the fixed methods run once."""
     fractions = _fractions(args.fractions)
     n_traj = args.trajectories or stream_size(cfg, "validation")
-    timed = cfg.eval.n_timed if args.timed is None else args.timed
+    timed = cfg.eval.n_alone if args.timed is None else args.timed
     t0 = time.perf_counter()
     jobs: dict[str, tuple[tuple[str, ...], str | None]] = {"fixed": (FIXED, None)}
     labels = {}
     for f in fractions:
         if f == 1.0 and not args.retrain:  # the run's own model was trained on every label
-            jobs[f"{f:g}"], labels[f] = (GENERATORS, None), run.training_view().num_rows
+            jobs[f"{f:g}"], labels[f] = (GENERATORS, None), labels_view(run).num_rows
         else:
             summary, ckpt = _train(cfg, run, out / f"fraction-{f:g}", cfg.seed, f)
             jobs[f"{f:g}"], labels[f] = (GENERATORS, ckpt), int(summary["examples"])
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     require_at_least_one(ap, args, "seeds", "workers")
     run = Run.open(args.run)
-    cfg = C.from_dict(run.config)
+    cfg = config.from_dict(run.config)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out or tmp)
         if args.fractions is not None:

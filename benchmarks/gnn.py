@@ -25,10 +25,11 @@ import time
 import numpy as np
 import torch
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.graph import make_graph, make_resolution
-from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+from qgmg.models.dynamics import DynamicsModel
 from qgmg.models.gnn import MLP
+from qgmg.models.gnn_dynamics import GNNDynamics
 from qgmg.sim.state import State
 from qgmg.sim.tree import make_tree
 
@@ -86,7 +87,7 @@ def bench_graphs(dyn: GNNDynamics, omega: np.ndarray, state: State, max_action: 
 
 def _untrained(name: str, overrides: list[str] | None) -> tuple:
     """(config, tree, resolution, untrained model in eval mode, rest state) of a preset."""
-    cfg = C.preset(name, overrides or None)
+    cfg = config.preset(name, overrides or None)
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     torch.manual_seed(0)
@@ -233,7 +234,7 @@ def ratio_rows(rows: list[dict]) -> list[dict]:
     count (on a shared machine one of the counts can be starved; the best is what a run gets)."""
     out = []
     for name in dict.fromkeys(r["preset"] for r in rows):
-        dtype = "bf16" if C.preset(name).model.bf16 else "fp32"
+        dtype = "bf16" if config.preset(name).model.bf16 else "fp32"
         best: dict[str, float] = {}
         for r in rows:
             if r["preset"] == name and r["dtype"] == dtype:

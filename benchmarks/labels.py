@@ -27,8 +27,9 @@ import time
 import numpy as np
 
 from benchmarks.workers import run_on_workers
-from qgmg import config as C
+from qgmg import config
 from qgmg.evaluate import bootstrap_ci
+from qgmg.records import labels_view
 from qgmg.store import Run
 
 
@@ -49,8 +50,8 @@ def class_ratio(omegas: list[list[int]], classes: list[list[int]]) -> float:
 
 
 def label_regret(rows: list[dict]) -> tuple[list[str], np.ndarray]:
-    """(query ids, cost(omega*) - cost(1^K) of each) from ``Worker.audit`` rows, each cost the
-    mean over its seeds; a query missing either omega is left out."""
+    """(query ids, cost(omega*) - cost(1^K) of each) from ``benchmarks.audit.audit_rows`` rows,
+    each cost the mean over its seeds; a query missing either omega is left out."""
     mean: dict[tuple[str, str], list[float]] = {}
     for r in rows:
         mean.setdefault((r["query_id"], r["omega"]), []).append(r["final_cost"])
@@ -73,10 +74,10 @@ def main(argv: list[str] | None = None) -> dict:
     from qgmg.sim.tree import make_tree
 
     run = Run.open(args.run)
-    cfg = C.from_dict(run.config)
+    cfg = config.from_dict(run.config)
     tree = make_tree(cfg.tree)
     s1 = {r["query_id"]: r for r in run.read_table("stage1").to_pylist()}
-    view = run.training_view().to_pylist()  # feasible labels only
+    view = labels_view(run).to_pylist()  # feasible labels only
     stage2 = run.read_table("stage2").to_pylist()
     n_infeasible = sum(1 for r in stage2 if not r.get("feasible", True))
     if not view:

@@ -4,7 +4,7 @@
 scale): samples per second through ``DataLoader(num_workers=...)`` over one epoch of the
 streaming dataset (``qgmg.data``, shards read through a 2-shard LRU cache, in ``ShardSampler``
 order); the same through the in-memory way (every shard decoded and kept up front, as the
-trainers and ``training_view`` users did, its load time counted: the same item code, so the
+trainers and ``labels_view`` users did, its load time counted: the same item code, so the
 ratio is what streaming costs); their ratio; and the peak resident memory of each (the process
 and its workers together, sampled every 20 ms). Each measurement runs in a process of its own,
 so peaks do not mix. Sources: the local run, and a copy on a local moto S3 server
@@ -175,7 +175,7 @@ class Preloaded:
 
 def make_dataset(name: str, uri: str, in_memory: bool) -> Any:
     """The streaming dataset ``name`` over the run, or (``in_memory``) the same items cut from
-    every shard decoded up front, as the trainers and ``training_view`` users did before."""
+    every shard decoded up front, as the trainers and ``labels_view`` users did before."""
     from qgmg.data import InteractionDataset, LabelDataset, QueryDataset
 
     make = {"interactions": InteractionDataset, "queries": QueryDataset, "labels": LabelDataset}

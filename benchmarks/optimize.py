@@ -2,12 +2,16 @@
 
     python -m benchmarks.optimize [--preset local] [--queries 2] [--stage2-queries 1] [--json]
 
+Both stages run the pipeline's own functions: ``query_prior`` (stage 1 with the run seed, the
+kept contact segment and stage 1's precision) and ``label_queries`` (stage 2's common MPPI seeds,
+R episodes per candidate, the do-nothing reference) around the workers' ``run_lockstep``.
 stage1: CMA-ES per query (s_per_query, candidates scored, distinct rollouts), and one batched
 population rollout (popsize distinct omegas as one flat batch) against popsize sequential
 single-omega ``GNNDynamics.rollout`` calls on the same query, in the same run.
-stage2: Algorithm 1 around closed-loop MPC episodes (s_per_query, mpc_episodes_per_query). The
-untrained model's stage-1 prior is meaningless (it is usually all zeros, one episode), so stage 2
-starts from full resolution by default, the pipeline's worst case (``--prior stage1`` chains).
+stage2: Algorithm 1 around closed-loop MPC episodes, the queries side by side in lockstep
+(s_per_query, mpc_episodes_per_query counting every one of the R repeats). The untrained model's
+stage-1 prior is meaningless (it is usually all zeros, one episode), so stage 2 starts from full
+resolution by default, the pipeline's worst case (``--prior stage1`` chains).
 """
 
 from __future__ import annotations
@@ -20,21 +24,48 @@ import time
 import numpy as np
 import torch
 
-from qgmg import config as C
+from qgmg import config
 
 
-def _untrained_gnn(cfg: C.Config, tree, resolution, device: str):
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+def _untrained_gnn(cfg: config.Config, tree, resolution, device: str, bf16: bool | None = None):
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
 
     torch.manual_seed(cfg.seed)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     # Keep untrained accelerations at the 0.1 mm scale: the rollouts stay near the tree, so
     # contact edges (and so the work per step) look like a trained model's.
     model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
-    return GNNDynamics(model, resolution, cfg.sim, tree, device=device)
+    return GNNDynamics(model, resolution, cfg.sim, tree, device=device, bf16=bf16)
 
 
-def _queries(world, cfg: C.Config, n: int) -> list:
+def stage2_labels(worlds, dynamics, queries: list, priors: list, cfg: config.Config) -> list:
+    """Stage 2's labels of ``queries`` as a worker gives them (``label_queries`` with
+    ``cfg.seed`` as the run seed, episodes in ``run_lockstep`` on ``worlds(batch)``)."""
+    from qgmg.optimize.stage2 import label_queries
+    from qgmg.workers import run_lockstep
+
+    def run(specs: list) -> list:
+        return run_lockstep(worlds, dynamics, specs, cfg.plan, cfg.ray.lockstep_episodes)
+
+    return label_queries(run, queries, priors, cfg.stage2, cfg.seed)
+
+
+class Worlds:
+    """A World of each batch size asked for, built once (as a worker keeps them)."""
+
+    def __init__(self, tree, sim) -> None:
+        self.tree, self.sim, self.made = tree, sim, {}
+
+    def __call__(self, batch: int):
+        from qgmg.sim.world import World
+
+        if batch not in self.made:
+            self.made[batch] = World(self.tree, self.sim, batch)
+        return self.made[batch]
+
+
+def _queries(world, cfg: config.Config, n: int) -> list:
     from qgmg.queries import sample_queries
 
     out: list = []
@@ -70,7 +101,7 @@ def _one_rollout_per_omega(dyn, state, omegas: np.ndarray, actions: torch.Tensor
 def main(argv: list[str] | None = None) -> list[dict]:
     """Run both benchmarks and print their figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    C.add_arguments(ap)
+    config.add_arguments(ap)
     ap.add_argument("--queries", type=int, default=2, help="stage-1 queries timed")
     ap.add_argument("--stage2-queries", type=int, default=1, help="stage-2 queries timed")
     ap.add_argument("--prior", choices=("ones", "stage1"), default="ones", help="stage-2 prior")
@@ -79,25 +110,31 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--threads", type=int, default=2, help="torch and Taichi CPU threads")
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
     args = ap.parse_args(argv)
-    cfg = C.from_arguments(args)
+    cfg = config.from_arguments(args)
 
     from qgmg.graph import make_resolution
-    from qgmg.optimize.stage1 import stage1
-    from qgmg.optimize.stage2 import stage2
-    from qgmg.planning.episode import run_episode
+    from qgmg.models.precision import resolve_bf16
+    from qgmg.optimize.stage1 import query_prior
     from qgmg.sim.runtime import init_taichi
     from qgmg.sim.tree import make_tree
-    from qgmg.sim.world import World
 
     torch.set_num_threads(args.threads)
     init_taichi(cfg.sim.arch, args.threads)
     tree = make_tree(cfg.tree)
     resolution = make_resolution(tree, cfg.graph)
     dyn = _untrained_gnn(cfg, tree, resolution, args.device)
-    # One world for sampling and for stage 2, its kernels compiled up front (by the first
-    # reset and step), so the run does not depend on the source files staying put for minutes.
-    world = World(tree, cfg.sim, batch=1)
-    world.step(np.zeros((1, 3), np.float32))
+    # Stage 1's own precision, as ``Worker.stage1_dynamics`` picks it (float32 unless
+    # stage1.bf16): the same weights, seeded alike.
+    bf16 = resolve_bf16(None if cfg.stage1.bf16 else False, cfg.model, args.device)
+    dyn1 = dyn if bf16 == dyn.bf16 else _untrained_gnn(cfg, tree, resolution, args.device, bf16)
+    # The worlds for sampling and for stage 2's lockstep (powers of two up to the largest group),
+    # their kernels compiled up front (by a first step), so that no compile is timed and the run
+    # does not depend on the source files staying put.
+    worlds = Worlds(tree, cfg.sim)
+    group = min(args.stage2_queries * cfg.stage2.repeats, max(cfg.ray.lockstep_episodes, 1))
+    for b in sorted({1 << i for i in range((group - 1).bit_length() + 1)} | {1}):
+        worlds(b).step(np.zeros((b, 3), np.float32))
+    world = worlds(1)
     queries = _queries(world, cfg, max(args.queries, args.stage2_queries))
 
     # --- stage 1 -------------------------------------------------------------------------
@@ -117,9 +154,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         ],
         args.repeats,
     )
-    results1 = []
-    for i, q in enumerate(queries[: args.queries]):
-        results1.append(stage1(q, dyn, cfg, seed=cfg.seed + i))
+    results1 = [query_prior(q, dyn1, tree, cfg, cfg.seed) for q in queries[: args.queries]]
     fig1 = {
         "bench": "stage1",
         "preset": cfg.preset,
@@ -136,27 +171,26 @@ def main(argv: list[str] | None = None) -> list[dict]:
     _print(fig1, args.json)
 
     # --- stage 2 -------------------------------------------------------------------------
-    walls, episodes = [], []
-    for i, q in enumerate(queries[: args.stage2_queries]):
-        prior = results1[i].omega_prior if args.prior == "stage1" and i < len(results1) else None
-        if prior is None:
-            prior = np.ones(k, dtype=np.int8)
-
-        def evaluate(omega: np.ndarray, q=q, i=i) -> float:
-            ep = run_episode(world, dyn, q.s1, q.sg, omega, cfg.plan, seed=cfg.seed + i)
-            return ep.final_cost
-
-        res = stage2(evaluate, prior, cfg.stage2, seed=cfg.seed + i)
-        walls.append(res.wall_s)
-        episodes.append(res.n_mpc)
+    todo = queries[: args.stage2_queries]
+    priors = [
+        results1[i].omega_prior
+        if args.prior == "stage1" and i < len(results1)
+        else np.ones(k, dtype=np.int8)
+        for i in range(len(todo))
+    ]
+    t0 = time.perf_counter()
+    labels = stage2_labels(worlds, dyn, todo, priors, cfg)
+    wall = time.perf_counter() - t0
+    episodes = sum(lab.result.n_mpc for lab in labels) * cfg.stage2.repeats
     fig2 = {
         "bench": "stage2",
         "preset": cfg.preset,
         "device": args.device,
         "prior": args.prior,
-        "s_per_query": statistics.mean(walls),
-        "mpc_episodes_per_query": statistics.mean(episodes),
-        "s_per_episode": sum(walls) / sum(episodes),
+        "repeats": cfg.stage2.repeats,
+        "s_per_query": wall / len(todo),
+        "mpc_episodes_per_query": episodes / len(todo),
+        "s_per_episode": wall / episodes,
     }
     _print(fig2, args.json)
     return [fig1, fig2]

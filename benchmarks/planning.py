@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from benchmarks import require_at_least_one
-from qgmg import config as C
+from qgmg import config
 
 # Accelerations of an untrained model are O(1) m/step^2 in normalised units; real targets are
 # about a millimetre per step per step. Only the scale matters for keeping rollouts finite.
@@ -46,7 +46,8 @@ def bench_preset(
 ) -> list[dict]:
     """Time ``reps`` episodes per omega on preset ``name``; one dict per omega."""
     from qgmg.graph import make_resolution
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
     from qgmg.planning.episode import run_episode
     from qgmg.planning.push_query import sample_push_query
     from qgmg.sim.runtime import init_taichi
@@ -54,7 +55,7 @@ def bench_preset(
     from qgmg.sim.world import World
 
     overrides = [f"plan.episode_steps={episode_steps}"] if episode_steps else []
-    cfg = C.preset(name, overrides)
+    cfg = config.preset(name, overrides)
     init_taichi("cpu", threads)
     torch.set_num_threads(threads)
     tree = make_tree(cfg.tree)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from qgmg import config as C
+from qgmg import config
 
 _STATE: dict[str, Any] = {}
 
@@ -44,15 +44,15 @@ def parse_grid(text: str) -> list[tuple[int, int, int]]:
     return out
 
 
-def rollouts_per_episode(plan: C.PlanConfig) -> int:
+def rollouts_per_episode(plan: config.PlanConfig) -> int:
     """Sampled action sequences one episode evaluates: samples x all its MPPI iterations."""
     replans = -(-plan.episode_steps // plan.replan_every)
     return plan.samples * (plan.iters_first + (replans - 1) * plan.iters_after)
 
 
 def sampler_plan(
-    plan: C.PlanConfig, point: tuple[int, int, int], sampler: dict[str, float]
-) -> C.PlanConfig:
+    plan: config.PlanConfig, point: tuple[int, int, int], sampler: dict[str, float]
+) -> config.PlanConfig:
     """``plan`` at one grid point with one sampler (its elites a fraction of the samples)."""
     s, f, a = point
     elites = min(s - 1, round(sampler["elite_frac"] * s)) if sampler["elite_frac"] > 0 else 0
@@ -86,8 +86,8 @@ def _init(cfg_dict: dict, run_uri: str, trajectories: int) -> None:
 def _point(job: tuple[str, str, dict, tuple[int, int, int]]) -> dict:
     """Every query's closed-loop cost at one (dynamics, sampler, grid point)."""
     from qgmg import seeds
-    from qgmg.planning.dynamics import OracleDynamics
     from qgmg.planning.episode import EpisodeSpec
+    from qgmg.planning.oracle import OracleDynamics
 
     kind, name, sampler, point = job
     w, queries = _STATE["worker"], _STATE["queries"]
@@ -169,7 +169,7 @@ def sweep(args) -> int:
     from qgmg.store import Run
 
     run = Run.open(args.run)
-    cfg = C.from_dict(run.config)
+    cfg = config.from_dict(run.config)
     grid = parse_grid(args.grid)
     default = (cfg.plan.samples, cfg.plan.iters_first, cfg.plan.iters_after)
     if default not in grid:
@@ -189,7 +189,7 @@ def sweep(args) -> int:
         sys.stdout.flush()
 
     ctx = get_context("spawn")
-    init = (C.to_dict(cfg), run.uri, args.trajectories)
+    init = (config.to_dict(cfg), run.uri, args.trajectories)
     points = []
     with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init, initargs=init) as ex:
         for i, res in enumerate(ex.map(_point, jobs)):

@@ -6,10 +6,10 @@ Sets up a scratch run (queries from the world, an untrained dynamics model of th
 timing does not depend on the weights), warms each pool up (actor start, ``ti.init``, kernel
 compilation are start-up costs, not per-task overhead), then times stage 2 over the same queries,
 ``--group`` of them side by side per task (the pipeline's groups hold
-``ray.lockstep_episodes // stage2.seeds`` queries: 16 in ``local``).
+``ray.lockstep_episodes // stage2.repeats`` queries: 16 in ``local``).
 overhead_pct = share of the workers' wall time spent outside episodes (simulation and model work):
 loading queries, writing rows, Ray dispatch and idle time. Groups are sized as the pipeline sizes
-them (``pipeline.lockstep_groups``: at most ``--group``, smaller as the work runs out).
+them (``orchestrate.lockstep_groups``: at most ``--group``, smaller as the work runs out).
 
 ``--simulate W`` then schedules a run of ``--labels`` labels on W workers from the measured
 times: per-query times drawn from this run's, grouped the same way, each item given to the first
@@ -31,18 +31,18 @@ from benchmarks import require_at_least_one
 def _setup(out: str, n_queries: int, preset: str):
     import torch
 
-    from qgmg import config as C
-    from qgmg import pipeline as P
+    from qgmg import config, pipeline
     from qgmg.models.checkpoint import DYNAMICS_CKPT
     from qgmg.models.dynamics import DynamicsModel, save_dynamics
+    from qgmg.queries import query_ids
 
     # Enough pushes for the queries asked: a trajectory gives queries_per_trajectory at most,
     # fewer when a cut-off is still; a quarter more covers that.
-    per = C.preset(preset).queries.queries_per_trajectory
+    per = config.preset(preset).queries.queries_per_trajectory
     trajectories = max(2, int(np.ceil(1.25 * n_queries / per)) + 1)
     # An untrained model plans no better than standing still: with the feasibility filter every
     # query would stop after its prior, one episode each, and the tasks would be all overhead.
-    cfg = C.preset(
+    cfg = config.preset(
         preset,
         {
             "queries.n_train_trajectories": trajectories,
@@ -50,39 +50,40 @@ def _setup(out: str, n_queries: int, preset: str):
             "stage2.require_progress": False,
         },
     )
-    run = P.open_run(cfg, out)
-    ctx = P.Context(cfg=cfg, run=run, log=lambda m: None)
-    P.run_stages(ctx, ["queries"])
+    run = pipeline.open_run(cfg, out)
+    ctx = pipeline.Context(cfg=cfg, run=run, log=lambda m: None)
+    pipeline.run_stages(ctx, ["queries"])
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, cfg.tree.n_segments, cfg.sim.velocity_history)
     save_dynamics(run.path(DYNAMICS_CKPT), model, cfg)
-    ids = P._query_ids(run, "train")[:n_queries]
+    ids = query_ids(run, "train")[:n_queries]
     return cfg, run, ids
 
 
 def _time_stage2(cfg, run, ids, workers: int, group: int) -> tuple[dict, list[float]]:
     import ray
 
-    from qgmg import config as C
-    from qgmg import orchestrate as O
-    from qgmg.pipeline import lockstep_groups
+    from qgmg import config, orchestrate
+    from qgmg.orchestrate import lockstep_groups
     from qgmg.workers import Worker
 
-    pool = O.make_pool(
-        O.PoolSpec(Worker, args=(C.to_dict(cfg), run.uri, 1, "cpu"), n_workers=workers)
+    pool = orchestrate.make_pool(
+        orchestrate.PoolSpec(
+            Worker, args=(config.to_dict(cfg), run.uri, 1, "cpu"), n_workers=workers
+        )
     )
     k = cfg.tree.n_segments
     warm = [
         (f"warm{i}", {"queries": [{"query_id": ids[i % len(ids)], "omega_prior": [0] * k}]})
         for i in range(workers)
     ]
-    O.fan_out(pool, "stage2", warm)  # start-up: ti.init, model load, kernel compilation
+    orchestrate.fan_out(pool, "stage2", warm)  # start-up: ti.init, model load, kernel compilation
     groups = lockstep_groups(ids, group, workers)
     items = [
         (g[0], {"queries": [{"query_id": q, "omega_prior": [1] * k} for q in g]}) for g in groups
     ]
     t0 = time.perf_counter()
-    outs = O.fan_out(pool, "stage2", items, max_in_flight=2 * workers)
+    outs = orchestrate.fan_out(pool, "stage2", items, max_in_flight=2 * workers)
     wall = time.perf_counter() - t0
     for a in pool:
         ray.kill(a)
@@ -130,7 +131,7 @@ def simulate(
     the pipeline groups them and go in order to whichever worker is free first."""
     import heapq
 
-    from qgmg.pipeline import lockstep_groups
+    from qgmg.orchestrate import lockstep_groups
 
     rng = np.random.default_rng(seed)
     n = int(np.ceil(labels / feasible))
@@ -171,9 +172,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     require_at_least_one(ap, args, "queries", "group")
     if not 0 < args.feasible <= 1:
         ap.error(f"--feasible must be in (0, 1], got {args.feasible}")
-    from qgmg import orchestrate as O
+    from qgmg import orchestrate
 
-    O.init_ray("local", num_cpus=2, object_store_gib=0.5)
+    orchestrate.init_ray("local", num_cpus=2, object_store_gib=0.5)
     with tempfile.TemporaryDirectory() as tmp:
         cfg, run, ids = _setup(tmp + "/run", args.queries, args.preset)
         (one, per_query), (two, _) = (_time_stage2(cfg, run, ids, w, args.group) for w in (1, 2))

@@ -68,13 +68,13 @@ def _time_steps(world, rng, n: int, max_action: float) -> tuple[float, float]:
 
 def measure(batch: int, threads: int, steps: int, numpy_steps: int, preset: str) -> dict:
     """One configuration, in this process (Taichi is initialised here with ``threads``)."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.sim.numpy_ref import NumpyWorld
     from qgmg.sim.runtime import init_taichi
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World, approach
 
-    cfg = C.preset(preset)
+    cfg = config.preset(preset)
     init_taichi("cpu", threads)
     tree = make_tree(cfg.tree)
     rng = np.random.default_rng(0)
@@ -142,13 +142,13 @@ def _material_row(preset: str, seed: int, excite: str, substeps: int, iters: int
 
 def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 8), seed=0):
     """sim_material rows (one release each), sim_invariance rows and sim_modal rows."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.sim.modes import natural_frequencies, release
     from qgmg.sim.tree import make_tree
 
     rows, freqs = [], {}
     for preset in presets:
-        base = C.preset(preset, {"tree.seed": seed})
+        base = config.preset(preset, {"tree.seed": seed})
         tree = make_tree(base.tree)
         modal = natural_frequencies(tree, base.sim, 3)
         rows.append(
@@ -161,7 +161,7 @@ def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 
         )
         for sub in substeps:
             for it in iterations:
-                cfg = C.override(base, {"sim.substeps": sub, "sim.solver_iterations": it})
+                cfg = config.override(base, {"sim.substeps": sub, "sim.solver_iterations": it})
                 t = time.perf_counter()
                 r = release(tree, cfg.sim, particle=_trunk_top(tree))
                 freqs.setdefault(preset, []).append(r.fit.freq_hz)
@@ -193,11 +193,11 @@ def material(presets=("local", "paper"), substeps=(25, 50, 100), iterations=(4, 
 def radius(length=0.8, r_thin=0.01, spacing=0.02):
     """The sim_radius row: tip stiffness of rods of radius r and 2r (gravity off: the elastic
     stiffness alone), against Euler-Bernoulli 3 E I / L^3."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.sim.modes import tip_stiffness
     from qgmg.sim.tree import make_rod
 
-    cfg = C.preset("local", {"sim.gravity": 0.0})
+    cfg = config.preset("local", {"sim.gravity": 0.0})
     ks, beam = [], []
     for r in (r_thin, 2 * r_thin):
         rod = make_rod(cfg.tree, length, r, spacing)
@@ -217,14 +217,14 @@ def radius(length=0.8, r_thin=0.01, spacing=0.02):
 
 def drop(preset="local", interactions=300, queries=250, batch=16, seed=0):
     """The sim_drop row: pushes of the interaction and query samplers flagged unstable."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.graph import make_resolution
     from qgmg.interactions import collect_interactions
     from qgmg.queries import sample_queries
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset(preset, {"tree.seed": seed})
+    cfg = config.preset(preset, {"tree.seed": seed})
     tree = make_tree(cfg.tree)
     world = World(tree, cfg.sim, batch)
     reasons: dict[str, int] = {}
@@ -253,12 +253,12 @@ def drop(preset="local", interactions=300, queries=250, batch=16, seed=0):
 
 def _step_ms(preset: str, steps: int) -> dict:
     """ms per control step of one B=1 world on one thread (what an MPC episode steps)."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.sim.runtime import init_taichi
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World, approach
 
-    cfg = C.preset(preset)
+    cfg = config.preset(preset)
     init_taichi("cpu", 1)
     tree = make_tree(cfg.tree)
     rng = np.random.default_rng(0)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.store import Run
 from qgmg.store.commands import info_text
 
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     unknown = sorted(set(backends) - {"local", "s3"})
     if unknown or not backends:
         ap.error(f"--backends: unknown {unknown}; expected some of local, s3")
-    cfg = C.to_dict(C.preset("paper"))
+    cfg = config.to_dict(config.preset("paper"))
     tmp = tempfile.mkdtemp(prefix="qgmg-store-bench-")
     results: list[dict] = []
     server = None

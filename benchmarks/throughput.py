@@ -30,7 +30,7 @@ import numpy as np
 
 from benchmarks import require_at_least_one
 from benchmarks.labels import class_ratio, label_regret
-from qgmg import config as C
+from qgmg import config
 
 # The local preset's planner before the iCEM-style sampler: white noise, 32 samples, 4 + 2.
 BEFORE = (
@@ -71,16 +71,18 @@ def _label(job: tuple[str, list[str]]) -> dict:
         "query_ids": ids,
         "feasible": [bool(lab.feasible) for lab in labels],
         "omega_star": [lab.result.omega_star.tolist() for lab in labels],
-        "n_mpc": sum(lab.result.n_mpc for lab in labels) * w.cfg.stage2.seeds,
+        "n_mpc": sum(lab.result.n_mpc for lab in labels) * w.cfg.stage2.repeats,
         "stage1_cpu_s": c1 - c0,
         "stage2_cpu_s": time.process_time() - c1,
     }
 
 
 def _audit(job: tuple[str, dict]) -> list[dict]:
-    """``Worker.audit`` of the setting's labels, with the setting's planner."""
+    """``audit_rows`` of the setting's labels, with the setting's planner."""
+    from benchmarks.audit import audit_rows
+
     name, payload = job
-    return [{**row, "setting": name} for row in _WORKERS[name].audit(payload)]
+    return [{**row, "setting": name} for row in audit_rows(_WORKERS[name], payload)]
 
 
 def interleave(a: list, b: list) -> list:
@@ -91,7 +93,7 @@ def interleave(a: list, b: list) -> list:
     return out
 
 
-def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: C.Config, classes):
+def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: config.Config, classes):
     """A setting's line: labels, CPU, labels per core-hour, the audit's regret and class ratio."""
     from qgmg.evaluate import bootstrap_ci, trajectories
 
@@ -146,9 +148,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     run = Run.open(args.run)
     base = run.config
-    old = C.override(C.from_dict(base), list(args.old or BEFORE))
-    new = C.override(C.from_dict(base), args.new)
-    configs = {"old": C.to_dict(old), "new": C.to_dict(new)}
+    old = config.override(config.from_dict(base), list(args.old or BEFORE))
+    new = config.override(config.from_dict(base), args.new)
+    configs = {"old": config.to_dict(old), "new": config.to_dict(new)}
     qrows = run.read_table("queries", columns=["query_id", "split", "query_class"]).to_pylist()
     train = sorted(r["query_id"] for r in qrows if r["split"] == "train")[: args.queries]
     if not train:

@@ -21,10 +21,10 @@ import time
 import numpy as np
 import torch
 
-from qgmg import config as C
+from qgmg import config
 
 
-def _data(cfg: C.Config, run: str | None, n: int, seed: int, threads: int) -> list[dict]:
+def _data(cfg: config.Config, run: str | None, n: int, seed: int, threads: int) -> list[dict]:
     """The interaction shards: a run's, or ``n`` trajectories collected now."""
     from qgmg.graph import make_resolution
     from qgmg.interactions import collect_interactions
@@ -54,24 +54,24 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    from qgmg.models.train_dynamics import train_dynamics
+    from qgmg.models.train_dynamics import fit_dynamics
     from qgmg.sim.tree import make_tree
 
     threads = [int(t) for t in args.threads.split(",")]
     settings = [("preset", [])]
     if args.compare:
         settings.append(("compare", [o for o in args.compare.split(",") if o]))
-    base = C.preset(args.preset)
+    base = config.preset(args.preset)
     shards = _data(base, args.run, args.trajectories, args.seed, max(threads))
     tree = make_tree(base.tree)
     lines = []
     for name, overrides in settings:
-        cfg = C.preset(args.preset, overrides)
+        cfg = config.preset(args.preset, overrides)
         for t in threads:
             torch.set_num_threads(t)
             with tempfile.TemporaryDirectory() as out:
                 t0, c0 = time.perf_counter(), time.process_time()
-                res = train_dynamics(shards, tree, cfg, out, progress=False)
+                res = fit_dynamics(shards, tree, cfg, out, progress=False)
                 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             line = {
                 "bench": "train_dynamics",

@@ -185,9 +185,12 @@ def _number(value: Any) -> float | None:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
+_MARK_NUMBERS = ("planned", "committed", "failed", "wall_s", "cores")  # a marker's figures
+
+
 def _stages(run: Any) -> list[dict[str, Any]]:
     """How each pipeline stage last ended (``stages/<stage>.json``), in pipeline order."""
-    from qgmg.pipeline import STAGES
+    from qgmg.resume import STAGES
 
     out = []
     for stage in STAGES:
@@ -203,11 +206,7 @@ def _stages(run: Any) -> list[dict[str, Any]]:
             {
                 "stage": stage,
                 "complete": bool(mark.get("complete")),
-                "planned": _number(mark.get("planned")),
-                "committed": _number(mark.get("committed")),
-                "failed": _number(mark.get("failed")),
-                "wall_s": _number(mark.get("wall_s")),
-                "cores": _number(mark.get("cores")),
+                **{k: _number(mark.get(k)) for k in _MARK_NUMBERS},
                 "finished": _iso(finished) if finished is not None else None,
             }
         )
@@ -411,18 +410,12 @@ def markdown(facts: dict[str, Any]) -> str:
         "## What it holds",
         "",
     ]
-    table_rows = [
-        [f"`{t['name']}`", _q(t["shards"]), _q(t["rows"]), size_text(t["bytes"])]
-        for t in facts["tables"]
-    ]
-    lines += _md_table(["table", "shards", "rows", "bytes"], table_rows)
-    lines.append("")
-    group_rows = [
-        [f"`{g['name']}`", _q(g["shards"]), _q(g["rows"]), size_text(g["bytes"])]
-        for g in facts["groups"]
-    ]
-    lines += _md_table(["array group", "shards", "samples", "bytes"], group_rows)
-    lines.append("")
+    for kind, counted, key in (("table", "rows", "tables"), ("array group", "samples", "groups")):
+        rows = [
+            [f"`{t['name']}`", _q(t["shards"]), _q(t["rows"]), size_text(t["bytes"])]
+            for t in facts[key]
+        ]
+        lines += [*_md_table([kind, "shards", counted, "bytes"], rows), ""]
     for msg in facts["unreadable"]:
         lines.append(f"- unreadable: {md(msg, 400)}")
     for f in facts["flags"]:
@@ -465,39 +458,28 @@ def markdown(facts: dict[str, Any]) -> str:
     else:
         lines.append("No stage has finished yet.")
     lines += ["", "## Columns", ""]
-    for name, cols in facts["columns"]["tables"].items():
-        lines += [f"### table `{name}`", ""]
-        lines += _md_table(
-            ["column", "type", "unit", "meaning"],
-            [
-                [
-                    f"`{c['name']}`",
-                    md(c["type"] + (", nullable" if c["nullable"] else ""), 80),
-                    md(c["unit"] or "", 20),
-                    md(c["description"], 600),
-                ]
-                for c in cols
-            ],
-        )
-        lines.append("")
-    for name, arrays in facts["columns"]["arrays"].items():
-        lines += [f"### array group `{name}`", ""]
-        lines += _md_table(
-            ["array", "dtype", "shape", "unit", "meaning"],
-            [
-                [
-                    f"`{a['name']}`",
-                    a["dtype"],
-                    md(a["shape"], 60),
-                    md(a["unit"] or "", 20),
-                    md(a["description"], 600),
-                ]
-                for a in arrays
-            ],
-        )
-        lines.append("")
+    for kind, key, head, row in _COLUMN_SECTIONS:
+        for name, entries in facts["columns"][key].items():
+            lines += [f"### {kind} `{name}`", "", *_md_table(head, [row(e) for e in entries]), ""]
     lines.append("Units are SI (m, s, m/s); a step is one control step of `sim.dt` seconds.")
     return "\n".join(lines) + "\n"
+
+
+def _column_cells(c: dict[str, Any]) -> list[str]:
+    kind = md(c["type"] + (", nullable" if c["nullable"] else ""), 80)
+    return [f"`{c['name']}`", kind, md(c["unit"] or "", 20), md(c["description"], 600)]
+
+
+def _array_cells(a: dict[str, Any]) -> list[str]:
+    unit, meaning = md(a["unit"] or "", 20), md(a["description"], 600)
+    return [f"`{a['name']}`", a["dtype"], md(a["shape"], 60), unit, meaning]
+
+
+# The card's "Columns" sections: (heading, facts key, table head, one entry's cells).
+_COLUMN_SECTIONS = (
+    ("table", "tables", ["column", "type", "unit", "meaning"], _column_cells),
+    ("array group", "arrays", ["array", "dtype", "shape", "unit", "meaning"], _array_cells),
+)
 
 
 def _q(v: Any) -> str:

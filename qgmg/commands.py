@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the pipeline subcommands."""
-    from qgmg.pipeline import STAGES, add_job_arguments
+    from qgmg.pipeline import add_job_arguments
+    from qgmg.resume import STAGES
 
     p = sub.add_parser("run", help="the whole pipeline: interactions ... evaluation, report")
     add_job_arguments(p)
@@ -86,8 +87,8 @@ def _submit(args: argparse.Namespace) -> int:
     if token_source() is None:
         raise RayConnectError(
             "no Ray auth token on this machine: copy the cluster's token (`ray get-auth-token` "
-            "on its head) into a file and set RAY_AUTH_TOKEN_PATH to it (README, 'Ray auth "
-            "token'); for a cluster started with RAY_AUTH_MODE=disabled, set that here too"
+            "on its head) into a file and set RAY_AUTH_TOKEN_PATH to it (docs/cluster.md, 'Ray "
+            "auth token'); for a cluster started with RAY_AUTH_MODE=disabled, set that here too"
         )
     print("+", shlex.join(cmd), flush=True)
     return subprocess.call(cmd, env=os.environ.copy())

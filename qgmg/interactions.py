@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from qgmg import records, seeds
 from qgmg.config import Config
 from qgmg.graph import Resolution
 from qgmg.models.interaction_data import KEYS
@@ -102,6 +103,29 @@ def collect_interactions(
     out["n_unstable"] = np.array(n_unstable, dtype=np.int64)
     out["n_no_start"] = np.array(n_no_start, dtype=np.int64)
     return out
+
+
+def collect_shard(
+    world: Any, resolution: Resolution, cfg: Config, run_seed: int, shard_id: str, n: int
+) -> tuple[dict[str, np.ndarray], int, dict[str, int]]:
+    """One interaction shard's ``n`` random pushes, drawn from the shard's own seed: its arrays
+    (``collect_interactions``' without the counts), the trajectories dropped, and why (unstable
+    reasons, plus ``no_start``: no clear capsule start)."""
+    rng = seeds.rng(run_seed, "interactions", shard_id)
+    reasons: dict[str, int] = {}
+    arrays = collect_interactions(world, resolution, cfg, rng, n, reasons=reasons)
+    no_start = int(arrays.pop("n_no_start"))
+    dropped = int(arrays.pop("n_unstable")) + no_start
+    return arrays, dropped, {**reasons, **({"no_start": no_start} if no_start else {})}
+
+
+def shard_row(
+    shard_id: str, arrays: dict[str, np.ndarray], dropped: int, run_seed: int, wall_s: float
+) -> dict[str, Any]:
+    """The interactions table's row of a shard ``collect_shard`` drew."""
+    n_traj, steps = arrays["actions"].shape[:2]
+    seed = seeds.derive(run_seed, "interactions", shard_id)
+    return records.interactions_row(shard_id, n_traj, steps, dropped, seed, wall_s)
 
 
 def _count_reasons(counts: dict[str, int], codes: np.ndarray) -> None:

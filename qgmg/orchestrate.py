@@ -82,7 +82,7 @@ def init_ray(
     except AuthenticationError as e:
         raise RayConnectError(
             f"{where} refused this process's auth token ({_first_line(e)}); give it the "
-            f"cluster's token with RAY_AUTH_TOKEN_PATH=FILE (see README, 'Ray auth token')"
+            f"cluster's token with RAY_AUTH_TOKEN_PATH=FILE (see docs/cluster.md, 'Ray auth token')"
         ) from e
     except ConnectionError as e:
         if address == LOCAL:  # a local start-up that fails is not the user's address at fault
@@ -359,6 +359,19 @@ def close_pool(pool: list[Any], timeout_s: float = 60.0) -> None:
         ray.wait(closing, num_returns=len(closing), timeout=timeout_s)
     for actor in pool:
         ray.kill(actor)
+
+
+def lockstep_groups(items: list, size: int, workers: int = 1) -> list[list]:
+    """``items`` in order, in groups of at most ``size`` sized to the work left: each group takes
+    at most 1/(2 * ``workers``) of what remains, so a stage's last groups are small and the
+    workers finish together instead of idling behind a few large ones (guided scheduling)."""
+    size, share = max(1, int(size)), 2 * max(1, int(workers))
+    out, i = [], 0
+    while i < len(items):
+        n = min(size, max(1, -(-(len(items) - i) // share)))
+        out.append(items[i : i + n])
+        i += n
+    return out
 
 
 def fan_out(

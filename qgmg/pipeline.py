@@ -3,9 +3,8 @@
 interactions -> train_dynamics -> queries -> stage1 -> stage2 -> train_generator -> evaluate ->
 report. Fan-out stages plan their items deterministically from the config, skip what the store
 already committed and hand the rest to a pool of ``Worker`` actors; trainers run as one Ray task
-each. A stage that ends leaves ``stages/<name>.json``: how many items it planned and committed,
-the identity of its outputs (a digest of what they hold, not a token minted at each finish) and
-the identities of the stages it read. A rerun skips a stage that is complete, whose inputs are
+each. Each stage's end is recorded by ``qgmg.resume`` (its marker: counts, the identity of its
+outputs and of the stages it read). A rerun skips a stage that is complete, whose inputs are
 the ones it finished on and whose outputs still have that identity; it redoes the missing items of
 one whose outputs lost shards, and withdraws and redoes one whose inputs changed (and, through
 the identities, what follows). A shard healed by a deterministic rerun keeps its content, so the
@@ -15,62 +14,20 @@ exits with ``StageFailed`` and a rerun retries exactly those items.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from qgmg import config as C
-from qgmg import orchestrate as O
+from qgmg import config, orchestrate, resume
 from qgmg.card import CARD_FILE, write_card
 from qgmg.errors import QgmgError
-from qgmg.evaluate import METHODS
-from qgmg.records import episode_id
+from qgmg.evaluate import eval_episodes, eval_plan, write_report
+from qgmg.queries import STORED_STREAMS, query_ids, stream_size
 from qgmg.store import Run
-from qgmg.store import fs as sfs
-
-STAGES: tuple[str, ...] = (
-    "interactions",
-    "train_dynamics",
-    "queries",
-    "stage1",
-    "stage2",
-    "train_generator",
-    "evaluate",
-    "report",
-)
-UPSTREAM: dict[str, tuple[str, ...]] = {
-    "interactions": (),
-    "train_dynamics": ("interactions",),
-    "queries": (),
-    "stage1": ("queries", "train_dynamics"),
-    "stage2": ("stage1",),
-    "train_generator": ("stage2",),
-    "evaluate": ("queries", "train_dynamics", "train_generator"),
-    "report": ("evaluate",),
-}
-# What each stage writes, the one description of it: the shards it commits and the files it
-# writes. Its identity is a digest of their content; when redone on new inputs it clears those
-# shards and removes those files (when merely interrupted, it resumes over what it committed).
-OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
-    "interactions": {"shards": ("interactions",)},
-    "train_dynamics": {"files": ("models/dynamics",)},
-    "queries": {"shards": ("queries",)},
-    "stage1": {"shards": ("stage1",)},
-    "stage2": {"shards": ("stage2",)},
-    "train_generator": {"files": ("models/generator",)},
-    "evaluate": {"shards": ("eval", "trajectories")},
-    "report": {"files": ("eval/report.md", "eval/plots")},
-}
-
-
-# Stages that read their inputs' measured columns (the report shows planning times): they
-# depend on those tables' exact bytes, not only on their content.
-READS_MEASURED: frozenset[str] = frozenset({"report"})
 
 
 class StageFailed(QgmgError):
@@ -81,90 +38,21 @@ class StageFailed(QgmgError):
 class Context:
     """What every stage needs: the config, the run, how many workers, how to report."""
 
-    cfg: C.Config
+    cfg: config.Config
     run: Run
     workers: int | None = None  # worker actors; default: the CPUs Ray has / cpus_per_worker
     log: Callable[[str], None] = print
     summaries: dict[str, dict] = field(default_factory=dict)
 
 
-def open_run(cfg: C.Config, out: str) -> Run:
+def open_run(cfg: config.Config, out: str) -> Run:
     """Create the run at ``out`` (or reopen it: the same config and seed resume it)."""
-    return Run.create(out, C.to_dict(cfg), cfg.seed)
+    return Run.create(out, config.to_dict(cfg), cfg.seed)
 
 
 # --------------------------------------------------------------------------------------------
 # Stage bookkeeping
 # --------------------------------------------------------------------------------------------
-
-
-def marker(run: Run, stage: str) -> dict | None:
-    """The record of ``stage``'s last end, or None if it never ended."""
-    name = f"stages/{stage}.json"
-    return run.read_json(name) if run.exists(name) else None
-
-
-def identity(run: Run, stage: str, *, exact: bool = False) -> str:
-    """A digest of what ``stage``'s outputs hold now: the content digests of its shards
-    (measured times left out, unless ``exact``) and the sha256 of every file it wrote."""
-    h = hashlib.sha256(stage.encode())
-    out = OUTPUTS[stage]
-    for name in out.get("shards", ()):
-        h.update(f"\nshards {name} {run.content_digest(name, exact=exact)}".encode())
-    for rel in out.get("files", ()):
-        h.update(f"\nfiles {rel}".encode())
-        for path in _files_under(run, rel):
-            h.update(f"\n{path} {sfs.sha256_hex(sfs.read_file(run.fs, path))}".encode())
-    return "sha256:" + h.hexdigest()
-
-
-def _files_under(run: Run, rel: str) -> list[str]:
-    """Every file at or under ``rel`` in the run, sorted (temp files of a writer left out)."""
-    path = run.path(rel, mkdir=False)
-    info = sfs.file_info(run.fs, [path])[0]
-    if sfs.is_file(info):
-        return [path]
-    if not sfs.is_dir(info):
-        return []
-    found = sfs.list_dir(run.fs, path, recursive=True)
-    return sorted(i.path for i in found if sfs.is_file(i) and ".tmp-" not in i.path)
-
-
-def _current_inputs(ctx: Context, stage: str) -> dict[str, str | None] | None:
-    """The identities of the upstream stages as they now stand, or None if one is unfinished."""
-    inputs = {}
-    for up in UPSTREAM[stage]:
-        up_mark = marker(ctx.run, up)
-        if up_mark is None or not up_mark.get("complete"):
-            return None
-        inputs[up] = up_mark.get("exact" if stage in READS_MEASURED else "identity")
-    return inputs
-
-
-def inputs_match(ctx: Context, stage: str, mark: dict) -> bool:
-    """True when every upstream stage is complete and is what ``stage`` last ended on."""
-    return _current_inputs(ctx, stage) == mark.get("inputs")
-
-
-def is_fresh(ctx: Context, stage: str) -> bool:
-    """True when ``stage`` completed on the current outputs of its upstream stages and its own
-    outputs still hold what it left."""
-    mark = marker(ctx.run, stage)
-    return (
-        mark is not None
-        and bool(mark.get("complete"))
-        and inputs_match(ctx, stage, mark)
-        and identity(ctx.run, stage) == mark.get("identity")
-    )
-
-
-def invalidate(ctx: Context, stage: str) -> None:
-    """Withdraw a stage's outputs (its inputs changed): shards cleared, files removed."""
-    out = OUTPUTS[stage]
-    for name in out.get("shards", ()):
-        ctx.run.clear(name)
-    for rel in out.get("files", ()):
-        ctx.run.remove(rel)
 
 
 def _finish(
@@ -181,19 +69,14 @@ def _finish(
     ``committed`` count units of output (default: one per item, the failed ones not committed)."""
     failed = failed or []
     ctx.run.compact()  # on S3: the next stage's readers list each records folder, not GET each
-    mark = {
-        "stage": stage,
-        "identity": identity(ctx.run, stage),
-        "exact": identity(ctx.run, stage, exact=True),
-        "inputs": _current_inputs(ctx, stage),
-        "planned": planned,
-        "committed": planned - len(failed) if committed is None else committed,
-        "failed": len(failed),
-        "complete": not failed,
-        "summary": summary,
-        "finished": time.time(),
-    }
-    ctx.run.write_json(f"stages/{stage}.json", mark)
+    mark = resume.mark_finished(
+        ctx.run,
+        stage,
+        summary,
+        planned=planned,
+        failed=len(failed),
+        committed=planned - len(failed) if committed is None else committed,
+    )
     ctx.summaries[stage] = summary
     if failed:
         missing = planned - mark["committed"]
@@ -214,21 +97,21 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
     the record of earlier ones when every item is now committed)."""
     cfg = ctx.cfg
     todo = [(i, p) for i, p in items if i not in done]
-    progress = O.Progress(
+    progress = orchestrate.Progress(
         len(items),
         stage,
         sink=lambda snap: ctx.run.write_json("progress.json", snap),
         every_s=cfg.ray.progress_every_s,
     )
     progress.skip(len(items) - len(todo))
-    outcomes: list[O.Outcome] = []
+    outcomes: list[orchestrate.Outcome] = []
     if todo:
         n_workers = pool_size(ctx, len(todo))
         device = "cuda" if cfg.ray.gpus_per_worker > 0 else "cpu"
-        pool = O.make_pool(
-            O.PoolSpec(
+        pool = orchestrate.make_pool(
+            orchestrate.PoolSpec(
                 _worker_class(),
-                args=(C.to_dict(cfg), ctx.run.uri, cfg.ray.cpus_per_worker, device),
+                args=(config.to_dict(cfg), ctx.run.uri, cfg.ray.cpus_per_worker, device),
                 n_workers=n_workers,
                 num_cpus=cfg.ray.cpus_per_worker,
                 num_gpus=cfg.ray.gpus_per_worker,
@@ -236,7 +119,7 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
             )
         )
         try:
-            outcomes = O.fan_out(
+            outcomes = orchestrate.fan_out(
                 pool,
                 method,
                 todo,
@@ -246,7 +129,7 @@ def _fan_out(ctx: Context, stage: str, method: str, items: list[tuple[str, dict]
                 progress=progress,
             )
         finally:
-            O.close_pool(pool)
+            orchestrate.close_pool(pool)
     progress.close()
     failed = [o for o in outcomes if not o.ok]
     record = f"failures/{stage}.json"
@@ -274,7 +157,7 @@ def _worker_class():
 # --------------------------------------------------------------------------------------------
 
 
-def interaction_plan(cfg: C.Config) -> list[tuple[str, dict]]:
+def interaction_plan(cfg: config.Config) -> list[tuple[str, dict]]:
     """Interaction shards: (shard id, payload with the number of trajectories and world batch)."""
     steps = cfg.interactions.steps_per_trajectory
     n_traj = math.ceil(cfg.interactions.n_interactions / steps)
@@ -291,7 +174,7 @@ def interaction_plan(cfg: C.Config) -> list[tuple[str, dict]]:
     return items
 
 
-def stage_interactions(ctx: Context) -> dict:
+def run_interactions(ctx: Context) -> dict:
     """Random interactions for dynamics training, one Zarr shard per task."""
     items = interaction_plan(ctx.cfg)
     outcomes, failed = _fan_out(
@@ -306,16 +189,21 @@ def stage_interactions(ctx: Context) -> dict:
         # collision-free capsule start was found).
         "dropped_this_run": _count(o.result["reasons"] for o in outcomes if o.ok),
     }
-    _write_stats(ctx)
+    normaliser = None
+    if ctx.run.committed("interactions"):
+        # The dynamics normaliser's stats, once, in stats.json: computed where and as the
+        # trainer would (same task shape, threads and device), so it trains the same model.
+        normaliser = {"dynamics": _run_trainer(ctx, "dynamics_normaliser")}
+    _write_stats(ctx, normaliser)
     return _finish(ctx, "interactions", summary, planned=len(items), failed=failed)
 
 
-def _write_stats(ctx: Context) -> None:
+def _write_stats(ctx: Context, normaliser: dict | None = None) -> None:
     """(Re)write the run's ``stats.json`` (``qgmg.data.stats``: exact statistics of what it
-    holds), after the interactions and again when the labels land."""
+    holds, and the normalisers' stats), after the interactions and when the labels land."""
     from qgmg.data.stats import write_stats
 
-    write_stats(ctx.run)
+    write_stats(ctx.run, normaliser)
 
 
 def _count(counts) -> dict[str, int]:
@@ -327,15 +215,8 @@ def _count(counts) -> dict[str, int]:
     return out
 
 
-# The streams a run stores: training queries (labelled) and test queries (the evaluation's). The
-# validation stream is drawn by ``benchmarks.fresh_queries`` for tuning, never stored.
-STORED_STREAMS: tuple[str, ...] = ("train", "test")
-
-
-def query_plan(cfg: C.Config) -> list[tuple[str, dict]]:
+def query_plan(cfg: config.Config) -> list[tuple[str, dict]]:
     """Queries shards: a few trajectories of one stream per task, rolled in one batched world."""
-    from qgmg.queries import stream_size
-
     per = cfg.ray.trajectories_per_task
     items = []
     for stream in STORED_STREAMS:
@@ -348,7 +229,7 @@ def query_plan(cfg: C.Config) -> list[tuple[str, dict]]:
     return items
 
 
-def stage_queries(ctx: Context) -> dict:
+def run_queries(ctx: Context) -> dict:
     """Planning queries (s1, sG, actions) from random pushes, train and test split."""
     items = query_plan(ctx.cfg)
     outcomes, failed = _fan_out(ctx, "queries", "queries", items, ctx.run.committed("queries"))
@@ -372,23 +253,9 @@ def stage_queries(ctx: Context) -> dict:
     return _finish(ctx, "queries", summary, planned=len(items), failed=failed)
 
 
-def _query_ids(run: Run, split: str) -> list[str]:
-    """The ids of a split's queries, by trajectory and cut-off."""
-    t = run.read_table(
-        "queries", filters=f"split = '{split}'", columns=["query_id", "trajectory_id", "t_window"]
-    )
-    keys = zip(
-        t.column("trajectory_id").to_pylist(),
-        t.column("t_window").to_pylist(),
-        t.column("query_id").to_pylist(),
-        strict=True,
-    )
-    return [q for _t, _w, q in sorted(keys)]
-
-
-def stage_stage1(ctx: Context) -> dict:
+def run_stage1(ctx: Context) -> dict:
     """Stage 1 for every training query."""
-    ids = _query_ids(ctx.run, "train")
+    ids = query_ids(ctx.run, "train")
     items = [(q, {"query_id": q}) for q in ids]
     _, failed = _fan_out(ctx, "stage1", "stage1", items, ctx.run.committed("stage1"))
     t = ctx.run.read_table("stage1", columns=["omega_prior", "wall_s"])
@@ -400,19 +267,6 @@ def stage_stage1(ctx: Context) -> dict:
         else 0.0,
     }
     return _finish(ctx, "stage1", summary, planned=len(items), failed=failed)
-
-
-def lockstep_groups(items: list, size: int, workers: int = 1) -> list[list]:
-    """``items`` in order, in groups of at most ``size`` sized to the work left: each group takes
-    at most 1/(2 * ``workers``) of what remains, so a stage's last groups are small and the
-    workers finish together instead of idling behind a few large ones (guided scheduling)."""
-    size, share = max(1, int(size)), 2 * max(1, int(workers))
-    out, i = [], 0
-    while i < len(items):
-        n = min(size, max(1, -(-(len(items) - i) // share)))
-        out.append(items[i : i + n])
-        i += n
-    return out
 
 
 def pool_size(ctx: Context, n_items: int) -> int:
@@ -427,7 +281,7 @@ def pool_size(ctx: Context, n_items: int) -> int:
     return max(1, min(n, n_items))
 
 
-def stage_stage2(ctx: Context) -> dict:
+def run_stage2(ctx: Context) -> dict:
     """Stage 2 (Algorithm 1) for every query that has a stage-1 prior, in groups of queries a
     worker runs side by side (``ray.lockstep_episodes`` episodes: R seeds per query)."""
     t = ctx.run.read_table("stage1", columns=["query_id", "omega_prior"])
@@ -436,10 +290,10 @@ def stage_stage2(ctx: Context) -> dict:
     )
     done = ctx.run.committed("stage2")
     todo = sorted(q for q in prior if q not in done)
-    per = max(1, ctx.cfg.ray.lockstep_episodes // ctx.cfg.stage2.seeds)
+    per = max(1, ctx.cfg.ray.lockstep_episodes // ctx.cfg.stage2.repeats)
     items = [
         (g[0], {"queries": [{"query_id": q, "omega_prior": prior[q]} for q in g]})
-        for g in lockstep_groups(todo, per, pool_size(ctx, len(todo)))
+        for g in orchestrate.lockstep_groups(todo, per, pool_size(ctx, len(todo)))
     ]
     _, failed = _fan_out(ctx, "stage2", "stage2", items, set())
     t2 = ctx.run.read_table("stage2", columns=["omega_star", "n_mpc", "feasible"])
@@ -467,7 +321,7 @@ def _trainer_task(fn_name: str, cfg_dict: dict, run_uri: str, threads: int) -> d
     # The device is what Ray gave this task, not what was asked for: a GPU is used exactly when
     # one was reserved (and the trainer reports it).
     device = "cuda" if ray.get_gpu_ids() else "cpu"
-    return getattr(trainers, fn_name)(C.from_dict(cfg_dict), Run.open(run_uri), device=device)
+    return getattr(trainers, fn_name)(config.from_dict(cfg_dict), Run.open(run_uri), device=device)
 
 
 def _run_trainer(ctx: Context, fn_name: str) -> dict:
@@ -479,7 +333,7 @@ def _run_trainer(ctx: Context, fn_name: str) -> dict:
     )
     cpus = min(cfg.ray.trainer_cpus, max(1, int(ray.cluster_resources().get("CPU", 1))))
     task = ray.remote(_trainer_task).options(num_cpus=cpus, num_gpus=gpus, max_retries=1)
-    ref = task.remote(fn_name, C.to_dict(cfg), ctx.run.uri, cpus)
+    ref = task.remote(fn_name, config.to_dict(cfg), ctx.run.uri, cpus)
     try:
         return ray.get(ref)
     except ray.exceptions.RayTaskError as e:
@@ -488,167 +342,87 @@ def _run_trainer(ctx: Context, fn_name: str) -> dict:
         raise
 
 
-def stage_train_dynamics(ctx: Context) -> dict:
+def run_train_dynamics(ctx: Context) -> dict:
     """Train the GNN dynamics model on the stored interactions."""
     summary = _run_trainer(ctx, "train_dynamics")
     return _finish(ctx, "train_dynamics", summary)
 
 
-def stage_train_generator(ctx: Context) -> dict:
+def run_train_generator(ctx: Context) -> dict:
     """Train the diffusion model generator on queries joined with stage-2 omega*."""
     summary = _run_trainer(ctx, "train_generator")
     return _finish(ctx, "train_generator", summary)
 
 
-def fixed_omegas(run: Run, k: int) -> dict[str, list[int]]:
-    """The methods whose omega is the same for every query: ``full``, ``minimal`` and ``mode``
-    (the most frequent training omega*; all ones before any stage-2 row exists)."""
-    from qgmg.evaluate import mode_baseline
-
-    # Only training queries have stage-2 rows, so the view is the training data.
-    stars = run.training_view().column("omega_star").to_pylist()
-    mode = mode_baseline(np.asarray(stars, np.int8)).tolist() if stars else [1] * k
-    return {"full": [1] * k, "minimal": [0] * k, "mode": mode}
-
-
-def method_omegas(run: Run, k: int) -> dict[str, list[int] | None]:
-    """Every method's omega: the fixed ones', None for those that choose it per query (the
-    generators and ``contact``, in the worker)."""
-    from qgmg.evaluate import PER_QUERY
-
-    return {**{m: None for m in PER_QUERY}, **fixed_omegas(run, k)}
-
-
-def episode_groups(
-    methods: Sequence[str], omegas: dict[str, list[int] | None]
-) -> list[tuple[str, list[str]]]:
-    """(method, others) pairs, in ``methods`` order: each method with a fixed omega leads the
-    later ones with the same omega (they share its deterministic episode); a method that picks
-    omega per query (None) leads alone."""
-    groups: dict[tuple, tuple[str, list[str]]] = {}
-    for m in methods:
-        key = tuple(omegas[m]) if omegas.get(m) is not None else (m,)
-        if key in groups:
-            groups[key][1].append(m)
-        else:
-            groups[key] = (m, [])
-    return list(groups.values())
-
-
-def eval_episodes(ctx: Context) -> list[dict]:
-    """The evaluation's episodes: one per (held-out query, method), ``mode`` from the training
-    omega*, each with the methods that share it and whether it is planned alone.
-
-    Methods with the same fixed omega (``mode`` is often ``minimal``'s) share one episode: it is
-    deterministic given the query, omega and seed, so its rows are written for each of them
-    (``also``) and it is named after the first. The first ``eval.n_timed`` test queries are
-    planned alone (their planning times are the paper's); the rest run in lockstep.
-    """
-    cfg, k = ctx.cfg, ctx.cfg.tree.n_segments
-    ids = _query_ids(ctx.run, "test")[: cfg.eval.n_test]
-    omegas = method_omegas(ctx.run, k)
-    groups = episode_groups(METHODS, omegas)  # the same for every query
-    return [
-        {
-            "query_id": q,
-            "method": m,
-            "omega": omegas[m],
-            "also": also,
-            "alone": i < cfg.eval.n_timed,
-        }
-        for i, q in enumerate(ids)
-        for m, also in groups
-    ]
-
-
-def eval_plan(ctx: Context) -> list[tuple[str, dict]]:
-    """Work items for the episodes not yet committed: one per episode planned alone, and groups
-    of ``ray.lockstep_episodes`` for the rest."""
-    done = ctx.run.committed("eval", "table")
-    todo = [e for e in eval_episodes(ctx) if episode_id(e["query_id"], e["method"]) not in done]
-    alone = [[e] for e in todo if e["alone"]]
-    rest = [e for e in todo if not e["alone"]]
-    together = lockstep_groups(rest, ctx.cfg.ray.lockstep_episodes, pool_size(ctx, len(todo)))
-    return [
-        (episode_id(g[0]["query_id"], g[0]["method"]), {"episodes": g, "alone": g[0]["alone"]})
-        for g in alone + together
-    ]
-
-
-def stage_evaluate(ctx: Context) -> dict:
+def run_evaluate(ctx: Context) -> dict:
     """Closed-loop MPC on held-out queries with every method."""
-    planned = len(eval_episodes(ctx))
-    _, failed = _fan_out(ctx, "evaluate", "evaluate", eval_plan(ctx), set())
+    planned = len(eval_episodes(ctx.run, ctx.cfg))
+    items = eval_plan(ctx.run, ctx.cfg, lambda n: pool_size(ctx, n))
+    _, failed = _fan_out(ctx, "evaluate", "evaluate", items, set())
     rows = ctx.run.rows("eval")
     done = ctx.run.read_table("eval", columns=["episode"]).column("episode").unique()
     summary = {"episodes": len(done), "rows": rows, "failed": len(failed)}
     return _finish(ctx, "evaluate", summary, planned=planned, failed=failed, committed=len(done))
 
 
-def stage_report(ctx: Context) -> dict:
+def run_report(ctx: Context) -> dict:
     """report.md and plots from the eval table."""
-    from qgmg.evaluate import write_report
-
     summary = write_report(ctx.run, ctx.cfg)
     return _finish(ctx, "report", summary)
 
 
 STAGE_FUNCS: dict[str, Callable[[Context], dict]] = {
-    "interactions": stage_interactions,
-    "train_dynamics": stage_train_dynamics,
-    "queries": stage_queries,
-    "stage1": stage_stage1,
-    "stage2": stage_stage2,
-    "train_generator": stage_train_generator,
-    "evaluate": stage_evaluate,
-    "report": stage_report,
+    "interactions": run_interactions,
+    "train_dynamics": run_train_dynamics,
+    "queries": run_queries,
+    "stage1": run_stage1,
+    "stage2": run_stage2,
+    "train_generator": run_train_generator,
+    "evaluate": run_evaluate,
+    "report": run_report,
 }
 
 
 def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = False) -> dict:
     """Run ``stages`` (default: all) in order, skipping fresh ones; returns per-stage summaries
     with wall times. Holds the run's lock throughout: a second driver is refused."""
-    wanted = list(STAGES) if stages is None else stages
-    unknown = [s for s in wanted if s not in STAGES]
+    wanted = list(resume.STAGES) if stages is None else stages
+    unknown = [s for s in wanted if s not in resume.STAGES]
     if unknown:
-        raise StageFailed(f"unknown stage(s) {unknown}; expected some of {', '.join(STAGES)}")
+        raise StageFailed(
+            f"unknown stage(s) {unknown}; expected some of {', '.join(resume.STAGES)}"
+        )
     timings: dict[str, float] = {}
     with ctx.run.lock():
-        for stage in STAGES:
+        for stage in resume.STAGES:
             if stage not in wanted:
                 continue
-            mark = marker(ctx.run, stage)
-            if not force and is_fresh(ctx, stage):
+            mark = resume.marker(ctx.run, stage)
+            if not force and resume.is_fresh(ctx.run, stage):
                 ctx.log(f"[{stage}] up to date, skipped")
                 ctx.summaries[stage] = {"skipped": True}
                 continue
-            if mark is not None and (force or not inputs_match(ctx, stage, mark)):
+            if mark is not None and (force or not resume.inputs_match(ctx.run, stage, mark)):
                 ctx.log(f"[{stage}] inputs changed: withdrawing its old outputs")
-                invalidate(ctx, stage)
-            # Until it ends, the marker says what it runs on and that it is not complete: nothing
-            # downstream trusts it, and a rerun after a crash knows whether to resume or redo.
-            started = {"stage": stage, "inputs": _current_inputs(ctx, stage), "complete": False}
-            ctx.run.write_json(f"stages/{stage}.json", {**started, "started": time.time()})
+                resume.invalidate(ctx.run, stage)
+            resume.mark_started(ctx.run, stage)
             ctx.log(f"[{stage}] running")
             t0 = time.perf_counter()
             summary = STAGE_FUNCS[stage](ctx)
             timings[stage] = round(time.perf_counter() - t0, 2)
             ctx.log(f"[{stage}] done in {timings[stage]:.1f} s: {summary}")
-            _note_time(ctx, stage, timings[stage])
+            resume.note_time(ctx.run, stage, timings[stage], _ray_cpus())
             write_card(ctx.run)  # the dataset card says what the run holds after each stage
         if not ctx.run.exists(CARD_FILE):  # a run from before the card, every stage skipped
             write_card(ctx.run)
     return {"stages": ctx.summaries, "stages_s": timings}
 
 
-def _note_time(ctx: Context, stage: str, wall_s: float) -> None:
-    """Add how long ``stage`` took and the CPUs Ray had to its marker (for the dataset card);
-    neither is part of what a rerun compares."""
+def _ray_cpus() -> float | None:
+    """The CPUs of the Ray cluster this driver is connected to (None without Ray)."""
     import ray
 
-    name = f"stages/{stage}.json"
-    cores = ray.cluster_resources().get("CPU") if ray.is_initialized() else None
-    ctx.run.write_json(name, {**ctx.run.read_json(name), "wall_s": wall_s, "cores": cores})
+    return ray.cluster_resources().get("CPU") if ray.is_initialized() else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -658,7 +432,7 @@ def _note_time(ctx: Context, stage: str, wall_s: float) -> None:
 
 def add_job_arguments(parser: Any) -> None:
     """The options every job takes: config, output URI, Ray address, workers."""
-    C.add_arguments(parser)
+    config.add_arguments(parser)
     parser.add_argument("--out", required=True, help="run folder or URI (e.g. runs/NAME, s3://...)")
     parser.add_argument(
         "--address",
@@ -688,9 +462,11 @@ def job_main(
 
 def run_from_args(args: Any, stages: list[str] | None) -> int:
     """Run stages for parsed ``add_job_arguments`` options; prints where the outputs are."""
-    cfg = C.from_arguments(args)
-    address = args.address or O.default_address()
-    O.init_ray(address, num_cpus=cfg.ray.num_cpus, object_store_gib=cfg.ray.object_store_gib)
+    cfg = config.from_arguments(args)
+    address = args.address or orchestrate.default_address()
+    orchestrate.init_ray(
+        address, num_cpus=cfg.ray.num_cpus, object_store_gib=cfg.ray.object_store_gib
+    )
     run = open_run(cfg, args.out)
     ctx = Context(cfg=cfg, run=run, workers=args.workers)
     t0 = time.perf_counter()
@@ -698,6 +474,6 @@ def run_from_args(args: Any, stages: list[str] | None) -> int:
     result["wall_s"] = round(time.perf_counter() - t0, 2)
     run.write_json(f"stages/last-{'-'.join(stages) if stages else 'all'}.json", result)
     print(f"run: {args.out}")
-    if marker(run, "report") is not None and (stages is None or "report" in stages):
+    if resume.marker(run, "report") is not None and (stages is None or "report" in stages):
         print(f"report: {run.path('eval/report.md', mkdir=False)}")
     return 0

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from qgmg.sim.state import State
     from qgmg.sim.tree import Tree
     from qgmg.sim.world import World
+    from qgmg.store import Run
 
 
 @dataclass
@@ -87,6 +88,9 @@ class TrajectoryPlan:
 
 
 STREAMS: tuple[str, ...] = ("train", "validation", "test")
+# The streams a run stores: training queries (labelled) and test queries (the evaluation's). The
+# validation stream is drawn by ``benchmarks.fresh_queries`` for tuning, never stored.
+STORED_STREAMS: tuple[str, ...] = ("train", "test")
 
 
 def check_stream(stream: str) -> str:
@@ -114,6 +118,20 @@ def query_id(stream: str, trajectory_id: int, t_window: int) -> str:
 def trajectory_of(qid: str) -> str:
     """The trajectory a query id names ("train-12" of "train-12-17"; "12" of an old "12-17")."""
     return qid.rsplit("-", 1)[0]
+
+
+def query_ids(run: Run, split: str) -> list[str]:
+    """The ids of a split's stored queries, by trajectory and cut-off."""
+    t = run.read_table(
+        "queries", filters=f"split = '{split}'", columns=["query_id", "trajectory_id", "t_window"]
+    )
+    keys = zip(
+        t.column("trajectory_id").to_pylist(),
+        t.column("t_window").to_pylist(),
+        t.column("query_id").to_pylist(),
+        strict=True,
+    )
+    return [q for _t, _w, q in sorted(keys)]
 
 
 def trajectory_rng(seed: int, trajectory_id: int, stream: str = "train") -> np.random.Generator:

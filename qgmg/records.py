@@ -10,14 +10,18 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from qgmg.sim.state import State
+from qgmg.store.errors import StoreError
 
 if TYPE_CHECKING:
     from qgmg.optimize.stage1 import Stage1Result
     from qgmg.optimize.stage2 import Stage2Label
     from qgmg.planning.episode import EpisodeResult
     from qgmg.queries import Query
+    from qgmg.store import Run
 
 STATE_FIELDS = ("pos", "vel", "ee_pos", "ee_hist", "vel_hist")
 
@@ -225,3 +229,35 @@ def eval_row(
         "traj_shard": traj_shard,
         "traj_index": 0 if traj_shard else None,
     }
+
+
+def labels_view(run: Run, feasible_only: bool = True, extra: tuple[str, ...] = ()) -> pa.Table:
+    """The labels of a run: queries joined with stage 2 on query_id, every queries column plus
+    omega_star and c_star, for the feasible queries only (an infeasible one has a stage-2
+    row but no label; schema v1 knew no such thing, so all of a v1 run's rows are labels).
+
+    Only table rows are read, never arrays (``qgmg.data.LabelDataset`` reads those lazily
+    over this view). ``feasible_only`` False keeps the infeasible queries too; ``extra``
+    appends those stage-2 columns the run's schema has (e.g. ``prior_cost``)."""
+    queries = run.read_table("queries")
+    columns = run.schema.table("stage2").column_names
+    feasible = "feasible" in columns
+    more = [c for c in extra if c in columns and c not in ("omega_star", "c_star")]
+    stage2 = run.read_table(
+        "stage2",
+        columns=["query_id", "omega_star", "c_star", *more],
+        filters=pc.field("feasible") if feasible and feasible_only else None,
+    )
+    keys = stage2.column("query_id")
+    if pc.count_distinct(keys).as_py() != len(keys):
+        counts = pc.value_counts(keys).to_pylist()
+        dup = next(c["values"] for c in counts if c["counts"] > 1)
+        raise StoreError(f"stage2 has more than one row for query_id {dup!r}")
+    # An index join: Arrow's hash join cannot carry list columns such as omega_star.
+    idx = pc.index_in(queries.column("query_id"), value_set=keys)
+    keep = pc.is_valid(idx)
+    view = queries.filter(keep)
+    take = idx.filter(keep)
+    for col in ("omega_star", "c_star", *more):
+        view = view.append_column(stage2.schema.field(col), stage2.column(col).take(take))
+    return view

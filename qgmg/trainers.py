@@ -7,12 +7,14 @@ the device it is given, and returns the same JSON-able summary.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.errors import QgmgError
 from qgmg.models.training import TrainResult
 from qgmg.store import Run
@@ -45,21 +47,75 @@ def summary(res: TrainResult, device: str, **inputs: int | float) -> dict[str, A
     }
 
 
-def train_dynamics(cfg: C.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
-    """Train the GNN dynamics model on every committed interaction shard of ``run``."""
-    from qgmg.data import InteractionDataset
-    from qgmg.models.train_dynamics import train_dynamics as train
-    from qgmg.sim.tree import make_tree
+# What the dynamics normaliser's stats depend on besides the interactions: the trainer's guarded
+# sections (the tree, the graphs, the model's sizes, the split and the sample draw) and the seed.
+NORMALISER_SECTIONS = ("tree", "sim", "graph", "model", "train")
 
+
+def _interaction_shards(run: Run) -> list[str]:
     shard_ids = sorted(run.committed("interactions"))
     if not shard_ids:
         raise QgmgError(f"{run.uri}: no interaction shards; run the interactions stage first")
+    return shard_ids
+
+
+def normaliser_inputs(cfg: config.Config, run: Run, device: str) -> dict[str, str]:
+    """What a dynamics normaliser is of: the run's interactions, the config sections and seed it
+    reads, and the device its graph features are computed on (a GPU rounds differently)."""
+    d = config.to_dict(cfg)
+    keyed = {"seed": cfg.seed, **{k: d[k] for k in NORMALISER_SECTIONS}}
+    text = json.dumps(keyed, sort_keys=True, separators=(",", ":"))
+    return {
+        "interactions": run.content_digest("interactions", "arrays"),
+        "config": "sha256:" + hashlib.sha256(text.encode()).hexdigest(),
+        "device": device,
+    }
+
+
+def dynamics_normaliser(cfg: config.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
+    """The dynamics normaliser's stats on the training split of the run's interactions, computed
+    once (the interactions stage stores them in ``stats.json``), with the ``inputs`` they are of."""
+    from qgmg.data import InteractionDataset
+    from qgmg.models.train_dynamics import dynamics_stats
+    from qgmg.sim.tree import make_tree
+
+    data = InteractionDataset(run, shards=_interaction_shards(run), cache_shards=1)
+    stats = dynamics_stats(data.shard_arrays, make_tree(cfg.tree), cfg, device=device)
+    return {"inputs": normaliser_inputs(cfg, run, device), "stats": stats}
+
+
+def stored_normaliser(cfg: config.Config, run: Run, device: str) -> dict[str, Any] | None:
+    """The dynamics normaliser's stats from ``stats.json`` if they are of exactly these inputs."""
+    from qgmg.data.stats import normaliser_of
+
+    entry = normaliser_of(run, "dynamics")
+    if entry is None or entry.get("inputs") != normaliser_inputs(cfg, run, device):
+        return None
+    return entry.get("stats")
+
+
+def train_dynamics(
+    cfg: config.Config, run: Run, device: str = "cpu", stats: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Train the GNN dynamics model on every committed interaction shard of ``run``; its
+    normaliser's stats are ``stats`` if given, else those ``stats.json`` holds for these inputs,
+    else computed on the training split (a run written before the file held them)."""
+    from qgmg.data import InteractionDataset
+    from qgmg.models.train_dynamics import fit_dynamics
+    from qgmg.sim.tree import make_tree
+
+    shard_ids = _interaction_shards(run)
+    source = "given"
+    if stats is None:
+        stats = stored_normaliser(cfg, run, device)
+        source = "stats.json" if stats is not None else "computed"
     # The users' dataset, read a shard at a time (its batches draw from every trajectory at
     # random, so the trainer keeps the samples in memory: InteractionSet).
     data = InteractionDataset(run, shards=shard_ids, cache_shards=1)
     with run.local_dir("models/dynamics") as out:  # the run's folder, or a copy synced back
-        res = train(data.shard_arrays, make_tree(cfg.tree), cfg, out, device=device, progress=True)
-    return summary(res, device, shards=len(shard_ids))
+        tree = make_tree(cfg.tree)
+        res = fit_dynamics(data.shard_arrays, tree, cfg, out, device=device, stats=stats)
+    return summary(res, device, shards=len(shard_ids)) | {"normaliser": source}
 
 
 def query_clouds(run: Run, rows: list[dict]) -> tuple[np.ndarray, ...]:
@@ -94,7 +150,7 @@ def generator_data(run: Run):
 
 
 def train_generator(
-    cfg: C.Config,
+    cfg: config.Config,
     run: Run,
     device: str = "cpu",
     *,
@@ -122,8 +178,12 @@ def train_generator(
     Returns the trainer summary, with ``examples`` (labels trained and validated on),
     ``trajectories``, ``seed`` and ``fraction``.
     """
-    from qgmg.models.train_generator import check_fraction, check_seed, trajectory_subset
-    from qgmg.models.train_generator import train_generator as train
+    from qgmg.models.train_generator import (
+        check_fraction,
+        check_seed,
+        fit_generator,
+        trajectory_subset,
+    )
     from qgmg.sim.tree import make_tree
 
     used = cfg.seed if seed is None else check_seed(seed)
@@ -136,10 +196,10 @@ def train_generator(
         data = data.take(trajectory_subset(data.groups, fraction, used))
     kw = {"device": device, "progress": True, "seed": used}
     if out is not None:
-        res = train(data, make_tree(cfg.tree), cfg, Path(out), **kw)
+        res = fit_generator(data, make_tree(cfg.tree), cfg, Path(out), **kw)
     else:
         with run.local_dir("models/generator") as folder:  # the run's, or a copy synced back
-            res = train(data, make_tree(cfg.tree), cfg, folder, **kw)
+            res = fit_generator(data, make_tree(cfg.tree), cfg, folder, **kw)
     return summary(
         res,
         device,

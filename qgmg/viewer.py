@@ -88,7 +88,7 @@ def episode_name(query_id: str, method: str | None) -> str:
 def load_episode(run: Any, query_id: str, method: str | None = None, threads: int = 1) -> Episode:
     """The view of query ``query_id`` of ``run``: its evaluation episode with ``method``, or
     with no method the query itself (replayed from s1 on ``threads`` CPU threads)."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.graph import make_resolution
     from qgmg.sim.capsule import axis_vector
     from qgmg.sim.tree import make_tree
@@ -96,8 +96,8 @@ def load_episode(run: Any, query_id: str, method: str | None = None, threads: in
     if not isinstance(query_id, str) or not query_id:
         raise ViewError(f"query id must be a non-empty string, got {query_id!r}")
     try:
-        cfg = C.from_dict(run.config)
-    except C.ConfigError as e:
+        cfg = config.from_dict(run.config)
+    except config.ConfigError as e:
         raise ViewError(f"{run.uri}: run.json holds a config this qgmg cannot use ({e})") from None
     query = _load_query(run, query_id)
     tree = make_tree(cfg.tree)

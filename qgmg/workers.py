@@ -4,19 +4,24 @@ One remote call is one unit of work (an interaction shard, a queries shard, one 
 stage 2, one evaluation episode), never a horizon step. Every unit persists its own result through
 the store and returns small metadata. Seeds come from the run seed and the item id, so a retried
 unit recomputes exactly what the first attempt would have.
+
+The actor is thin: what a stage computes lives in its stage module (``qgmg.interactions``,
+``qgmg.queries``, ``qgmg.optimize.stage1`` / ``stage2``), as plain functions taking the world, the
+models or an episode runner; the worker holds those, fans episodes out in lockstep, calls the stage
+function and stores what it returns.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from qgmg import config as C
-from qgmg import records, seeds
+from qgmg import config, records, seeds
 from qgmg.faults import item_fault
 from qgmg.models.checkpoint import DYNAMICS_CKPT, GENERATOR_CKPT
 
@@ -32,7 +37,7 @@ class Worker:
         from qgmg.store import Run
 
         cap_threads(threads)
-        self.cfg = C.from_dict(cfg_dict)
+        self.cfg = config.from_dict(cfg_dict)
         init_taichi(self.cfg.sim.arch, threads)
         self.run = Run.open(run_uri)
         self.run.writer = _ray_node()  # each record says which node wrote it
@@ -53,21 +58,12 @@ class Worker:
         return self._worlds[batch]
 
     def lockstep(self, specs: list, dynamics: Any = None, plan: Any = None) -> list:
-        """Closed-loop episodes of ``specs`` (``EpisodeSpec``), ``ray.lockstep_episodes`` at a
-        time side by side, in that order. Worlds come in powers of two (each batch size is
-        compiled once), the envs beyond a group idling. ``dynamics`` and ``plan`` (a
-        ``PlanConfig``) default to the run's model and the config's planner."""
-        from qgmg.planning.episode import run_episodes
-
+        """Closed-loop episodes of ``specs`` (``EpisodeSpec``) in lockstep (``run_lockstep``) on
+        this worker's worlds; ``dynamics`` and ``plan`` (a ``PlanConfig``) default to the run's
+        model and the config's planner."""
         dynamics = self.dynamics() if dynamics is None else dynamics
         plan = self.cfg.plan if plan is None else plan
-        e_max = self.cfg.ray.lockstep_episodes
-        out = []
-        for i in range(0, len(specs), e_max):
-            group = specs[i : i + e_max]
-            size = min(1 << (len(group) - 1).bit_length(), max(e_max, 1))
-            out += run_episodes(self.world(max(size, len(group))), dynamics, group, plan)
-        return out
+        return run_lockstep(self.world, dynamics, specs, plan, self.cfg.ray.lockstep_episodes)
 
     def _cached(self, name: str, stamp: Any, load):
         """``load()``'s model, kept under ``name`` until ``stamp`` changes (a retrained model
@@ -91,7 +87,9 @@ class Worker:
     def dynamics(self, bf16: bool | None = None):
         """The trained GNN behind the planner's Dynamics interface, one copy per precision
         (``bf16`` as ``resolve_bf16`` takes it: None is ``model.bf16`` where native)."""
-        from qgmg.models.dynamics import GNNDynamics, load_dynamics, resolve_bf16
+        from qgmg.models.dynamics import load_dynamics
+        from qgmg.models.gnn_dynamics import GNNDynamics
+        from qgmg.models.precision import resolve_bf16
 
         bf16 = resolve_bf16(bf16, self.cfg.model, self.device)
 
@@ -140,25 +138,18 @@ class Worker:
 
     def interactions(self, payload: dict) -> dict:
         """One interaction shard: random pushes with random omega, stored as trajectories."""
-        from qgmg.interactions import collect_interactions
+        from qgmg.interactions import collect_shard, shard_row
 
         t0 = time.perf_counter()
         sid = payload["shard_id"]
         item_fault(sid)
         world = self.world(payload["batch"])
-        rng = seeds.rng(self.run.seed, "interactions", sid)
-        reasons: dict[str, int] = {}
-        arrays = collect_interactions(
-            world, self.resolution, self.cfg, rng, payload["n"], reasons=reasons
+        arrays, dropped, why = collect_shard(
+            world, self.resolution, self.cfg, self.run.seed, sid, payload["n"]
         )
-        no_start = int(arrays.pop("n_no_start"))
-        dropped = int(arrays.pop("n_unstable")) + no_start
-        n_traj, steps = arrays["actions"].shape[:2]
         self.run.write_arrays("interactions", sid, arrays)
-        seed = seeds.derive(self.run.seed, "interactions", sid)
-        row = records.interactions_row(sid, n_traj, steps, dropped, seed, time.perf_counter() - t0)
+        row = shard_row(sid, arrays, dropped, self.run.seed, time.perf_counter() - t0)
         self.run.write_rows("interactions", sid, [row])
-        why = {**reasons, **({"no_start": no_start} if no_start else {})}
         return {"shard_id": sid, "rows": row["rows"], "dropped": dropped, "reasons": why}
 
     def queries(self, payload: dict) -> dict:
@@ -194,16 +185,10 @@ class Worker:
         return {"query_id": qid, "omega_prior": res.omega_prior.tolist(), "wall_s": res.wall_s}
 
     def prior(self, query: Any) -> Any:
-        """Stage 1's ``Stage1Result`` for one ``Query``; nothing stored."""
-        from qgmg.optimize.stage1 import stage1
+        """Stage 1's ``Stage1Result`` for one ``Query`` (``query_prior``); nothing stored."""
+        from qgmg.optimize.stage1 import query_prior
 
-        keep = None
-        if self.cfg.stage1.keep_contact:
-            from qgmg.queries import contact_omega
-
-            keep = contact_omega(self.tree, self.cfg, query.s1.pos[0], query.s1.ee_pos[0])
-        seed = seeds.derive(self.run.seed, "stage1", query.query_id)
-        return stage1(query, self.stage1_dynamics(), self.cfg, seed, keep)
+        return query_prior(query, self.stage1_dynamics(), self.tree, self.cfg, self.run.seed)
 
     def stage2(self, payload: dict) -> dict:
         """Stage 2 (Algorithm 1, closed-loop MPC in the world) for a group of queries side by
@@ -218,50 +203,20 @@ class Worker:
         labels = self.label(queries, priors)
         cfg = self.cfg.stage2
         for q, label in zip(ids, labels, strict=True):
-            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.seeds)])
+            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.repeats)])
         return {
             "queries": ids,
             "feasible": sum(lab.feasible for lab in labels),
-            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.seeds,
+            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.repeats,
             "work_s": time.perf_counter() - t0,
         }
 
     def label(self, queries: list, priors: list[np.ndarray]) -> list:
-        """Algorithm 1 for ``queries`` (``Query``) from their stage-1 ``priors``, side by side
-        (``stage2_queries``), every episode in lockstep; nothing stored."""
-        from qgmg.optimize.stage2 import stage2_queries
-        from qgmg.planning.episode import EpisodeSpec
+        """Stage 2's labels (``label_queries``) of ``queries`` (``Query``) from their stage-1
+        ``priors``, every episode in this worker's lockstep; nothing stored."""
+        from qgmg.optimize.stage2 import label_queries
 
-        cfg = self.cfg.stage2
-        ids = [q.query_id for q in queries]
-        # Common random numbers: every candidate of a query plans with the same R MPPI seeds, so
-        # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
-        # episode per candidate always used.)
-        mpc = [
-            [seeds.derive(self.run.seed, "stage2-mpc", q)]
-            + [seeds.derive(self.run.seed, "stage2-mpc", q, r) for r in range(1, cfg.seeds)]
-            for q in ids
-        ]
-
-        def run_candidates(asks: list[tuple[int, np.ndarray]]) -> list[tuple[float, float]]:
-            specs = [
-                EpisodeSpec(queries[i].s1, queries[i].sg, omega, seed=s)
-                for i, omega in asks
-                for s in mpc[i]
-            ]
-            eps = self.lockstep(specs)
-            r = cfg.seeds
-            return [
-                (
-                    float(np.mean([e.final_cost for e in eps[j * r : (j + 1) * r]])),
-                    eps[j * r].nothing_cost,
-                )
-                for j in range(len(asks))
-            ]
-
-        return stage2_queries(
-            run_candidates, priors, cfg, [seeds.derive(self.run.seed, "stage2", q) for q in ids]
-        )
+        return label_queries(self.lockstep, queries, priors, self.cfg.stage2, self.run.seed)
 
     def episode_spec(
         self, query: Any, method: str, omega: Any = None, generator_ckpt: str | None = None
@@ -335,57 +290,21 @@ class Worker:
                 self.run.write_rows("eval", records.episode_id(qid, method), [row])
         return {"episodes": sids, "final_cost": [ep.final_cost for ep in done]}
 
-    def audit(self, payload: dict) -> list[dict]:
-        """A label audit of training queries: each query's omega* and full resolution 1^K
-        re-run with R fresh MPPI seeds that stage 2 never used, in lockstep; nothing stored."""
-        from qgmg.planning.episode import EpisodeSpec
 
-        ids, r = payload["query_ids"], int(payload["seeds"])
-        full = np.ones(self.tree.n_segments, np.int8)
-        plan = []
-        for q in ids:
-            query = records.query_from(self.run.load_query(q))
-            star = np.asarray(payload["omega_star"][q], np.int8)
-            for name, omega in (("star", star), ("full", full)):
-                for i in range(r):
-                    seed = seeds.derive(self.run.seed, "audit-mpc", q, i)
-                    plan.append((q, name, EpisodeSpec(query.s1, query.sg, omega, seed)))
-        eps = self.lockstep([sp for _q, _n, sp in plan])
-        return [
-            {"query_id": q, "omega": name, "final_cost": float(ep.final_cost)}
-            for (q, name, _sp), ep in zip(plan, eps, strict=True)
-        ]
+def run_lockstep(
+    world: Callable[[int], Any], dynamics: Any, specs: list, plan: Any, e_max: int
+) -> list:
+    """Closed-loop episodes of ``specs``, ``e_max`` (``ray.lockstep_episodes``) at a time side by
+    side, results in their order. ``world(batch)`` gives a World of that many envs; batches come
+    in powers of two (each size is compiled once), the envs beyond a group idling."""
+    from qgmg.planning.episode import run_episodes
 
-    def fresh_queries(self, payload: dict) -> list[dict]:
-        """Every method on the queries of one trajectory of the payload's stream (drawn from the
-        run's seed): one row per (query, method), nothing
-        stored. The episodes are planned alone (``alone``: planning times) or in lockstep (costs
-        only); the generators sample from the payload's ``generator`` checkpoint, if it names one.
-        """
-        from qgmg.queries import sample_trajectory_queries
-
-        tid = int(payload["trajectory_id"])
-        sample = sample_trajectory_queries(
-            self.world(1), self.cfg, self.run.seed, tid, payload["stream"]
-        )
-        plan = [(q, m, also) for q in sample.queries for m, also in payload["groups"]]
-        gen = payload.get("generator")
-        specs = [self.episode_spec(q, m, payload["omegas"].get(m), gen) for q, m, _also in plan]
-        alone = bool(payload.get("alone", True))
-        rows = []
-        for (query, method, also), ep in zip(plan, self.episodes(specs, alone), strict=True):
-            rows += [
-                {
-                    "query_id": query.query_id,
-                    "method": m,
-                    "omega": [int(v) for v in ep.omegas[0]],
-                    "final_cost": float(ep.final_cost),
-                    "nothing_cost": float(ep.nothing_cost),
-                    "planning_s": float(ep.planning_s) if alone else None,
-                }
-                for m in (method, *also)
-            ]
-        return rows
+    out = []
+    for i in range(0, len(specs), e_max):
+        group = specs[i : i + e_max]
+        size = min(1 << (len(group) - 1).bit_length(), max(e_max, 1))
+        out += run_episodes(world(max(size, len(group))), dynamics, group, plan)
+    return out
 
 
 def _ray_node() -> str | None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 
 _CACHES = Path(__file__).resolve().parents[1] / ".pytest_cache" / "home-caches"
 os.environ.setdefault("XDG_CACHE_HOME", str(_CACHES))
@@ -30,12 +30,12 @@ def taichi():
 
 _COMPILE = """
 import numpy as np
-from qgmg import config as C
+from qgmg import config
 from qgmg.sim.runtime import init_taichi, shutdown_taichi
 from qgmg.sim.tree import make_tree
 from qgmg.sim.world import World
 init_taichi("cpu", 1)
-cfg = C.preset("tiny")
+cfg = config.preset("tiny")
 World(make_tree(cfg.tree), cfg.sim, batch=1).step(np.zeros((1, 3), np.float32))
 shutdown_taichi()
 """
@@ -60,8 +60,8 @@ def compiled_kernels():
 
 
 @pytest.fixture(scope="session")
-def tiny_cfg() -> C.Config:
-    return C.preset("tiny")
+def tiny_cfg() -> config.Config:
+    return config.preset("tiny")
 
 
 @pytest.fixture(scope="module")

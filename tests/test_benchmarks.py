@@ -143,13 +143,13 @@ def test_the_sweep_counts_rollouts_and_finds_the_fewest_that_match_white():
         rollouts_per_episode,
         sampler_plan,
     )
-    from qgmg import config as C
+    from qgmg import config
 
     assert parse_grid("32x4x2, 8x2x1") == [(32, 4, 2), (8, 2, 1)]
     for bad in ("32x4", "0x1x1", "ax1x1"):
         with pytest.raises(SystemExit, match="--grid"):
             parse_grid(bad)
-    plan = C.preset("local").plan  # 20 steps, a replan every 4: 5 plans
+    plan = config.preset("local").plan  # 20 steps, a replan every 4: 5 plans
     icem = {"beta": 2.0, "elite_frac": 0.125, "decay": 0.8}
     p = sampler_plan(plan, (32, 4, 2), icem)
     assert (p.samples, p.iters_first, p.iters_after, p.elites) == (32, 4, 2, 4)

@@ -8,9 +8,9 @@ import re
 import time
 
 import pytest
-from test_store import sample_arrays, sample_rows
+from store_helpers import sample_arrays, sample_rows
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.card import gather, load_snippet, markdown, text, write_card
 from qgmg.store import Run
 
@@ -21,7 +21,7 @@ STOPS = ["grace", "grace", "infeasible", "exhausted"]
 def run(tmp_path) -> Run:
     """A tiny run with 5 queries (4 train, 1 test, their arrays too), 4 stage-2 rows (3 labels,
     1 infeasible) and a finished stage marker."""
-    run = Run.create(str(tmp_path / "run"), C.to_dict(C.preset("tiny")), seed=3)
+    run = Run.create(str(tmp_path / "run"), config.to_dict(config.preset("tiny")), seed=3)
     rows = sample_rows("queries", 5, run.dims)
     for i, r in enumerate(rows):
         r.update(array_shard="a0", array_index=i, split="train" if i < 4 else "test")
@@ -103,19 +103,19 @@ def test_qgmg_info_prints_the_cards_facts_and_json(run, capsys):
 
 
 def test_every_finished_stage_rewrites_the_card(run, monkeypatch):
-    from qgmg import pipeline as P
+    from qgmg import pipeline
 
     def fake_queries(ctx):  # a stage that commits one more query shard and ends
         rows = sample_rows("queries", 1, ctx.run.dims, prefix="x")
         rows[0].update(query_id="test-9-4", split="test", array_shard="a1", array_index=0)
         ctx.run.write_arrays("queries", "a1", sample_arrays("queries", ctx.run.dims, n=1))
         ctx.run.write_rows("queries", "a1", rows)
-        return P._finish(ctx, "queries", {"queries": 6}, planned=2)
+        return pipeline._finish(ctx, "queries", {"queries": 6}, planned=2)
 
-    monkeypatch.setitem(P.STAGE_FUNCS, "queries", fake_queries)
-    ctx = P.Context(cfg=C.preset("tiny"), run=run, log=lambda _msg: None)
+    monkeypatch.setitem(pipeline.STAGE_FUNCS, "queries", fake_queries)
+    ctx = pipeline.Context(cfg=config.preset("tiny"), run=run, log=lambda _msg: None)
     before = time.time()
-    P.run_stages(ctx, ["queries"], force=True)
+    pipeline.run_stages(ctx, ["queries"], force=True)
     card = open(run.path("README.md", mkdir=False)).read()
     assert "- **queries:** 1 rows" in card  # the forced rerun withdrew the old shard
     mark = run.read_json("stages/queries.json")
@@ -123,7 +123,7 @@ def test_every_finished_stage_rewrites_the_card(run, monkeypatch):
     assert "cores" in mark  # None without Ray
     assert "| queries | yes | 2/2 | 0 |" in card
     os.remove(run.path("README.md", mkdir=False))  # a run from before the card: written anyway
-    P.run_stages(ctx, [])
+    pipeline.run_stages(ctx, [])
     assert open(run.path("README.md", mkdir=False)).read() == card
 
 

@@ -59,8 +59,8 @@ def test_token_auth_is_on_and_nothing_switches_it_off(cluster):
 
 def test_every_node_type_names_one_explicit_security_group(cluster):
     """With SecurityGroupIds on every node type the launcher creates no group of its own (its
-    default admits SSH from 0.0.0.0/0): the README's group admits SSH from one CIDR and traffic
-    between its members only."""
+    default admits SSH from 0.0.0.0/0): the group of docs/cluster.md admits SSH from one CIDR
+    and traffic between its members only."""
     groups = {
         name: node["node_config"].get("SecurityGroupIds")
         for name, node in cluster["available_node_types"].items()

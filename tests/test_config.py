@@ -2,14 +2,15 @@
 
 import dataclasses
 import json
+import warnings
 
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 
 
 def test_paper_preset_holds_the_papers_numbers():
-    cfg = C.preset("paper")
+    cfg = config.preset("paper")
     assert cfg.tree.n_particles == 1317 and cfg.tree.n_segments == 8
     assert cfg.graph.n_full_vertices == 227
     assert (cfg.model.latent, cfg.model.mp_steps) == (128, 10)
@@ -22,20 +23,20 @@ def test_paper_preset_holds_the_papers_numbers():
     assert (cfg.queries.t_window_min, cfg.queries.t_window_max) == (24, 72)
 
 
-@pytest.mark.parametrize("name", C.PRESETS)
+@pytest.mark.parametrize("name", config.PRESETS)
 def test_every_preset_is_valid_and_round_trips_json(name, tmp_path):
-    cfg = C.preset(name)
+    cfg = config.preset(name)
     assert cfg.preset == name
     path = tmp_path / "cfg.json"
-    C.save(cfg, path)
-    assert C.load(path) == cfg
+    config.save(cfg, path)
+    assert config.load(path) == cfg
 
 
 def test_string_overrides_are_parsed_by_field_type():
-    cfg = C.preset("tiny", ["sim.substeps=30", "model.bf16=false", "plan.gamma=0.9", "seed=7"])
+    cfg = config.preset("tiny", ["sim.substeps=30", "model.bf16=false", "plan.gamma=0.9", "seed=7"])
     assert cfg.sim.substeps == 30 and cfg.model.bf16 is False
     assert cfg.plan.gamma == 0.9 and cfg.seed == 7
-    assert isinstance(C.preset("tiny", {"sim.dt": 1}).sim.dt, float)
+    assert isinstance(config.preset("tiny", {"sim.dt": 1}).sim.dt, float)
 
 
 @pytest.mark.parametrize(
@@ -51,21 +52,21 @@ def test_string_overrides_are_parsed_by_field_type():
     ],
 )
 def test_bad_overrides_name_the_key_and_the_allowed_values(bad, words):
-    with pytest.raises(C.ConfigError) as err:
-        C.preset("tiny", [bad])
+    with pytest.raises(config.ConfigError) as err:
+        config.preset("tiny", [bad])
     for w in words:
         assert w in str(err.value)
 
 
 def test_cross_field_constraints():
-    with pytest.raises(C.ConfigError, match="t_window_min"):
-        C.preset("tiny", {"queries.t_window_min": 11, "queries.t_window_max": 10})
-    with pytest.raises(C.ConfigError, match="unknown preset"):
-        C.preset("huge")
+    with pytest.raises(config.ConfigError, match="t_window_min"):
+        config.preset("tiny", {"queries.t_window_min": 11, "queries.t_window_max": 10})
+    with pytest.raises(config.ConfigError, match="unknown preset"):
+        config.preset("huge")
 
 
 def test_config_is_frozen():
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.sim.substeps = 3  # type: ignore[misc]
 
@@ -73,8 +74,8 @@ def test_config_is_frozen():
 def test_load_rejects_unknown_keys(tmp_path):
     path = tmp_path / "cfg.json"
     path.write_text('{"sim": {"substepz": 3}}')
-    with pytest.raises(C.ConfigError, match="substepz"):
-        C.load(path)
+    with pytest.raises(config.ConfigError, match="substepz"):
+        config.load(path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -84,22 +85,22 @@ def test_load_rejects_unknown_keys(tmp_path):
 
 @pytest.mark.parametrize("raw", ["nan", "NaN", "-nan"])
 def test_nan_fails_the_range_check_naming_the_key(raw):
-    with pytest.raises(C.ConfigError, match=r"sim\.dt=nan is not a number.*\[0\.0001, 1\.0\]"):
-        C.preset("tiny", [f"sim.dt={raw}"])
-    with pytest.raises(C.ConfigError, match=r"plan\.delta=nan"):
-        C.preset("tiny", {"plan.delta": float("nan")})
+    with pytest.raises(config.ConfigError, match=r"sim\.dt=nan is not a number.*\[0\.0001, 1\.0\]"):
+        config.preset("tiny", [f"sim.dt={raw}"])
+    with pytest.raises(config.ConfigError, match=r"plan\.delta=nan"):
+        config.preset("tiny", {"plan.delta": float("nan")})
 
 
 def test_nan_and_infinity_in_a_config_file_are_refused(tmp_path):
     path = tmp_path / "cfg.json"
     path.write_text('{"preset": "tiny", "sim": {"mass_damping": NaN}}')  # json.loads accepts NaN
-    with pytest.raises(C.ConfigError, match=r"cfg\.json: sim\.mass_damping=nan"):
-        C.load(path)
+    with pytest.raises(config.ConfigError, match=r"cfg\.json: sim\.mass_damping=nan"):
+        config.load(path)
     path.write_text('{"preset": "tiny", "sim": {"mass_damping": Infinity}}')
-    with pytest.raises(C.ConfigError, match=r"sim\.mass_damping=inf is out of range"):
-        C.load(path)
-    with pytest.raises(C.ConfigError, match=r"sim\.gravity=-inf is out of range"):
-        C.preset("tiny", ["sim.gravity=-inf"])
+    with pytest.raises(config.ConfigError, match=r"sim\.mass_damping=inf is out of range"):
+        config.load(path)
+    with pytest.raises(config.ConfigError, match=r"sim\.gravity=-inf is out of range"):
+        config.preset("tiny", ["sim.gravity=-inf"])
 
 
 @pytest.mark.parametrize(
@@ -112,8 +113,8 @@ def test_nan_and_infinity_in_a_config_file_are_refused(tmp_path):
     ],
 )
 def test_a_key_in_the_wrong_place_is_a_config_error(bad, words):
-    with pytest.raises(C.ConfigError) as err:
-        C.preset("tiny", bad)
+    with pytest.raises(config.ConfigError) as err:
+        config.preset("tiny", bad)
     for w in words:
         assert w in str(err.value)
 
@@ -130,42 +131,46 @@ def test_a_key_in_the_wrong_place_is_a_config_error(bad, words):
     ],
 )
 def test_from_dict_refuses_misshapen_data_naming_the_key(data, words):
-    with pytest.raises(C.ConfigError) as err:
-        C.from_dict(data)
+    with pytest.raises(config.ConfigError) as err:
+        config.from_dict(data)
     for w in words:
         assert w in str(err.value)
 
 
 def test_load_of_a_folder_or_a_missing_file_is_a_config_error(tmp_path):
-    with pytest.raises(C.ConfigError, match="is a folder; expected a config JSON file"):
-        C.load(tmp_path)
-    with pytest.raises(C.ConfigError, match=r"nope\.json: cannot read it \(No such file"):
-        C.load(tmp_path / "nope.json")
+    with pytest.raises(config.ConfigError, match="is a folder; expected a config JSON file"):
+        config.load(tmp_path)
+    with pytest.raises(config.ConfigError, match=r"nope\.json: cannot read it \(No such file"):
+        config.load(tmp_path / "nope.json")
     (tmp_path / "bin.json").write_bytes(b"\xff\xfe\x00")
-    with pytest.raises(C.ConfigError, match="not valid JSON"):
-        C.load(tmp_path / "bin.json")
+    with pytest.raises(config.ConfigError, match="not valid JSON"):
+        config.load(tmp_path / "bin.json")
 
 
 def test_a_config_file_starts_from_the_preset_it_names(tmp_path):
     path = tmp_path / "cfg.json"
     path.write_text('{"preset": "tiny", "sim": {"substeps": 30}}')
-    cfg = C.load(path)
-    assert cfg == C.preset("tiny", ["sim.substeps=30"])
-    assert cfg.tree.n_particles == C.preset("tiny").tree.n_particles != C.preset("paper").tree
+    cfg = config.load(path)
+    assert cfg == config.preset("tiny", ["sim.substeps=30"])
+    assert (
+        cfg.tree.n_particles
+        == config.preset("tiny").tree.n_particles
+        != config.preset("paper").tree
+    )
     # Without a preset it starts from the base the caller gives (the paper's by default).
     path.write_text('{"sim": {"substeps": 30}}')
-    assert C.load(path) == C.preset("paper", ["sim.substeps=30"])
-    assert C.load(path, base="local") == C.preset("local", ["sim.substeps=30"])
+    assert config.load(path) == config.preset("paper", ["sim.substeps=30"])
+    assert config.load(path, base="local") == config.preset("local", ["sim.substeps=30"])
     # custom starts from the paper's values and keeps its name.
-    custom = C.from_dict({"preset": "custom", "seed": 3})
-    assert custom.preset == "custom" and custom.tree == C.preset("paper").tree
+    custom = config.from_dict({"preset": "custom", "seed": 3})
+    assert custom.preset == "custom" and custom.tree == config.preset("paper").tree
 
 
 def _args(**kw):
     import argparse
 
     parser = argparse.ArgumentParser()
-    C.add_arguments(parser)
+    config.add_arguments(parser)
     argv = []
     for key, value in kw.items():
         for v in value if isinstance(value, list) else [value]:
@@ -178,15 +183,17 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
     tiny.write_text('{"preset": "tiny", "seed": 5}')
     bare = tmp_path / "bare.json"
     bare.write_text('{"seed": 5}')
-    assert C.from_arguments(_args()) == C.preset("local")
-    assert C.from_arguments(_args(config=str(tiny))) == C.preset("tiny", ["seed=5"])
-    assert C.from_arguments(_args(config=str(tiny), preset="tiny")).preset == "tiny"
-    assert C.from_arguments(_args(config=str(bare))) == C.preset("local", ["seed=5"])
-    assert C.from_arguments(_args(config=str(bare), preset="tiny")) == C.preset("tiny", ["seed=5"])
-    got = C.from_arguments(_args(config=str(tiny), set=["sim.substeps=30"]))
-    assert got == C.preset("tiny", ["seed=5", "sim.substeps=30"])
-    with pytest.raises(C.ConfigError, match="--preset local contradicts --config .*'tiny'"):
-        C.from_arguments(_args(config=str(tiny), preset="local"))
+    assert config.from_arguments(_args()) == config.preset("local")
+    assert config.from_arguments(_args(config=str(tiny))) == config.preset("tiny", ["seed=5"])
+    assert config.from_arguments(_args(config=str(tiny), preset="tiny")).preset == "tiny"
+    assert config.from_arguments(_args(config=str(bare))) == config.preset("local", ["seed=5"])
+    assert config.from_arguments(_args(config=str(bare), preset="tiny")) == config.preset(
+        "tiny", ["seed=5"]
+    )
+    got = config.from_arguments(_args(config=str(tiny), set=["sim.substeps=30"]))
+    assert got == config.preset("tiny", ["seed=5", "sim.substeps=30"])
+    with pytest.raises(config.ConfigError, match="--preset local contradicts --config .*'tiny'"):
+        config.from_arguments(_args(config=str(tiny), preset="local"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -207,46 +214,46 @@ def test_config_and_preset_arguments_combine_or_refuse(tmp_path):
     ],
 )
 def test_fields_that_must_agree_are_checked_together(bad, match):
-    with pytest.raises(C.ConfigError, match=match):
-        C.preset("tiny", bad)
+    with pytest.raises(config.ConfigError, match=match):
+        config.preset("tiny", bad)
 
 
 def test_fields_that_agree_at_their_limits_pass():
-    cfg = C.preset("tiny", ["plan.horizon=4", "plan.replan_every=4"])
+    cfg = config.preset("tiny", ["plan.horizon=4", "plan.replan_every=4"])
     assert cfg.plan.replan_every == cfg.plan.horizon
     gaps = ["push.interactions.gap_min=0.05", "push.interactions.gap_max=0.05"]
-    assert C.preset("tiny", gaps).push.interactions.gap_min == 0.05
+    assert config.preset("tiny", gaps).push.interactions.gap_min == 0.05
     depths = {"push.queries.depth_min": 0.2, "push.queries.depth_max": 0.2}
-    assert C.preset("tiny", depths).push.queries.depth_max == 0.2
+    assert config.preset("tiny", depths).push.queries.depth_max == 0.2
 
 
-@pytest.mark.parametrize("name", C.PRESETS)
+@pytest.mark.parametrize("name", config.PRESETS)
 def test_every_stream_has_its_own_count_and_the_plan_draws_train_and_test_only(name):
     from qgmg.pipeline import query_plan
 
-    cfg = C.preset(name, {"queries.n_train_trajectories": 7, "queries.n_test_trajectories": 3})
+    cfg = config.preset(name, {"queries.n_train_trajectories": 7, "queries.n_test_trajectories": 3})
     drawn: dict[str, list[int]] = {}
     for sid, payload in query_plan(cfg):
         assert sid.startswith(f"q-{payload['stream']}-")
         drawn.setdefault(payload["stream"], []).extend(payload["trajectory_ids"])
     assert drawn == {"train": list(range(7)), "test": list(range(3))}  # validation: never stored
-    with pytest.raises(C.ConfigError, match=r"n_val_trajectories=0 is out of range"):
-        C.preset(name, ["queries.n_val_trajectories=0"])
+    with pytest.raises(config.ConfigError, match=r"n_val_trajectories=0 is out of range"):
+        config.preset(name, ["queries.n_val_trajectories=0"])
 
 
 def test_an_old_runs_one_range_split_is_read_as_the_streams_counts():
-    old = C.to_dict(C.preset("local"))
+    old = config.to_dict(config.preset("local"))
     q = old["queries"]
     del q["n_train_trajectories"], q["n_test_trajectories"]
     q["n_trajectories"], q["test_frac"] = 150, 0.34
     old["generator"]["keep_contact"] = True  # a key that is gone: read without it
-    cfg = C.from_dict(old)
+    cfg = config.from_dict(old)
     assert (cfg.queries.n_train_trajectories, cfg.queries.n_test_trajectories) == (98, 52)
     for key in ("queries.test_frac=0.2", "queries.n_trajectories=9"):
-        with pytest.raises(C.ConfigError, match="three seed streams"):
-            C.preset("local", [key])
-    with pytest.raises(C.ConfigError, match="generator\\+contact"):
-        C.preset("local", ["generator.keep_contact=true"])
+        with pytest.raises(config.ConfigError, match="three seed streams"):
+            config.preset("local", [key])
+    with pytest.raises(config.ConfigError, match="generator\\+contact"):
+        config.preset("local", ["generator.keep_contact=true"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,11 +262,11 @@ def test_an_old_runs_one_range_split_is_read_as_the_streams_counts():
 
 
 def test_push_keys_are_three_deep_and_checked_like_any_other():
-    cfg = C.preset("tiny", ["push.queries.gap_max=0.05", "push.demo.across_axis=false"])
+    cfg = config.preset("tiny", ["push.queries.gap_max=0.05", "push.demo.across_axis=false"])
     assert cfg.push.queries.gap_max == 0.05 and cfg.push.demo.across_axis is False
-    assert cfg.push.interactions == C.preset("tiny").push.interactions  # the others untouched
-    assert C.preset("tiny", {"push.queries.max_tries": 3}).push.queries.max_tries == 3
-    assert isinstance(C.preset("tiny", {"push.demo.gap_max": 1}).push.demo.gap_max, float)
+    assert cfg.push.interactions == config.preset("tiny").push.interactions  # the others untouched
+    assert config.preset("tiny", {"push.queries.max_tries": 3}).push.queries.max_tries == 3
+    assert isinstance(config.preset("tiny", {"push.demo.gap_max": 1}).push.demo.gap_max, float)
     for bad, words in [
         ("push.queries.gap_max=2", ["push.queries.gap_max=2.0 is out of range", "[0.0, 1.0]"]),
         ("push.queries.pace=fast", ["push.queries.pace='fast'", "speed, depth"]),
@@ -269,8 +276,8 @@ def test_push_keys_are_three_deep_and_checked_like_any_other():
         ("push=1", ["'push' is a section", "push.interactions=VALUE"]),
         ("push.queries.gap_min.x=1", ["push.queries.gap_min is a single value", "not a section"]),
     ]:
-        with pytest.raises(C.ConfigError) as err:
-            C.preset("tiny", [bad])
+        with pytest.raises(config.ConfigError) as err:
+            config.preset("tiny", [bad])
         for w in words:
             assert w in str(err.value), (bad, str(err.value))
 
@@ -293,10 +300,10 @@ def test_push_keys_are_three_deep_and_checked_like_any_other():
     ],
 )
 def test_an_override_of_a_moved_key_names_its_new_key(old, new):
-    with pytest.raises(C.ConfigError, match=rf"config key '{old}' is gone: set {new}"):
-        C.preset("tiny", [f"{old}=1"])
-    with pytest.raises(C.ConfigError, match=rf"'{old}' is gone"):
-        C.preset("tiny", {old: 1})
+    with pytest.raises(config.ConfigError, match=rf"config key '{old}' is gone: set {new}"):
+        config.preset("tiny", [f"{old}=1"])
+    with pytest.raises(config.ConfigError, match=rf"'{old}' is gone"):
+        config.preset("tiny", {old: 1})
 
 
 # The push and velocity-history keys as the previous layout wrote them (the local preset's
@@ -331,31 +338,132 @@ OLD_LAYOUT = {
 
 
 def test_a_config_file_in_the_previous_layout_reads_as_the_same_config(tmp_path):
-    assert C.from_dict(OLD_LAYOUT) == C.preset("local")
+    assert config.from_dict(OLD_LAYOUT) == config.preset("local")
     path = tmp_path / "old.json"
     path.write_text(json.dumps({**OLD_LAYOUT, "queries": {"start_clearance_min": 0.02}}))
-    moved = C.load(path).push.queries
+    moved = config.load(path).push.queries
     assert (moved.gap_min, moved.clearance) == (0.02, 0.01)  # the margin was half the gap
     path.write_text(json.dumps({"preset": "tiny", "graph": {"velocity_history": 3}}))
-    assert C.load(path).sim.velocity_history == 3
+    assert config.load(path).sim.velocity_history == 3
     clash = {"preset": "tiny", "interactions": {"action_noise": 0.1}}
     clash["push"] = {"interactions": {"noise": 0.2}}
-    with pytest.raises(C.ConfigError, match=r"interactions\.action_noise=0\.1 .* disagree"):
-        C.from_dict(clash)
-    with pytest.raises(C.ConfigError, match="sim.velocity_history"):
-        C.from_dict({"sim": {"velocity_history": 5}, "graph": {"velocity_history": 4}})
+    with pytest.raises(config.ConfigError, match=r"interactions\.action_noise=0\.1 .* disagree"):
+        config.from_dict(clash)
+    with pytest.raises(config.ConfigError, match="sim.velocity_history"):
+        config.from_dict({"sim": {"velocity_history": 5}, "graph": {"velocity_history": 4}})
 
 
 def test_a_nested_section_round_trips_and_checks_alone():
-    cfg = C.preset("tiny", ["push.demo.noise=0.001"])
-    assert C.from_dict(json.loads(C.dumps(cfg))) == cfg
-    push = C.section("push", {"demo": {"gap_max": 0.03}})
-    assert push.demo.gap_max == 0.03 and push.queries == C.PushesConfig().queries
-    with pytest.raises(C.ConfigError, match=r"push\.demo\.gap_max=2\.0 is out of range"):
-        C.section("push", {"demo": {"gap_max": 2}})
-    with pytest.raises(C.ConfigError, match=r"unknown config key push\.demo\.nope"):
-        C.section("push", {"demo": {"nope": 1}})
-    with pytest.raises(C.ConfigError, match=r"'push\.demo' must be an object"):
-        C.section("push", {"demo": 3})
-    with pytest.raises(C.ConfigError, match=r"push\.demo=3: push\.demo is a section"):
-        C.from_dict({"push": {"demo": 3}})
+    cfg = config.preset("tiny", ["push.demo.noise=0.001"])
+    assert config.from_dict(json.loads(config.dumps(cfg))) == cfg
+    push = config.section("push", {"demo": {"gap_max": 0.03}})
+    assert push.demo.gap_max == 0.03 and push.queries == config.PushesConfig().queries
+    with pytest.raises(config.ConfigError, match=r"push\.demo\.gap_max=2\.0 is out of range"):
+        config.section("push", {"demo": {"gap_max": 2}})
+    with pytest.raises(config.ConfigError, match=r"unknown config key push\.demo\.nope"):
+        config.section("push", {"demo": {"nope": 1}})
+    with pytest.raises(config.ConfigError, match=r"'push\.demo' must be an object"):
+        config.section("push", {"demo": 3})
+    with pytest.raises(config.ConfigError, match=r"push\.demo=3: push\.demo is a section"):
+        config.from_dict({"push": {"demo": 3}})
+
+
+# --------------------------------------------------------------------------------------------
+# Renamed keys (issue 34): eval.n_timed -> eval.n_alone, stage2.seeds -> stage2.repeats
+# --------------------------------------------------------------------------------------------
+
+RENAMES = [("eval.n_timed", "eval.n_alone", 7), ("stage2.seeds", "stage2.repeats", 3)]
+
+
+@pytest.mark.parametrize("old, new, value", RENAMES)
+def test_a_renamed_key_still_works_and_says_where_it_went(old, new, value, tmp_path):
+    want = config.preset("tiny", [f"{new}={value}"])
+    with pytest.warns(config.RenamedKeyWarning, match=rf"'{old}' is now '{new}'.*{new}={value}"):
+        assert config.preset("tiny", [f"{old}={value}"]) == want  # --set
+    with pytest.warns(config.RenamedKeyWarning, match=rf"'{old}' is now '{new}'"):
+        assert config.preset("tiny", {old: value}) == want  # a dict of overrides
+    sec, key = old.split(".")
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"preset": "tiny", sec: {key: value}}))
+    with pytest.warns(config.RenamedKeyWarning, match=rf"'{old}' is now '{new}'"):
+        assert config.load(path) == want  # a config file
+    with pytest.warns(config.RenamedKeyWarning):
+        got = config.section(sec, {key: value})
+    assert getattr(got, new.split(".")[1]) == value
+    # The old name's value is parsed and checked as the new key's.
+    with pytest.raises(config.ConfigError, match=rf"{old}='x': expected a value of type int"):
+        config.preset("tiny", [f"{old}=x"])
+    with (
+        pytest.warns(config.RenamedKeyWarning),
+        pytest.raises(config.ConfigError, match=rf"{new}=-1"),
+    ):
+        config.preset("tiny", [f"{old}=-1"])
+
+
+@pytest.mark.parametrize("old, new, value", RENAMES)
+def test_an_old_and_a_new_name_with_different_values_disagree(old, new, value):
+    sec, key = old.split(".")
+    with pytest.warns(config.RenamedKeyWarning), pytest.raises(config.ConfigError) as err:
+        config.from_dict({"preset": "tiny", sec: {key: value, new.split(".")[1]: value + 1}})
+    assert f"{old}={value} (an earlier name of {new}) and {new}={value + 1} disagree" in str(
+        err.value
+    )
+    with (
+        pytest.warns(config.RenamedKeyWarning),
+        pytest.raises(config.ConfigError, match="disagree"),
+    ):
+        config.preset("tiny", [f"{new}={value + 1}", f"{old}={value}"])
+    with pytest.warns(config.RenamedKeyWarning):  # the same value under both names is no conflict
+        assert config.preset("tiny", {old: value, new: value}) == config.preset(
+            "tiny", {new: value}
+        )
+
+
+def test_a_stored_config_of_an_older_qgmg_reads_in_todays_keys():
+    from pathlib import Path
+
+    run_json = Path(__file__).parent / "data" / "run_v2" / "run.json"
+    old = json.loads(run_json.read_text())["config"]
+    assert old["eval"]["n_timed"] == 100 and old["stage2"]["seeds"] == 1
+    with pytest.warns(config.RenamedKeyWarning):
+        cfg = config.from_dict(old)
+    assert (cfg.eval.n_alone, cfg.stage2.repeats) == (100, 1)
+    assert (
+        "n_timed" not in config.to_dict(cfg)["eval"]
+        and "seeds" not in config.to_dict(cfg)["stage2"]
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # today's keys read without a word
+        assert config.from_dict(config.to_dict(cfg)) == cfg
+
+
+def test_no_earlier_key_is_a_key_of_today():
+    from qgmg.config import fields, migrate
+
+    today = {
+        f"{sec}.{f.name}" if sec else f.name for sec, _, f in fields.iter_fields(config.Config())
+    }
+    earlier = {*migrate.RENAMED, *migrate.MOVED, *migrate.GONE, *migrate.SPLIT_KEYS}
+    assert not earlier & today
+    assert set(migrate.RENAMED.values()) <= today
+
+
+# --------------------------------------------------------------------------------------------
+# Field comments: one line each, linked reasons that exist in docs/decisions.md
+# --------------------------------------------------------------------------------------------
+
+
+def test_every_decisions_link_of_the_config_names_an_entry_of_decisions_md():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "decisions.md").read_text()
+    anchors = set(re.findall(r'<a id="([a-z0-9-]+)"></a>', doc))
+    links = set()
+    for name in ("schema.py", "presets.py"):
+        links |= set(
+            re.findall(r"decisions\.md#([a-z0-9-]+)", (root / "qgmg/config" / name).read_text())
+        )
+    assert links and links <= anchors, sorted(links - anchors)
+    assert anchors <= links, f"entries no field links: {sorted(anchors - links)}"

@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.data import (
     DatasetError,
     InteractionDataset,
@@ -25,6 +25,7 @@ from qgmg.graph import make_resolution
 from qgmg.interactions import collect_interactions
 from qgmg.models.interaction_data import InteractionSet
 from qgmg.models.train_dynamics import DynamicsTask
+from qgmg.records import labels_view
 from qgmg.store import Run
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -37,7 +38,7 @@ def tiny(taichi):
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     w = World(tree, cfg.sim, batch=3)
@@ -69,7 +70,7 @@ def make_run(uri: str, tiny, *, labels: bool = True) -> Run:
     """A run with the two interaction shards, six queries in two array shards and (with
     ``labels``) a stage-2 row for each train query, one of them infeasible."""
     cfg, tree, shards = tiny
-    run = Run.create(uri, C.to_dict(cfg), seed=cfg.seed)
+    run = Run.create(uri, config.to_dict(cfg), seed=cfg.seed)
     for i, a in enumerate(shards):
         run.write_arrays("interactions", f"i{i:05d}", a)
     rng = np.random.default_rng(5)
@@ -225,9 +226,9 @@ def test_sampler_visits_every_item_once_a_shard_at_a_time(run):
 # --------------------------------------------------------------------------------------------
 
 
-def test_label_dataset_is_the_training_view_with_its_arrays(run):
+def test_label_dataset_is_the_labels_view_with_its_arrays(run):
     ds = LabelDataset(run)
-    view = run.training_view().to_pylist()
+    view = labels_view(run).to_pylist()
     assert [r["query_id"] for r in view] == ds.query_ids and len(ds) == 3  # one infeasible
     item = ds[1]
     row = view[1]
@@ -266,7 +267,7 @@ def test_query_dataset_splits_and_pads_actions(run):
 
 
 def test_bad_input_is_one_line_naming_the_run_and_the_shard(tiny, run, tmp_path):
-    bare = Run.create(str(tmp_path / "bare"), C.to_dict(tiny[0]), seed=1)
+    bare = Run.create(str(tmp_path / "bare"), config.to_dict(tiny[0]), seed=1)
     with pytest.raises(DatasetError, match=r"bare: no interaction shards"):
         InteractionDataset(bare)
     with pytest.raises(DatasetError, match=r"bare: table 'queries' is empty"):
@@ -355,7 +356,7 @@ def test_the_generators_examples_come_from_the_label_dataset_unchanged(run):
     from qgmg.trainers import generator_data, query_clouds
 
     data = generator_data(run)
-    view = run.training_view()  # what the trainer read before the datasets: the same examples
+    view = labels_view(run)  # what the trainer read before the datasets: the same examples
     rows = view.select(["array_shard", "array_index"]).to_pylist()
     got_all = (data.s1, data.sg, data.ee1, data.eeg)
     for got, want in zip(got_all, query_clouds(run, rows), strict=True):

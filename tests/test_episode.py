@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from qgmg import config as C
+from qgmg import config
 
 # The tiny preset's plan (8 samples, horizon 4, 2/1 iterations) is sized for smoke tests; the
 # closed-loop quality test plans a little harder and still runs ~2 s per episode on one thread.
@@ -24,11 +24,11 @@ PLAN = [
 @pytest.fixture(scope="module")
 def setup(taichi):
     from qgmg.graph import make_resolution
-    from qgmg.planning.dynamics import OracleDynamics
+    from qgmg.planning.oracle import OracleDynamics
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset("tiny", PLAN)
+    cfg = config.preset("tiny", PLAN)
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     world = World(tree, cfg.sim, batch=1)
@@ -106,7 +106,7 @@ def test_episode_deterministic_and_generator_counted(setup):
     from qgmg.planning.push_query import sample_push_query
 
     cfg, tree, _, world, oracle = setup
-    short = C.override(cfg, ["plan.episode_steps=6"]).plan
+    short = config.override(cfg, ["plan.episode_steps=6"]).plan
     q = sample_push_query(world, cfg, seed=5)
     a = run_episode(world, oracle, q.s1, q.goal, _full(tree), short, seed=1)
     b = run_episode(world, oracle, q.s1, q.goal, _full(tree), short, seed=1)
@@ -121,7 +121,9 @@ def test_episode_deterministic_and_generator_counted(setup):
         return omega
 
     for resample, n_calls in ((False, 1), (True, 2)):
-        plan = C.override(cfg, [f"plan.resample_omega={resample}", "plan.episode_steps=6"]).plan
+        plan = config.override(
+            cfg, [f"plan.resample_omega={resample}", "plan.episode_steps=6"]
+        ).plan
         calls.clear()
         r = run_episode(world, oracle, q.s1, q.goal, None, plan, seed=1, generator=generator)
         assert calls == [1] * n_calls  # sampled from the B=1 current true state
@@ -149,7 +151,8 @@ def test_run_episode_rejects_bad_arguments(setup):
 
 def test_gnn_closed_loop_runs_end_to_end(setup):
     """An untrained tiny GNN plans through the same interface (quality is not the point)."""
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
     from qgmg.planning.episode import run_episode
     from qgmg.planning.push_query import sample_push_query
 
@@ -157,8 +160,8 @@ def test_gnn_closed_loop_runs_end_to_end(setup):
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     gnn = GNNDynamics(model, res, cfg.sim, tree, device="cpu")
-    plan = C.preset("tiny").plan
-    q = sample_push_query(world, C.preset("tiny"), seed=2)
+    plan = config.preset("tiny").plan
+    q = sample_push_query(world, config.preset("tiny"), seed=2)
     for omega in (_full(tree), np.zeros(tree.n_segments, dtype=np.int8)):
         r = run_episode(world, gnn, q.s1, q.goal, omega, plan, seed=0)
         assert r.actions.shape == (plan.episode_steps, 3)
@@ -174,7 +177,7 @@ def test_episode_picture_draws_the_episode_it_was_given(setup, tmp_path):
     from qgmg.planning.viz import draw_episode, episode_figure
 
     cfg, tree, _, world, oracle = setup
-    plan = C.override(cfg, ["plan.episode_steps=6"]).plan
+    plan = config.override(cfg, ["plan.episode_steps=6"]).plan
     q = sample_push_query(world, cfg, seed=3)
     r = run_episode(world, oracle, q.s1, q.goal, _full(tree), plan, seed=0)
     goal = q.goal.pos[0]
@@ -219,7 +222,7 @@ def test_show_episode_command_writes_a_picture(taichi, tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "final task cost" in capsys.readouterr().out
 
-    cfg = C.preset("tiny")  # an untrained checkpoint is enough to drive the --model path
+    cfg = config.preset("tiny")  # an untrained checkpoint is enough to drive the --model path
     k = cfg.tree.n_segments
     ckpt = save_dynamics(
         tmp_path / "m.pt", DynamicsModel(cfg.model, cfg.graph, k, cfg.sim.velocity_history), cfg
@@ -245,13 +248,14 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup, sampler):
     own generator, and the GNN keeps every graph apart (its kernels compute each row from that
     row, so here even the bits agree; the tolerance is for other kernels, where the order of a
     sum may depend on what else is in the batch)."""
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
     from qgmg.planning.episode import EpisodeSpec, run_episode, run_episodes
     from qgmg.planning.push_query import sample_push_query
     from qgmg.sim.world import World
 
     cfg, tree, res, world, _ = setup
-    plan = C.preset("tiny", sampler).plan  # white MPPI, and the iCEM-style sampler
+    plan = config.preset("tiny", sampler).plan  # white MPPI, and the iCEM-style sampler
     torch.manual_seed(0)
     gnn = GNNDynamics(
         DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history),
@@ -261,7 +265,7 @@ def test_lockstep_episodes_are_the_episodes_planned_alone(setup, sampler):
     )
     k = tree.n_segments
     rng = np.random.default_rng(5)
-    queries = [sample_push_query(world, C.preset("tiny"), seed=s) for s in (1, 2, 3, 4)]
+    queries = [sample_push_query(world, config.preset("tiny"), seed=s) for s in (1, 2, 3, 4)]
     omegas = [np.ones(k, np.int8), np.zeros(k, np.int8), rng.integers(0, 2, k).astype(np.int8)]
 
     def pick(state, goal):  # a generator: omega from the start (its own per-episode state)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.evaluate import bootstrap_ci, headline, mode_baseline, paired, shared_episodes
 
 
@@ -23,7 +23,7 @@ def test_headline_is_the_paired_ratio_and_difference_with_intervals_around_them(
     costs = {"full": full, "minimal": full * 2.0, "generator": full + 0.004}
     times = {"full": np.full(40, 4.0), "minimal": np.full(40, 1.0), "generator": np.full(40, 2.0)}
     rows = _rows({m: list(v) for m, v in costs.items()}, {m: list(v) for m, v in times.items()})
-    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"))
+    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), config.preset("tiny"))
     assert head["speedup"] == pytest.approx(2.0) and head["cost_gap"] == pytest.approx(0.004)
     # Every query moved by the same amount: the paired interval has no width.
     assert head["cost_gap_ci"] == pytest.approx((0.004, 0.004))
@@ -33,7 +33,7 @@ def test_headline_is_the_paired_ratio_and_difference_with_intervals_around_them(
 def test_resolution_does_not_matter_when_minimal_is_as_good_as_full():
     full = [0.02, 0.03, 0.01, 0.04]
     rows = _rows({"full": full, "minimal": full}, {"full": [1.0] * 4, "minimal": [0.2] * 4})
-    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"))
+    head = headline(paired(rows, "final_cost"), paired(rows, "planning_s"), config.preset("tiny"))
     assert head["minimal_over_full_cost"] == pytest.approx(1.0)
     assert head["resolution_matters"] is False
     assert "speedup" not in head  # no generator rows, no headline
@@ -120,7 +120,7 @@ def test_headline_is_the_papers_generator_with_the_hybrid_and_the_harder_queries
         r["nothing_cost"] = 0.1 if r["query_id"].endswith("-1") else 0.01  # the odd are harder
     nothing = {r["query_id"]: r["nothing_cost"] for r in rows}
     head = headline(
-        paired(rows, "final_cost"), paired(rows, "planning_s"), C.preset("tiny"), nothing
+        paired(rows, "final_cost"), paired(rows, "planning_s"), config.preset("tiny"), nothing
     )
     assert head["speedup"] == pytest.approx(2.0) and head["cost_gap"] == pytest.approx(0.006)
     assert head["generator_minus_contact"] == pytest.approx(0.003)

@@ -13,12 +13,24 @@ from qgmg import faults
 
 def test_no_switch_no_fault(monkeypatch, tmp_path):
     monkeypatch.delenv(faults.FAULT_ENV, raising=False)
-    (tmp_path / "raise-a").write_text("1")
-    faults.item_fault("a")  # markers without the switch do nothing
+    for kind in ("die", "raise", "hold"):
+        (tmp_path / f"{kind}-a").write_text("1")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    # Markers without the switch do nothing: no exit, no raise, no hold, no marker touched.
+    assert faults.item_fault("a") is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
     monkeypatch.setenv(faults.FAULT_ENV, str(tmp_path))
-    faults.item_fault("b")  # the switch without a marker for this item does nothing
+    # The switch without a marker for this item does nothing either.
+    assert faults.item_fault("b") is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    # ... while the same markers are live under the switch (so the no-ops above were the
+    # missing switch's doing): the raise marker fails item "a" (its die marker, checked first,
+    # removed so that this process survives to see it).
+    (tmp_path / "die-a").unlink()
+    with pytest.raises(RuntimeError, match="injected failure for a"):
+        faults.item_fault("a")
     monkeypatch.delenv(faults.CRASH_ENV, raising=False)
-    faults.crash_point("before_rename")
+    assert faults.crash_point("before_rename") is None  # no crash switch: the process goes on
 
 
 def test_raise_marker_fails_every_attempt(monkeypatch, tmp_path):

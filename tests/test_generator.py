@@ -1,4 +1,5 @@
-"""The diffusion model generator: schedule, noising, sampler, ε_θ, training, checkpoints."""
+"""The diffusion model generator: sampler, z_{1-G} and ε_θ, training, checkpoints (the DDPM maths
+itself: ``test_diffusion.py``)."""
 
 from __future__ import annotations
 
@@ -10,17 +11,10 @@ import pytest
 import torch
 from torch import nn
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.evaluate import mode_baseline
 from qgmg.graph import GraphBuilder, make_resolution
-from qgmg.models.diffusion import (
-    cosine_schedule,
-    posterior_step,
-    q_sample,
-    respace,
-    timestep_embedding,
-    to_signed,
-)
+from qgmg.models.diffusion import to_signed
 from qgmg.models.generator import EpsilonTheta, ModelGenerator
 from qgmg.models.query_graph import (
     EDGE_BACKWARD,
@@ -30,7 +24,7 @@ from qgmg.models.query_graph import (
     QueryLayout,
     QueryScales,
 )
-from qgmg.models.train_generator import GeneratorData, split_indices, train_generator
+from qgmg.models.train_generator import GeneratorData, fit_generator, split_indices
 from qgmg.sim.tree import make_tree
 
 # Small, fast generator for the learning tests (1 thread): ~15-20 s per training run.
@@ -52,12 +46,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def tree():
-    return make_tree(C.preset("tiny").tree)
+    return make_tree(config.preset("tiny").tree)
 
 
 @pytest.fixture(scope="module")
 def layout(tree):
-    return QueryLayout.from_tree(tree, C.preset("tiny"))
+    return QueryLayout.from_tree(tree, config.preset("tiny"))
 
 
 def _queries(tree, n: int, seed: int, moves, beside=None) -> tuple[np.ndarray, ...]:
@@ -101,79 +95,7 @@ def _multiclass(tree, n: int, seed: int) -> GeneratorData:
     return GeneratorData(s1, sg, ee1, eeg, om, labels)
 
 
-# ---- schedule, noising, sampler ------------------------------------------------------------
-
-
-def test_cosine_schedule_matches_closed_form():
-    steps, s, cap = 100, 0.008, 0.999
-    sched = cosine_schedule(steps, s, cap)
-
-    def abar(t):
-        return (
-            math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2
-            / math.cos(s / (1 + s) * math.pi / 2) ** 2
-        )
-
-    want_beta = [min(1 - abar(t) / abar(t - 1), cap) for t in range(1, steps + 1)]
-    np.testing.assert_allclose(sched.betas.numpy(), want_beta, rtol=1e-12, atol=1e-15)
-    assert sched.betas[-1] == pytest.approx(cap)  # ᾱ_T = 0 would make β_T = 1: capped
-    assert (sched.betas[:-1] < cap).all() and (sched.betas > 0).all()
-    # Uncapped steps telescope back to the closed form; the capped last step leaves ᾱ_T > 0.
-    want_ab = [abar(t) for t in range(1, steps)]
-    np.testing.assert_allclose(sched.alpha_bars[:-1].numpy(), want_ab, rtol=1e-9, atol=1e-12)
-    assert 0 < float(sched.alpha_bars[-1]) < 1e-4
-    assert (torch.diff(sched.alpha_bars) < 0).all()
-    assert float(sched.posterior_variance[0]) == 0.0  # the last reverse step adds no noise
-
-
-def test_forward_noising_matches_q_in_mean_and_variance():
-    sched = cosine_schedule(100)
-    gen = torch.Generator().manual_seed(0)
-    x0 = to_signed(np.array([1, 0, 1, 1, 0, 0, 1, 0]))
-    n = 100_000
-    for step in (1, 10, 50, 90, 100):
-        t = torch.full((n,), step, dtype=torch.int64)
-        noise = torch.randn(n, 8, generator=gen)
-        x = q_sample(sched, x0.expand(n, -1), t, noise).double()
-        ab = float(sched.alpha_bars[step - 1])
-        np.testing.assert_allclose(x.mean(0).numpy(), math.sqrt(ab) * x0.numpy(), atol=0.012)
-        np.testing.assert_allclose(x.var(0).numpy(), np.full(8, 1 - ab), rtol=0.03, atol=2e-5)
-
-
-def test_posterior_step_without_clipping_is_the_papers_update():
-    sched = cosine_schedule(50)
-    gen = torch.Generator().manual_seed(1)
-    x = torch.randn(64, 8, generator=gen)
-    eps = torch.randn(64, 8, generator=gen)
-    z = torch.randn(64, 8, generator=gen)
-    t = torch.randint(2, 51, (64,), generator=gen)
-    got = posterior_step(sched, x, t, eps, z, clip=False)
-    a = sched.alphas[t - 1].float()[:, None]
-    b = sched.betas[t - 1].float()[:, None]
-    ab = sched.alpha_bars[t - 1].float()[:, None]
-    sigma = sched.posterior_variance[t - 1].float().sqrt()[:, None]
-    want = (x - b / (1 - ab).sqrt() * eps) / a.sqrt() + sigma * z
-    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-
-
-def test_a_respaced_chain_keeps_the_trained_marginals_in_fewer_steps():
-    sched = cosine_schedule(50)
-    short, trained = respace(sched, 10)
-    t = trained.numpy()
-    assert short.steps == 10 and t[0] == 1 and t[-1] == 50 and (np.diff(t) > 0).all()
-    # Each kept step has the trained ᾱ, and the new β telescope back to it.
-    np.testing.assert_allclose(short.alpha_bars.numpy(), sched.alpha_bars.numpy()[t - 1])
-    np.testing.assert_allclose(torch.cumprod(short.alphas, 0).numpy(), short.alpha_bars.numpy())
-    assert float(short.posterior_variance[0]) == 0.0  # the last reverse step adds no noise
-    assert (short.betas[1:] > sched.betas[t[1:] - 1]).all()  # each spans several trained steps
-    assert float(short.alpha_bars[-1]) > 0  # still not pure noise: every step stays invertible
-    one, at = respace(sched, 1)  # one step: x̂_0 straight from pure noise
-    assert at.tolist() == [50] and float(one.posterior_variance[0]) == 0.0
-    for whole in (0, 50, 80):
-        same, steps = respace(sched, whole)
-        assert same is sched and steps.tolist() == list(range(1, 51))
-    with pytest.raises(ValueError, match=r"integer >= 0 \(0 = all\)"):
-        respace(sched, -1)
+# ---- the sampler -----------------------------------------------------------------------
 
 
 class _Oracle(nn.Module):
@@ -191,7 +113,7 @@ class _Oracle(nn.Module):
 
 
 def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
-    cfg = C.preset("tiny", {"generator.diffusion_steps": 100})
+    cfg = config.preset("tiny", {"generator.diffusion_steps": 100})
     omega = np.array([1, 0, 0, 1, 1, 0, 1, 0], np.int8)
     s1, sg, ee1, eeg = _queries(tree, 1, 3, [[3]])
     scales = QueryScales.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
@@ -216,20 +138,11 @@ def test_majority_of_samples_keeps_what_half_of_them_keep_and_what_it_must():
         majority(np.zeros((0, 5)))
 
 
-def test_timestep_embedding_is_distinct_per_step():
-    emb = timestep_embedding(torch.arange(1, 101), 32)
-    assert emb.shape == (100, 32)
-    d = torch.cdist(emb, emb) + torch.eye(100) * 10
-    assert float(d.min()) > 1e-3
-    with pytest.raises(ValueError, match="even"):
-        timestep_embedding(torch.arange(3), 7)
-
-
 # ---- z_{1-G} and ε_θ -----------------------------------------------------------------------
 
 
 def test_query_layout_is_buildgraph_full_resolution_plus_twin_and_effector_edges(tree, layout):
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     res = make_resolution(tree, cfg.graph)
     topo = GraphBuilder(tree, res, cfg.graph, cfg.sim).topology(np.ones(8, np.int8))
     v = layout.n_vertices
@@ -281,7 +194,7 @@ def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
 
 
 def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
     gen = ModelGenerator.create(layout, QueryScales.fit(layout, pos), cfg, seed=0)
     x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
@@ -308,7 +221,7 @@ def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
 
 def test_eps_theta_rejects_odd_time_embedding():
     with pytest.raises(ValueError, match="time_embed"):
-        EpsilonTheta(8, C.preset("tiny", {"generator.time_embed": 7}).generator)
+        EpsilonTheta(8, config.preset("tiny", {"generator.time_embed": 7}).generator)
 
 
 # ---- learning ------------------------------------------------------------------------------
@@ -316,10 +229,10 @@ def test_eps_theta_rejects_odd_time_embedding():
 
 @pytest.fixture(scope="module")
 def trained(tree, tmp_path_factory):
-    cfg = C.preset("tiny", _LEARN)
+    cfg = config.preset("tiny", _LEARN)
     data = _multiclass(tree, 200, seed=11)
     out = tmp_path_factory.mktemp("generator")
-    return cfg, data, out, train_generator(data, tree, cfg, out, progress=False)
+    return cfg, data, out, fit_generator(data, tree, cfg, out, progress=False)
 
 
 def test_generator_learns_which_segments_move(tree, trained):
@@ -347,14 +260,14 @@ def test_generator_reads_where_the_effector_starts(tree, tmp_path):
     # No segment moves in any query: only the effector's start says which segment ω* keeps at
     # full resolution (the segment it starts beside), so this fails if the effector vertices or
     # their edges do not reach the segment outputs.
-    cfg = C.preset("tiny", {**_LEARN, "generator.max_epochs": 60, "generator.patience": 60})
+    cfg = config.preset("tiny", {**_LEARN, "generator.max_epochs": 60, "generator.patience": 60})
     n, m = 160, 40
     segs = np.random.default_rng(31).integers(1, 8, n + m)
     s1, sg, ee1, eeg = _queries(tree, n + m, seed=32, moves=[[]] * (n + m), beside=segs)
     om = np.zeros((n + m, 8), np.int8)
     om[np.arange(n + m), segs] = 1
     data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om[:n], segs[:n])
-    result = train_generator(data, tree, cfg, tmp_path, progress=False)
+    result = fit_generator(data, tree, cfg, tmp_path, progress=False)
     gen = result.model
     samples = gen.sample_positions(
         gen.layout.query_positions(s1[n:], sg[n:], ee1[n:], eeg[n:]), 1, 0
@@ -392,7 +305,7 @@ def test_checkpoint_round_trip(tree, trained):
     blob = torch.load(out / "best.pt", weights_only=True)
     assert blob["format_version"] == 4 and blob["data_schema_version"] == 1
     assert blob["meta"]["epoch"] == result.best_epoch and "resume" not in blob
-    assert C.from_dict(json.loads(blob["config"])) == cfg
+    assert config.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
     torch.save(blob, out / "future.pt")
     with pytest.raises(ValueError, match="format_version"):
@@ -424,19 +337,21 @@ def test_a_version_3_generator_checkpoint_still_loads(trained, tmp_path):
 def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained, tmp_path_factory):
     cfg, data, out, _ = trained
     with pytest.raises(ValueError, match="generator.latent"):
-        train_generator(data, tree, C.override(cfg, {"generator.latent": 16}), out, progress=False)
+        fit_generator(
+            data, tree, config.override(cfg, {"generator.latent": 16}), out, progress=False
+        )
     other = GeneratorData(data.s1, data.sg, data.ee1, data.eeg, 1 - data.omega_star, data.labels)
     with pytest.raises(ValueError, match="other examples"):
-        train_generator(other, tree, cfg, out, progress=False)
+        fit_generator(other, tree, cfg, out, progress=False)
     with pytest.raises(ValueError, match="seed 0, not 5"):
-        train_generator(data, tree, C.override(cfg, {"seed": 5}), out, progress=False)
+        fit_generator(data, tree, config.override(cfg, {"seed": 5}), out, progress=False)
     # A checkpoint of an older layout cannot be resumed by this code.
     old = tmp_path_factory.mktemp("old-generator")
     blob = torch.load(out / "last.pt", weights_only=True)
     blob["format_version"] = 3
     torch.save(blob, old / "last.pt")
     with pytest.raises(ValueError, match="format_version 3; this code writes 4"):
-        train_generator(data, tree, cfg, old, progress=False)
+        fit_generator(data, tree, cfg, old, progress=False)
 
 
 @pytest.mark.parametrize("ema", [0.0, 0.9])
@@ -444,18 +359,18 @@ def test_resume_continues_exactly_where_it_stopped(tree, layout, tmp_path, ema):
     # With a weight average the checkpoint holds the average and the task state the weights
     # being trained: a resume must take up both.
     over = {"generator.max_epochs": 3, "generator.plot_every": 100, "generator.ema_decay": ema}
-    cfg3 = C.preset("tiny", over)
-    cfg2 = C.override(cfg3, {"generator.max_epochs": 2})
+    cfg3 = config.preset("tiny", over)
+    cfg2 = config.override(cfg3, {"generator.max_epochs": 2})
     data = _multiclass(tree, 24, seed=5)
-    straight = train_generator(data, layout, cfg3, tmp_path / "a", progress=False)
-    first = train_generator(data, layout, cfg2, tmp_path / "b", progress=False)
+    straight = fit_generator(data, layout, cfg3, tmp_path / "a", progress=False)
+    first = fit_generator(data, layout, cfg2, tmp_path / "b", progress=False)
     assert len(first.history) == 2 and not first.resumed
-    resumed = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
+    resumed = fit_generator(data, layout, cfg3, tmp_path / "b", progress=False)
     assert resumed.resumed and len(resumed.history) == 3
     for h_a, h_b in zip(straight.history, resumed.history, strict=True):
         assert h_a["train_loss"] == pytest.approx(h_b["train_loss"], rel=1e-6)
         assert h_a["val_loss"] == pytest.approx(h_b["val_loss"], rel=1e-6)
-    again = train_generator(data, layout, cfg3, tmp_path / "b", progress=False)
+    again = fit_generator(data, layout, cfg3, tmp_path / "b", progress=False)
     assert len(again.history) == 3  # nothing left to do: no new epoch
 
 
@@ -463,9 +378,9 @@ def test_the_kept_generator_is_the_weight_average(tree, layout, tmp_path):
     from qgmg.models.checkpoint import read_checkpoint
     from qgmg.models.generator import GENERATOR_FORMAT
 
-    cfg = C.preset("tiny", {"generator.max_epochs": 2, "generator.ema_decay": 0.9})
+    cfg = config.preset("tiny", {"generator.max_epochs": 2, "generator.ema_decay": 0.9})
     data = _multiclass(tree, 24, seed=5)
-    result = train_generator(data, layout, cfg, tmp_path, progress=False)
+    result = fit_generator(data, layout, cfg, tmp_path, progress=False)
     last = read_checkpoint(tmp_path / "last.pt", GENERATOR_FORMAT, resume=True)
     trained = last["resume"]["task"]["weights"]
     kept = list(ModelGenerator.load(tmp_path / "last.pt").net.parameters())
@@ -475,14 +390,14 @@ def test_the_kept_generator_is_the_weight_average(tree, layout, tmp_path):
     # The average trails the weights being trained, and is what the checkpoint holds.
     assert any(not torch.equal(k, w) for k, w in zip(kept, trained, strict=True))
     # Off, the checkpoint is the last step's weights and nothing extra is stored.
-    no_average = C.override(cfg, {"generator.ema_decay": 0.0})
-    off = train_generator(data, layout, no_average, tmp_path / "off", progress=False)
+    no_average = config.override(cfg, {"generator.ema_decay": 0.0})
+    off = fit_generator(data, layout, no_average, tmp_path / "off", progress=False)
     blob = read_checkpoint(tmp_path / "off" / "last.pt", GENERATOR_FORMAT, resume=True)
     assert "weights" not in blob["resume"]["task"] and off.epochs == 2
 
 
 def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
-    cfg = C.preset("tiny", _LEARN)
+    cfg = config.preset("tiny", _LEARN)
     n = 160
     s1, sg, ee1, eeg = _queries(tree, n + 1, seed=21, moves=[[5]] * (n + 1))
     a = np.zeros(8, np.int8)
@@ -491,7 +406,7 @@ def test_samples_cover_both_modes_of_a_bimodal_query_class(tree, tmp_path):
     b[1] = 1
     om = np.stack([a if i % 2 == 0 else b for i in range(n)])
     data = GeneratorData(s1[:n], sg[:n], ee1[:n], eeg[:n], om)
-    result = train_generator(data, tree, cfg, tmp_path, progress=False)
+    result = fit_generator(data, tree, cfg, tmp_path, progress=False)
     samples, _ = result.model.sample(s1[n], sg[n], 100, ee1=ee1[n], eeg=eeg[n], seed=0)
     frac_a = (samples == a).all(1).mean()
     frac_b = (samples == b).all(1).mean()
@@ -528,10 +443,10 @@ def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
         gen.sample(data.s1[0], data.sg[0], 1, ee1=data.ee1[0], eeg=data.eeg[:2])
     with pytest.raises(ValueError, match=r"ee1 \(end-effector position\) holds non-finite"):
         gen.sample(data.s1[0], data.sg[0], 1, ee1=[np.nan, 0, 0], eeg=data.eeg[0])
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     four = (data.s1[:4], data.sg[:4], data.ee1[:4], data.eeg[:4])
     with pytest.raises(ValueError, match=r"\(N, K\) = \(4, 8\)"):
-        train_generator(
+        fit_generator(
             GeneratorData(*four, data.omega_star[:4, :7]), tree, cfg, tmp_path, progress=False
         )
     with pytest.raises(ValueError, match="0/1"):
@@ -541,7 +456,7 @@ def test_bad_inputs_raise_clear_errors(tree, layout, trained, tmp_path):
     with pytest.raises(ValueError, match=r"eeg must be \(N, 3\) = \(4, 3\)"):
         GeneratorData(*four[:3], data.eeg[:3], data.omega_star[:4]).check(p, 8)
     with pytest.raises(ValueError, match="Tree or a QueryLayout"):
-        train_generator(data, make_resolution(tree, cfg.graph), cfg, tmp_path, progress=False)
+        fit_generator(data, make_resolution(tree, cfg.graph), cfg, tmp_path, progress=False)
 
 
 def test_split_holds_out_a_fraction_of_every_class():

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from qgmg import config as C
-from qgmg import trainers
+from qgmg import config, trainers
 from qgmg.models.query_graph import QueryLayout
 from qgmg.models.train_generator import (
     GeneratorData,
@@ -20,7 +19,7 @@ from qgmg.models.train_generator import (
     split_indices,
     trajectory_subset,
 )
-from qgmg.models.train_generator import train_generator as train_arrays
+from qgmg.models.train_generator import fit_generator as train_arrays
 from qgmg.sim.tree import make_tree
 from qgmg.store import Run
 
@@ -31,8 +30,8 @@ _QUICK = {"generator.max_epochs": 2, "generator.plot_every": 100}
 
 
 @pytest.fixture(scope="module")
-def cfg() -> C.Config:
-    return C.preset("tiny", _QUICK)
+def cfg() -> config.Config:
+    return config.preset("tiny", _QUICK)
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +120,7 @@ def test_the_task_splits_by_trajectory_and_a_resume_keeps_its_split(tree, cfg, t
     assert len(task.val_idx) > 0
     assert not set(data.groups[task.train_idx]) & set(data.groups[task.val_idx])
     one = train_arrays(
-        data, layout, C.override(cfg, {"generator.max_epochs": 1}), tmp_path, progress=False
+        data, layout, config.override(cfg, {"generator.max_epochs": 1}), tmp_path, progress=False
     )
     resumed = train_arrays(data, layout, cfg, tmp_path, progress=False)
     straight = train_arrays(data, layout, cfg, tmp_path / "straight", progress=False)
@@ -179,11 +178,11 @@ def test_label_fractions_are_nested_seeded_whole_trajectories():
 # ---- the trainer API over a run ------------------------------------------------------------
 
 
-def _stored(data: GeneratorData, folder, cfg: C.Config) -> Run:
+def _stored(data: GeneratorData, folder, cfg: config.Config) -> Run:
     """A run holding ``data`` as what ``trainers.generator_data`` reads (it reads a run through
     ``qgmg.data.LabelDataset``): one queries shard, in order, and a feasible stage-2 row each
     (the other state arrays zero); ``run.data`` keeps what it was built from."""
-    run = Run.create(str(folder / "run"), C.to_dict(cfg), seed=cfg.seed)
+    run = Run.create(str(folder / "run"), config.to_dict(cfg), seed=cfg.seed)
     n, p = data.s1.shape[:2]
     h = cfg.sim.velocity_history
     arrays = {"s1_pos": data.s1, "sg_pos": data.sg, "s1_ee_pos": data.ee1, "sg_ee_pos": data.eeg}
@@ -255,7 +254,7 @@ def test_the_default_seed_is_the_configs_and_the_pipelines_model(cfg, run, pipel
     other = trainers.train_generator(cfg, run, seed=5, out=str(tmp_path / "five"))
     assert other["seed"] == 5 and other["examples"] == n
     five = trainers.load_generator(tmp_path / "five")
-    assert five.cfg.seed == 5 and five.cfg == C.override(cfg, {"seed": 5})
+    assert five.cfg.seed == 5 and five.cfg == config.override(cfg, {"seed": 5})
     assert any(not torch.equal(five.net.state_dict()[k], v) for k, v in _weights(own).items())
     assert (own / "best.pt").read_bytes() == before  # the run's own model is untouched
     # A folder trained with one seed is not resumed with another.

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.graph import (
     EDGE_FEATURES,
     GraphBuilder,
@@ -22,7 +22,7 @@ from qgmg.sim.tree import make_tree
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     res = make_resolution(tree, cfg.graph)
     return cfg, tree, res, GraphBuilder(tree, res, cfg.graph, cfg.sim)

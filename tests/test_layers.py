@@ -1,7 +1,8 @@
 """The package's imports point one way: no module imports from a layer above its own.
 
-DESIGN.md's order, lowest first: config <- sim <- graph <- models <- planning <- optimize <-
-workers <- pipeline <- jobs/cli, with store and orchestrate as generic layers low in the house.
+The order of docs/DESIGN.md ("The layers"), lowest first: config <- sim <- graph <- models <-
+planning <- optimize <- workers <- pipeline <- jobs/cli, with store and orchestrate as generic
+layers low in the house.
 Every import counts, also those inside functions and under ``TYPE_CHECKING``: a lazy import is
 still a dependency (hiding one behind a function is how a loop goes unnoticed). The walk is
 static (``ast``), so nothing is imported to check it.
@@ -33,7 +34,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("trainers", ("qgmg.trainers",)),
     ("evaluate", ("qgmg.evaluate", "qgmg.viewer")),  # the viewer draws evaluation episodes
     ("workers", ("qgmg.workers",)),
-    ("pipeline", ("qgmg.pipeline", "qgmg.card")),  # the card names the pipeline's stages
+    ("pipeline", ("qgmg.pipeline", "qgmg.resume", "qgmg.card")),  # the card names the stages
     # ``qgmg info`` renders the card and ``qgmg view`` the viewer: store.commands is an entry.
     ("entry", ("qgmg.commands", "qgmg.cli", "qgmg.store.commands")),
 ]
@@ -101,7 +102,7 @@ def test_the_walk_sees_lazy_and_type_checking_imports(tmp_path):
     src = tmp_path / "m.py"
     src.write_text(
         "from typing import TYPE_CHECKING\n"
-        "from qgmg import config as C\n"
+        "from qgmg import config\n"
         "if TYPE_CHECKING:\n"
         "    from qgmg.planning.episode import EpisodeResult\n"
         "def f():\n"

@@ -9,7 +9,7 @@ from test_data import make_run
 from test_stats import _interactions
 
 from benchmarks.loader import available, grow_run, line, make_dataset, measure
-from qgmg import config as C
+from qgmg import config
 from qgmg.data import InteractionDataset, LabelDataset, QueryDataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def src(tmp_path_factory) -> str:
     from qgmg.sim.tree import make_tree
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     rng = np.random.default_rng(0)
     h, k, t = cfg.sim.velocity_history, tree.n_segments, cfg.interactions.steps_per_trajectory

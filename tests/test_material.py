@@ -5,13 +5,13 @@ substeps, iterations and presets, damping as configured, spring-back, and the mo
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.sim.modes import fit_damped_sine, natural_frequencies, release, tip_stiffness
 from qgmg.sim.tree import make_rod, make_tree
 
 
 def _rod_cfg(**over):
-    return C.preset("tiny", {"sim.gravity": 0.0, **{f"sim.{k}": v for k, v in over.items()}})
+    return config.preset("tiny", {"sim.gravity": 0.0, **{f"sim.{k}": v for k, v in over.items()}})
 
 
 def _free_length(rod) -> float:
@@ -86,7 +86,7 @@ def test_frequency_does_not_depend_on_substeps_or_iterations(taichi):
     3 iterations: one material, one frequency (a short trace)."""
     freqs = []
     for substeps, iterations in ((10, 1), (40, 1), (10, 3)):
-        cfg = C.preset("tiny", {"sim.substeps": substeps, "sim.solver_iterations": iterations})
+        cfg = config.preset("tiny", {"sim.substeps": substeps, "sim.solver_iterations": iterations})
         tree = make_tree(cfg.tree)
         trunk = np.flatnonzero(tree.branch == 0)
         top = int(trunk[np.argmax(tree.rest[trunk, 2])])
@@ -100,7 +100,7 @@ def test_frequency_does_not_depend_on_substeps_or_iterations(taichi):
 def test_local_and_paper_are_the_same_tree():
     """Same skeleton and material, other particle counts: the same natural frequencies."""
     f = [
-        natural_frequencies(make_tree(C.preset(p).tree), C.preset(p).sim, 3)
+        natural_frequencies(make_tree(config.preset(p).tree), config.preset(p).sim, 3)
         for p in ("local", "paper")
     ]
     np.testing.assert_allclose(f[0], f[1], rtol=0.1)
@@ -108,7 +108,7 @@ def test_local_and_paper_are_the_same_tree():
 
 
 def test_release_springs_back(taichi):
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     run = release(make_tree(cfg.tree), cfg.sim, hold_s=1.0, record_s=3.0)
     assert run.pushed > 0.07 and not run.unstable
     assert run.residual < 0.01, f"still {run.residual:.3f} m from rest after the release"
@@ -118,7 +118,7 @@ def test_release_springs_back(taichi):
 def test_modes_picture_plots_the_trace_and_fit_it_was_given(taichi, tmp_path):
     from qgmg.sim.viz import plot_modes
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     run = release(make_tree(cfg.tree), cfg.sim, hold_s=0.5, record_s=2.0)
     drawn = plot_modes(run, tmp_path / "modes.png")
     assert drawn.path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

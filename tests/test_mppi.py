@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.planning.cost import discount_weights
 from qgmg.planning.mppi import (
     MPPI,
@@ -119,7 +119,7 @@ def test_shift_warm_start_fills_tail():
 
 
 def test_options_from_config_and_validation():
-    cfg = C.preset("paper")
+    cfg = config.preset("paper")
     opts = MPPIOptions.from_config(cfg.plan, cfg.sim.max_action)
     assert (opts.horizon, opts.samples, opts.iters_first, opts.iters_after) == (32, 64, 5, 3)
     assert opts.noise_var == pytest.approx(3.6e-5)
@@ -345,7 +345,7 @@ def test_icem_options_are_checked():
     ):
         with pytest.raises(ValueError, match=match):
             MPPI(dataclasses.replace(OPTS, **bad))
-    with pytest.raises(C.ConfigError, match="plan.elites"):
-        C.preset("tiny", ["plan.elites=8"])
-    paper = MPPIOptions.from_config(C.preset("paper").plan, 0.02)
+    with pytest.raises(config.ConfigError, match="plan.elites"):
+        config.preset("tiny", ["plan.elites=8"])
+    paper = MPPIOptions.from_config(config.preset("paper").plan, 0.02)
     assert (paper.noise_beta, paper.elites, paper.noise_decay) == (0.0, 0, 1.0)  # as written

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from qgmg import orchestrate as O
+from qgmg import orchestrate
 from qgmg.config import ConfigError
 from qgmg.errors import run_guarded
 
@@ -83,19 +83,21 @@ def _train_on_a_bad_config() -> None:
 
 @pytest.fixture(scope="module")
 def ray_local():
-    O.init_ray("local", num_cpus=2, object_store_gib=0.2)
+    orchestrate.init_ray("local", num_cpus=2, object_store_gib=0.2)
     yield
     ray.shutdown()
 
 
 def _pool(tmp_path, n=2):
-    return O.make_pool(O.PoolSpec(Squarer, args=(str(tmp_path),), n_workers=n, num_cpus=1))
+    return orchestrate.make_pool(
+        orchestrate.PoolSpec(Squarer, args=(str(tmp_path),), n_workers=n, num_cpus=1)
+    )
 
 
 def test_every_item_completes_once(ray_local, tmp_path):
     pool = _pool(tmp_path)
     items = [(f"i{x}", {"x": x}) for x in range(10)]
-    outs = O.fan_out(pool, "run", items, max_in_flight=3)
+    outs = orchestrate.fan_out(pool, "run", items, max_in_flight=3)
     assert sorted(o.item_id for o in outs) == sorted(i for i, _ in items)
     assert all(o.ok and o.attempts == 1 for o in outs)
     assert {o.result["x"] for o in outs} == set(range(10))
@@ -104,7 +106,7 @@ def test_every_item_completes_once(ray_local, tmp_path):
 def test_a_worker_that_dies_mid_run_is_retried_without_duplicates(ray_local, tmp_path):
     pool = _pool(tmp_path)
     items = [(f"i{x}", {"x": x, "die": x in (2, 5)}) for x in range(8)]
-    outs = O.fan_out(pool, "run", items, max_retries=2)
+    outs = orchestrate.fan_out(pool, "run", items, max_retries=2)
     assert len(outs) == 8 and len({o.item_id for o in outs}) == 8
     assert all(o.ok for o in outs)
     assert {o.item_id: o.attempts for o in outs}["i2"] >= 2
@@ -124,7 +126,7 @@ def test_a_sigkilled_actor_restarts_and_the_run_finishes(ray_local, tmp_path):
 
     killer = threading.Thread(target=kill_once_item_0_runs)
     killer.start()
-    outs = {o.item_id: o for o in O.fan_out(pool, "run", items, max_retries=2)}
+    outs = {o.item_id: o for o in orchestrate.fan_out(pool, "run", items, max_retries=2)}
     killer.join()
     assert killed == [pid], "item 0 never started on the pool's actor"
     assert sorted(outs) == ["i0", "i1", "i2", "i3"] and all(o.ok for o in outs.values())
@@ -135,7 +137,7 @@ def test_a_sigkilled_actor_restarts_and_the_run_finishes(ray_local, tmp_path):
 def test_an_item_that_raises_is_recorded_and_the_rest_completes(ray_local, tmp_path):
     pool = _pool(tmp_path)
     items = [(f"i{x}", {"x": x, "raise": x == 3}) for x in range(6)]
-    outs = {o.item_id: o for o in O.fan_out(pool, "run", items)}
+    outs = {o.item_id: o for o in orchestrate.fan_out(pool, "run", items)}
     assert (
         not outs["i3"].ok and "ValueError" in outs["i3"].error and "bad item 3" in outs["i3"].error
     )
@@ -151,7 +153,7 @@ def test_a_task_past_its_timeout_is_retried(ray_local, tmp_path):
     # clock starts at resubmission, while the killed actor may still be restarting (seconds on
     # a loaded machine): three retries leave room for that.
     items = [("slow", {"x": 7, "block": True}), ("fast", {"x": 8})]
-    outs = O.fan_out(pool, "run", items, timeout_s=4.0, max_retries=3, max_in_flight=1)
+    outs = orchestrate.fan_out(pool, "run", items, timeout_s=4.0, max_retries=3, max_in_flight=1)
     outs = {o.item_id: o for o in outs}
     assert (tmp_path / "started-7").read_text() == str(pid)  # the first attempt ran, on pid
     assert outs["slow"].ok and outs["slow"].attempts >= 2
@@ -161,7 +163,7 @@ def test_a_task_past_its_timeout_is_retried(ray_local, tmp_path):
 
 def test_progress_without_a_terminal_prints_summaries_and_feeds_the_sink():
     snaps, stream = [], io.StringIO()
-    p = O.Progress(5, "stage2", sink=snaps.append, every_s=0.0, tty=False, stream=stream)
+    p = orchestrate.Progress(5, "stage2", sink=snaps.append, every_s=0.0, tty=False, stream=stream)
     p.skip(2)
     p.update(True)
     p.update(False)
@@ -173,16 +175,18 @@ def test_progress_without_a_terminal_prints_summaries_and_feeds_the_sink():
 
 def test_fan_out_needs_workers():
     with pytest.raises(ValueError, match="at least one worker"):
-        O.fan_out([], "run", [("a", 1)])
+        orchestrate.fan_out([], "run", [("a", 1)])
 
 
 def test_a_worker_whose_constructor_raises_fails_the_call_with_that_error(ray_local, tmp_path):
-    pool = O.make_pool(
-        O.PoolSpec(BrokenWorker, args=(str(tmp_path),), n_workers=2, num_cpus=1, max_restarts=3)
+    pool = orchestrate.make_pool(
+        orchestrate.PoolSpec(
+            BrokenWorker, args=(str(tmp_path),), n_workers=2, num_cpus=1, max_restarts=3
+        )
     )
     items = [(f"i{x}", {"x": x}) for x in range(20)]
-    with pytest.raises(O.WorkerStartError) as err:
-        O.fan_out(pool, "run", items, max_retries=3)
+    with pytest.raises(orchestrate.WorkerStartError) as err:
+        orchestrate.fan_out(pool, "run", items, max_retries=3)
     assert "ValueError: sim.arch=cuda, but this node has no CUDA device" in str(err.value)
     assert "Traceback" not in str(err.value) and "File " not in str(err.value)
     # Ray never restarted a worker whose constructor raised: each was built once.
@@ -272,8 +276,8 @@ def test_local_ray_writes_nothing_to_the_home_directory(tmp_path):
     env.update(HOME=str(home), PYTHONPATH=str(ROOT))
     code = (
         "import ray\n"
-        "from qgmg import orchestrate as O\n"
-        "O.init_ray('local', num_cpus=1, object_store_gib=0.1)\n"
+        "from qgmg import orchestrate\n"
+        "orchestrate.init_ray('local', num_cpus=1, object_store_gib=0.1)\n"
         "print('task', ray.get(ray.remote(lambda: 41 + 1).remote()))\n"
         "ray.shutdown()\n"
     )

@@ -1,10 +1,12 @@
 """The tiny pipeline end to end on a local 2-CPU Ray: rows, faults, resume, report.
 
-One run is built once for the module (with injected faults); the tests then read it, rerun it,
-delete parts of it and kill a driver mid-stage.
+One run is built once for the module (with injected faults); the tests then read it. Tests that
+rerun it, delete parts of it or kill a driver mid-stage work on it through ``scratch``, which
+restores it afterwards, so no test sees what another one did and their order does not matter.
 """
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,10 +17,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from qgmg import config as C
-from qgmg import orchestrate as O
-from qgmg import pipeline as P
-from qgmg.records import episode_id
+from qgmg import config, orchestrate, pipeline, resume
+from qgmg.evaluate import METHODS, eval_episodes, eval_plan, fixed_omegas
+from qgmg.evaluate import plan as eval_planning
+from qgmg.queries import query_ids
+from qgmg.records import episode_id, labels_view
 from qgmg.store import Run, StoreError
 
 ray = pytest.importorskip("ray")
@@ -30,8 +33,8 @@ OVERRIDES = [
 ]
 
 
-def _cfg() -> C.Config:
-    return C.preset("tiny", OVERRIDES)
+def _cfg() -> config.Config:
+    return config.preset("tiny", OVERRIDES)
 
 
 @pytest.fixture(scope="module")
@@ -44,29 +47,42 @@ def built(tmp_path_factory):
     faults = tmp_path_factory.mktemp("faults")
     os.environ["QGMG_FAULT_DIR"] = str(faults)  # inherited by the local Ray's workers
     (faults / "die-q-train-00000").write_text("1")  # the first queries shard kills its worker once
-    O.init_ray("local", num_cpus=2, object_store_gib=0.3)
+    orchestrate.init_ray("local", num_cpus=2, object_store_gib=0.3)
     out = tmp_path_factory.mktemp("runs") / "tiny"
     cfg = _cfg()
-    ctx = P.Context(cfg=cfg, run=P.open_run(cfg, str(out)), log=lambda m: None)
-    P.run_stages(ctx, ["interactions", "train_dynamics", "queries"])
-    train = P._query_ids(ctx.run, "train")
+    ctx = pipeline.Context(cfg=cfg, run=pipeline.open_run(cfg, str(out)), log=lambda m: None)
+    pipeline.run_stages(ctx, ["interactions", "train_dynamics", "queries"])
+    train = query_ids(ctx.run, "train")
     assert len(train) >= 3
     (faults / f"raise-{train[0]}").write_text("1")  # stage 1 of this query raises until removed
     (faults / f"die-{train[1]}").write_text("1")  # stage 1 of this one kills its worker once
-    with pytest.raises(P.StageFailed) as failed:
-        P.run_stages(ctx)
+    with pytest.raises(pipeline.StageFailed) as failed:
+        pipeline.run_stages(ctx)
     first = SimpleNamespace(
         error=str(failed.value),
         failures=ctx.run.read_json("failures/stage1.json"),
-        stage1=P.marker(ctx.run, "stage1"),
-        stage2=P.marker(ctx.run, "stage2"),
+        stage1=resume.marker(ctx.run, "stage1"),
+        stage2=resume.marker(ctx.run, "stage2"),
         times={r.shard_id: r.time for r in ctx.run.shards("stage1")},
     )
     (faults / f"raise-{train[0]}").unlink()  # the cause is removed
-    result = P.run_stages(ctx)
+    result = pipeline.run_stages(ctx)
     yield SimpleNamespace(ctx=ctx, out=out, train=train, result=result, first=first)
     ray.shutdown()
     os.environ.pop("QGMG_FAULT_DIR", None)
+
+
+@pytest.fixture
+def scratch(built, tmp_path):
+    """The module's run for a test that changes it: a Context of its own over it, and the run
+    put back as it was afterwards (from a copy taken before). The test runs on the run's own
+    path, not on a copy elsewhere: a model stage's identity digests its files' absolute paths,
+    so in a moved run those stages are not fresh."""
+    pristine = tmp_path / "pristine"
+    shutil.copytree(built.out, pristine)  # contents and modification times
+    yield pipeline.Context(cfg=built.ctx.cfg, run=Run.open(str(built.out)), log=lambda m: None)
+    shutil.rmtree(built.out)
+    shutil.move(pristine, built.out)  # the same file system: a rename
 
 
 def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypatch):
@@ -75,17 +91,17 @@ def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypat
     import torch
 
     from qgmg import workers
-    from qgmg.models import dynamics
+    from qgmg.models import precision
 
-    config = built.ctx.run.config
-    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx2"}))
-    w = workers.Worker(config, str(built.out), threads=torch.get_num_threads())
+    stored = built.ctx.run.config
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx2"}))
+    w = workers.Worker(stored, str(built.out), threads=torch.get_num_threads())
     assert w.stage1_dynamics() is w.dynamics() and not w.dynamics().bf16  # one float32 copy
-    monkeypatch.setattr(dynamics, "cpu_flags", lambda: frozenset({"avx512_bf16"}))
-    w = workers.Worker(config, str(built.out), threads=torch.get_num_threads())
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset({"avx512_bf16"}))
+    w = workers.Worker(stored, str(built.out), threads=torch.get_num_threads())
     assert w.dynamics().bf16 and not w.stage1_dynamics().bf16
     assert w.dynamics() is w.dynamics()  # each precision loaded once per worker
-    on = copy.deepcopy(config)
+    on = copy.deepcopy(stored)
     on["stage1"]["bf16"] = True
     w_on = workers.Worker(on, str(built.out), threads=torch.get_num_threads())
     assert w_on.stage1_dynamics().bf16
@@ -115,11 +131,11 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     s2 = run.read_table("stage2").column("query_id").to_pylist()
     assert sorted(s1) == sorted(train) and sorted(s2) == sorted(train)
     # Interactions: the planned shards, and evaluation: every (test query, method) once.
-    assert run.committed("interactions") == {sid for sid, _ in P.interaction_plan(cfg)}
+    assert run.committed("interactions") == {sid for sid, _ in pipeline.interaction_plan(cfg)}
     ev = run.read_table("eval", columns=["query_id", "method"]).to_pylist()
-    test = P._query_ids(run, "test")[: cfg.eval.n_test]
+    test = query_ids(run, "test")[: cfg.eval.n_test]
     assert sorted((r["query_id"], r["method"]) for r in ev) == sorted(
-        (q, m) for q in test for m in P.METHODS
+        (q, m) for q in test for m in METHODS
     )
     # Fixed-omega methods with the same omega on a query point at one shared episode.
     rows = run.read_table("eval").to_pylist()
@@ -147,38 +163,52 @@ def test_every_table_holds_exactly_the_expected_rows(built, taichi):
 def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, rows, shared):
     import pyarrow as pa
 
-    cfg = C.preset("tiny", [*OVERRIDES, "eval.n_timed=1", "ray.lockstep_episodes=3"])
+    cfg = config.preset("tiny", [*OVERRIDES, "eval.n_alone=1", "ray.lockstep_episodes=3"])
     k = cfg.tree.n_segments
     # (first, rest): segment 0 and the other K - 1 segments of each training omega*.
     stars = [[a] + [b] * (k - 1) for a, b in rows]
-    run = SimpleNamespace(
-        training_view=lambda: pa.table({"omega_star": stars}),
-        committed=lambda name, kind=None: set(),
-    )
-    monkeypatch.setattr(P, "_query_ids", lambda run, split: ["q1", "q2"])
-    ctx = P.Context(cfg=cfg, run=run, log=lambda m: None, workers=1)
-    episodes = P.eval_episodes(ctx)
-    assert len(episodes) == 2 * (len(P.METHODS) - sum(map(len, shared.values())))
+    run = SimpleNamespace(committed=lambda name, kind=None: set())
+    monkeypatch.setattr(eval_planning, "labels_view", lambda run: pa.table({"omega_star": stars}))
+    monkeypatch.setattr(eval_planning, "query_ids", lambda run, split: ["q1", "q2"])
+    ctx = pipeline.Context(cfg=cfg, run=run, log=lambda m: None, workers=1)
+    episodes = eval_episodes(run, cfg)
+    assert len(episodes) == 2 * (len(METHODS) - sum(map(len, shared.values())))
     for q in ("q1", "q2"):
         mine = {e["method"]: e for e in episodes if e["query_id"] == q}
         also = {m: e["also"] for m, e in mine.items() if e["also"]}
         assert also == shared
         # Every method has exactly one row: its own episode's or a sharer's.
         covered = sorted([*mine, *(m for a in also.values() for m in a)])
-        assert covered == sorted(P.METHODS)
-        assert all(e["alone"] == (q == "q1") for e in mine.values())  # eval.n_timed = 1
+        assert covered == sorted(METHODS)
+        assert all(e["alone"] == (q == "q1") for e in mine.values())  # eval.n_alone = 1
     # Work items: each episode planned alone is its own item, the rest go at most 3 to a
     # lockstep item, in order, the groups shrinking with the work left (one worker here).
-    items = P.eval_plan(ctx)
+    items = eval_plan(run, cfg, lambda n: pipeline.pool_size(ctx, n))
     alone = [p for _i, p in items if p["alone"]]
     together = [p for _i, p in items if not p["alone"]]
     assert all(len(p["episodes"]) == 1 for p in alone) and len(alone) == len(episodes) // 2
     sizes = [len(p["episodes"]) for p in together]
-    assert sizes == [len(g) for g in P.lockstep_groups(list(range(len(episodes) // 2)), 3, 1)]
+    assert sizes == [
+        len(g) for g in orchestrate.lockstep_groups(list(range(len(episodes) // 2)), 3, 1)
+    ]
     assert [e for p in together for e in p["episodes"]] == [e for e in episodes if not e["alone"]]
     assert all(
         i == episode_id(p["episodes"][0]["query_id"], p["episodes"][0]["method"]) for i, p in items
     )
+
+
+def test_the_dynamics_normaliser_is_computed_once_and_read_from_the_stats_file(built):
+    from qgmg import trainers
+    from qgmg.data.stats import normaliser_of
+
+    run = built.ctx.run
+    entry = normaliser_of(run, "dynamics")
+    assert entry["inputs"] == trainers.normaliser_inputs(built.ctx.cfg, run, "cpu")
+    assert set(entry["stats"]) == {"node", "edge", "global", "target"}
+    assert resume.marker(run, "train_dynamics")["summary"]["normaliser"] == "stats.json"
+    assert trainers.stored_normaliser(built.ctx.cfg, run, "cpu") == entry["stats"]
+    other = config.override(built.ctx.cfg, {"train.stats_samples": 7})  # another draw: not these
+    assert trainers.stored_normaliser(other, run, "cpu") is None
 
 
 def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
@@ -195,13 +225,13 @@ def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
     after = {r.shard_id: r.time for r in run.shards("stage1")}
     assert set(after) == set(train) and all(after[q] == t for q, t in first.times.items())
     assert not run.exists("failures/stage1.json")
-    assert P.marker(run, "stage1")["complete"] is True
+    assert resume.marker(run, "stage1")["complete"] is True
     assert {"stage1", "stage2", "evaluate"} <= set(built.result["stages_s"])
     assert "queries" not in built.result["stages_s"]
 
 
-def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follows(built):
-    ctx, run = built.ctx, built.ctx.run
+def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follows(built, scratch):
+    ctx, run = scratch, scratch.run
     rec = next(r for r in run.shards("stage1") if r.shard_id == built.train[-1])
     path = run.path(rec.path, mkdir=False)
     data = bytearray(open(path, "rb").read())
@@ -209,7 +239,7 @@ def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follow
     open(path, "wb").write(bytes(data))
     with pytest.raises(StoreError, match="checksum mismatch.*set aside"):
         run.read_table("stage1")  # what stage 2 reads: caught, set aside
-    result = P.run_stages(ctx)
+    result = pipeline.run_stages(ctx)
     # Stage 1 redid that one query; its content is what it was, so nothing after it reran.
     assert set(result["stages_s"]) == {"stage1"}
     assert run.committed("stage1") == set(built.train) and run.verify().problems == []
@@ -219,7 +249,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     ctx, out = built.ctx, built.out
     text = (out / "eval" / "report.md").read_text()
     rows = ctx.run.read_table("eval").to_pylist()
-    for method in P.METHODS:
+    for method in METHODS:
         cost = np.mean([r["final_cost"] for r in rows if r["method"] == method])
         plan = np.mean([r["planning_s"] for r in rows if r["method"] == method])
         line = next(x for x in text.splitlines() if x.startswith(f"| {method} |"))
@@ -241,7 +271,7 @@ def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     res = main(["--run", str(out), "--trajectories", "2", "--json"])
     assert res["stream"] == "validation" and res["trajectories"] == [0, 2]
     assert res["failed_trajectories"] == 0 and res["n_queries"] >= 1
-    assert set(res["methods"]) == set(P.METHODS)
+    assert set(res["methods"]) == set(METHODS)
     assert res["speedup"] > 0 and np.isfinite(res["cost_gap"])
     assert res["hybrid"]["speedup"] > 0 and np.isfinite(res["hybrid"]["cost_gap"])
     # The test stream re-drawn is the run's own test queries, to the cost.
@@ -250,7 +280,7 @@ def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     for m in ("full", "contact"):
         mean = np.mean([r["final_cost"] for r in stored if r["method"] == m])
         assert test["methods"][m]["cost_mean"] == pytest.approx(mean, rel=1e-9)
-    omegas = P.fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
+    omegas = fixed_omegas(ctx.run, ctx.cfg.tree.n_segments)
     for twin in ("full", "minimal"):  # the same omega plans the same episode
         if omegas["mode"] == omegas[twin]:
             assert res["methods"]["mode"] == res["methods"][twin]
@@ -277,7 +307,7 @@ def test_generator_seeds_retrain_on_the_runs_labels_and_pair_with_its_episodes(b
     # The curve: nested shares of the labels on the validation stream, the run's model at 1.
     curve = main(["--run", str(out), "--fractions", "0.5,1", "--trajectories", "1", "--json"])
     assert curve["bench"] == "generator_curve" and curve["fractions"] == [0.5, 1.0]
-    assert curve["labels"][0] < curve["labels"][1] == built.ctx.run.training_view().num_rows
+    assert curve["labels"][0] < curve["labels"][1] == labels_view(built.ctx.run).num_rows
     assert all(np.isfinite(v) for v in curve["generator_minus_contact"])
     with pytest.raises(SystemExit, match=r"numbers in \(0, 1\]"):
         main(["--run", str(out), "--fractions", "0,1"])
@@ -316,18 +346,19 @@ def test_bf16_rollouts_of_the_runs_model_compare_with_float32_and_the_simulator(
 
 
 def test_rerunning_a_finished_pipeline_does_no_work(built):
-    ctx, out = built.ctx, built.out
+    ctx = pipeline.Context(cfg=built.ctx.cfg, run=Run.open(str(built.out)), log=lambda m: None)
+    out = built.out
     before = _manifest_times(out)
-    result = P.run_stages(ctx)
+    result = pipeline.run_stages(ctx)
     assert all(s == {"skipped": True} for s in result["stages"].values())
     assert result["stages_s"] == {}
     assert _manifest_times(out) == before
 
 
-def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built):
+def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built, scratch):
     from qgmg.store.lock import RunLockedError
 
-    ctx, out = built.ctx, built.out
+    ctx, out = scratch, built.out  # a forced run, should the lock not hold
     hold = "from qgmg.store import Run; import time; Run.open({!r}).lock().acquire(); "
     hold += "print('held', flush=True); time.sleep(60)"
     other = subprocess.Popen(
@@ -337,30 +368,30 @@ def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built):
         assert other.stdout.readline().strip() == "held"
         before = _manifest_times(out)
         with pytest.raises(RunLockedError, match=f"pid {other.pid}"):
-            P.run_stages(ctx, force=True)
+            pipeline.run_stages(ctx, force=True)
         assert _manifest_times(out) == before
     finally:
         other.kill()
         other.wait()
 
 
-def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built):
-    import shutil
-
-    ctx, out = built.ctx, built.out
-    before = P.marker(ctx.run, "train_generator")["identity"]
+def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built, scratch):
+    ctx, out = scratch, built.out
+    before = resume.marker(ctx.run, "train_generator")["identity"]
     shutil.rmtree(out / "models" / "generator")
-    result = P.run_stages(ctx)
+    result = pipeline.run_stages(ctx)
     assert (out / "models" / "generator" / "best.pt").exists()
     # The retrain reproduces the deleted files byte for byte (same data, seeds and threads; no
     # wall time in them), so its identity is unchanged and nothing after it is redone.
-    assert P.marker(ctx.run, "train_generator")["identity"] == before
+    assert resume.marker(ctx.run, "train_generator")["identity"] == before
     assert set(result["stages_s"]) == {"train_generator"}
-    assert all(P.is_fresh(ctx, stage) for stage in P.STAGES)
+    assert all(resume.is_fresh(ctx.run, stage) for stage in resume.STAGES)
 
 
 @pytest.mark.slow
-def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(built, tmp_path):
+def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(
+    built, scratch, tmp_path
+):
     out, items = built.out, built.train  # stage 2's queries: every training query
     held = items[-1]
     # The driver is killed in a state it is known to be in, not after a guessed delay: one
@@ -405,7 +436,7 @@ def test_killing_the_driver_and_rerunning_finishes_the_rest_and_redoes_nothing(b
 )
 def test_lockstep_groups_keep_order_and_shrink_with_the_work_left(n, size, workers):
     items = list(range(n))
-    groups = P.lockstep_groups(items, size, workers)
+    groups = orchestrate.lockstep_groups(items, size, workers)
     assert [i for g in groups for i in g] == items  # every item once, in order
     sizes = [len(g) for g in groups]
     assert all(1 <= s <= size for s in sizes)

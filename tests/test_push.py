@@ -9,14 +9,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.sim.capsule import axis_vector, capsule_distance, lowest_z
 from qgmg.sim.push import sample_push
 
 
 @pytest.fixture(scope="module")
-def tiny() -> C.Config:
-    return C.preset("tiny")
+def tiny() -> config.Config:
+    return config.preset("tiny")
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +33,9 @@ def _digest(*arrays: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def _push_cfg(**values) -> C.PushConfig:
+def _push_cfg(**values) -> config.PushConfig:
     """A plain push (no noise, release or turn) with the given values."""
-    return dataclasses.replace(C.PushesConfig().queries, end_above_ground=False, **values)
+    return dataclasses.replace(config.PushesConfig().queries, end_above_ground=False, **values)
 
 
 # --------------------------------------------------------------------------------------------
@@ -66,7 +66,7 @@ DEMO = {  # tiny preset, seed: (target, tries, digest of s1's capsule position a
 def test_interaction_pushes_are_the_previous_draws(name):
     from qgmg.sim.tree import make_tree
 
-    cfg = C.preset(name)
+    cfg = config.preset(name)
     tree = make_tree(cfg.tree)
     rng = np.random.default_rng(7)
     steps = cfg.interactions.steps_per_trajectory
@@ -87,7 +87,7 @@ def test_query_trajectories_are_the_previous_draws(name, monkeypatch):
     # three query streams seeded their own: given that Generator, a trajectory is what it was.
     old_rng = lambda seed, tid, stream="train": np.random.default_rng([seed, tid])  # noqa: E731
     monkeypatch.setattr(queries, "trajectory_rng", old_rng)
-    cfg = C.preset(name)
+    cfg = config.preset(name)
     tree = make_tree(cfg.tree)
     plans = [plan_trajectory(tree, cfg, 3, t) for t in range(4)]
     digest, targets, windows = QUERIES[name]
@@ -114,8 +114,8 @@ def test_demo_query_budget_counts_every_draw(taichi, tiny, tree):
     world = World(tree, tiny.sim, batch=1)
     # Seed 5 took 7 draws: with 6 it has none left; with 7 it is the same query.
     with pytest.raises(ValueError, match=r"in 6 tries \(seed 5\)"):
-        sample_push_query(world, C.override(tiny, {"push.demo.max_tries": 6}), seed=5)
-    q = sample_push_query(world, C.override(tiny, {"push.demo.max_tries": 7}), seed=5)
+        sample_push_query(world, config.override(tiny, {"push.demo.max_tries": 6}), seed=5)
+    q = sample_push_query(world, config.override(tiny, {"push.demo.max_tries": 7}), seed=5)
     assert (q.target, q.tries) == DEMO[5][:2]
     with pytest.raises(ValueError, match="batch 1"):
         sample_push_query(World(tree, tiny.sim, batch=2), tiny, seed=0)

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.queries import (
     contact_omega,
     plan_trajectory,
@@ -21,8 +21,8 @@ SEED = 3
 
 
 @pytest.fixture(scope="module")
-def cfg() -> C.Config:
-    return C.preset("tiny")
+def cfg() -> config.Config:
+    return config.preset("tiny")
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,9 @@ def test_the_three_streams_draw_different_trajectories_whatever_the_counts(world
     for s, t in [("train", "validation"), ("train", "test"), ("validation", "test")]:
         assert not np.array_equal(plans[s].actions, plans[t].actions), (s, t)
     # Trajectory i of a stream is the same whatever any stream's count is.
-    more = C.override(cfg, {"queries.n_train_trajectories": 40, "queries.n_test_trajectories": 9})
+    more = config.override(
+        cfg, {"queries.n_train_trajectories": 40, "queries.n_test_trajectories": 9}
+    )
     again = plan_trajectory(world1.tree, more, SEED, 1, "test")
     np.testing.assert_array_equal(again.actions, plans["test"].actions)
     assert stream_size(more, "test") == 9 and stream_size(more, "validation") == 1
@@ -133,7 +135,7 @@ def test_the_three_streams_draw_different_trajectories_whatever_the_counts(world
 
 def test_still_goals_are_dropped_and_counted(world1, cfg):
     # A capsule that starts far off and never travels far enough never touches the tree.
-    still_cfg = C.override(
+    still_cfg = config.override(
         cfg,
         {
             "push.queries.gap_min": 0.3,
@@ -152,7 +154,7 @@ def test_unstable_trajectories_are_dropped_and_counted(taichi, tree, cfg):
     from qgmg.sim.world import World
 
     # Any motion faster than 1 mm/s counts as unstable: every pushed trajectory is dropped.
-    touchy = C.override(cfg, {"sim.unstable_speed": 0.1, "push.queries.depth_min": 0.2})
+    touchy = config.override(cfg, {"sim.unstable_speed": 0.1, "push.queries.depth_min": 0.2})
     world = World(tree, touchy.sim, batch=2)
     out = sample_queries(world, touchy, SEED, [0, 1])
     assert out.n_unstable == 2 and out.queries == []
@@ -205,10 +207,31 @@ def test_a_trajectory_that_yields_no_queries_is_an_empty_shard(world2, cfg, tmp_
     from qgmg import records
     from qgmg.store import Run
 
-    run = Run.create(str(tmp_path / "run"), C.to_dict(cfg), seed=SEED)
+    run = Run.create(str(tmp_path / "run"), config.to_dict(cfg), seed=SEED)
     rows, arrays = records.query_shard([], "q00007", 0, cfg.plan.delta, world2.get_state())
     assert rows == [] and arrays["s1_pos"].shape == (0, world2.n_particles, 3)
     run.write_arrays("queries", "q00007", arrays)
     run.write_rows("queries", "q00007", rows)
     assert run.committed("queries") == {"q00007"}  # done: a rerun does not retry it
     assert run.read_table("queries").num_rows == 0
+
+
+def test_a_splits_query_ids_come_by_trajectory_then_cut_off(tmp_path, cfg):
+    from store_helpers import sample_arrays, sample_rows
+
+    from qgmg.queries import query_id, query_ids
+    from qgmg.store import Run
+
+    run = Run.create(str(tmp_path / "run"), config.to_dict(cfg), seed=SEED)
+    # Written out of order; trajectory 10 sorts after 2 (by number, not by the id's text).
+    keys = [("train", 2, 9), ("test", 0, 4), ("train", 10, 1), ("train", 0, 12), ("train", 2, 3)]
+    rows = sample_rows("queries", len(keys), run.dims)
+    for i, (r, (split, t, w)) in enumerate(zip(rows, keys, strict=True)):
+        r.update(query_id=query_id(split, t, w), split=split, trajectory_id=t, t_window=w)
+        r.update(array_shard="a0", array_index=i)
+    arrays = sample_arrays("queries", run.dims, n=len(keys))
+    arrays["action_len"][:] = [w for _s, _t, w in keys]
+    run.write_arrays("queries", "a0", arrays)
+    run.write_rows("queries", "a0", rows)
+    assert query_ids(run, "train") == ["train-0-12", "train-2-3", "train-2-9", "train-10-1"]
+    assert query_ids(run, "test") == ["test-0-4"]

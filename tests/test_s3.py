@@ -19,9 +19,9 @@ pytest.importorskip("botocore")
 pytest.importorskip("moto")
 
 from servers import S3Server  # noqa: E402
-from test_store import CRASH_SCRIPT, SCHEMA, sample_arrays, sample_rows  # noqa: E402
+from store_helpers import CRASH_SCRIPT, SCHEMA, sample_arrays, sample_rows  # noqa: E402
 
-from qgmg import config as C  # noqa: E402
+from qgmg import config  # noqa: E402
 from qgmg.faults import CRASH_ENV, CRASH_EXIT  # noqa: E402
 from qgmg.store import Run, StoreError  # noqa: E402
 from qgmg.store.lock import RunLock, RunLockedError  # noqa: E402
@@ -56,7 +56,7 @@ def run(s3) -> Run:
 
 
 def _cfg() -> dict:
-    return C.to_dict(C.preset("tiny"))
+    return config.to_dict(config.preset("tiny"))
 
 
 def _keys(s3, prefix: str) -> list[str]:

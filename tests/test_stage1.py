@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.optimize.stage1 import binarize, cmaes_omega
 
 K = 8
@@ -29,8 +29,8 @@ class CountingCost:
         return np.array([self.fn(o) for o in omegas])
 
 
-def paper_cfg(**kw) -> C.Stage1Config:
-    return dataclasses.replace(C.Stage1Config(), **kw)
+def paper_cfg(**kw) -> config.Stage1Config:
+    return dataclasses.replace(config.Stage1Config(), **kw)
 
 
 def test_binarize_threshold():
@@ -131,7 +131,7 @@ def setup(taichi):
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     world = World(tree, cfg.sim, batch=1)
     queries = sample_queries(world, cfg, 0, [0, 1]).queries
@@ -142,7 +142,8 @@ def setup(taichi):
 def tiny_gnn(cfg, tree, resolution, **kw):
     import torch
 
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
 
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
@@ -152,7 +153,7 @@ def tiny_gnn(cfg, tree, resolution, **kw):
 
 
 def _oracle(cfg, tree, resolution, samples=1):
-    from qgmg.planning.dynamics import OracleDynamics
+    from qgmg.planning.oracle import OracleDynamics
 
     return OracleDynamics(tree, cfg.sim, resolution, samples=samples)
 

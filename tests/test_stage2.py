@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.optimize.stage2 import STOP_REASONS, Stage2Result, propose, stage2
 
 K = 8
@@ -38,11 +38,11 @@ class NoisyCost:
         return needed_cost(omega) + float(self.rng.normal(0.0, 0.01))
 
 
-def cfg2(**kw) -> C.Stage2Config:
-    return dataclasses.replace(C.Stage2Config(), **kw)
+def cfg2(**kw) -> config.Stage2Config:
+    return dataclasses.replace(config.Stage2Config(), **kw)
 
 
-def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: C.Stage2Config) -> None:
+def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: config.Stage2Config) -> None:
     """Everything Algorithm 1 promises, checked step by step from the history alone."""
     assert res.stop_reason in STOP_REASONS
     # One episode per distinct candidate: a repeat reuses its earlier cost.
@@ -76,14 +76,20 @@ def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: C.Stage2Config) 
         assert stop == last, f"step {i}: the stopping rule {'fired' if stop else 'did not fire'}"
     assert np.array_equal(res.omega_star, star)
     assert res.c_star == best
-    # A stop by grace is "exhausted" exactly when the rejections that ended it were all repeats.
+    # Each stop reason holds exactly when its rule fired, checked in Algorithm 1's order: all
+    # zeros first, then grace (a stop by grace is "exhausted" exactly when the rejections that
+    # ended it were all repeats), then the cap; stage 2 alone never stops as "infeasible".
     streak_reused = run > 0 and all(s.reused for s in res.history[-run:])
+    grace = bool(star.any()) and run >= cfg.i_grace
     reason = {
         "all_zero": not star.any(),
-        "grace": star.any() and run >= cfg.i_grace and not streak_reused,
-        "exhausted": star.any() and run >= cfg.i_grace and streak_reused,
+        "grace": grace and not streak_reused,
+        "exhausted": grace and streak_reused,
+        "max_iterations": bool(star.any()) and not grace and len(res.history) >= cfg.max_iterations,
+        "infeasible": False,
     }
-    assert reason.get(res.stop_reason, True)
+    assert set(reason) == set(STOP_REASONS)
+    assert [r for r, holds in reason.items() if holds] == [res.stop_reason]
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -223,12 +229,14 @@ def test_histories_are_pinned(cost, prior, change, seed, digest, reason):
     omega = np.ones(K, np.int8) if prior == "ones" else FEW
     res = stage2(evaluate, omega, cfg2(**change), seed=seed)
     assert (_digest(res), res.stop_reason) == (digest, reason)
+    check_invariants(res, omega, cfg2(**change))
 
 
 def test_max_iterations_caps_the_episodes():
     cfg = cfg2(max_iterations=2, i_grace=50)
     res = stage2(NoisyCost(0), np.ones(K, dtype=np.int8), cfg, seed=0)
     assert res.n_mpc == 2 and res.stop_reason == "max_iterations"
+    check_invariants(res, np.ones(K, dtype=np.int8), cfg)
 
 
 def test_failed_episodes_are_rejected():
@@ -270,37 +278,57 @@ def test_bad_prior_raises(prior, match):
 
 
 def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
-    # Algorithm 1 around the closed-loop MPC episode: an untrained tiny GNN plans, the Taichi
-    # world executes, the task cost decides.
+    # Stage 2 as the pipeline runs it (``label_queries`` around the workers' lockstep): an
+    # untrained tiny GNN plans, the Taichi world executes, the task cost decides.
     import torch
 
     from qgmg.graph import make_resolution
-    from qgmg.models.dynamics import DynamicsModel, GNNDynamics
-    from qgmg.planning.episode import run_episode
+    from qgmg.models.dynamics import DynamicsModel
+    from qgmg.models.gnn_dynamics import GNNDynamics
+    from qgmg.optimize.stage2 import label_queries, mpc_seeds
+    from qgmg.planning.episode import EpisodeSpec
     from qgmg.queries import sample_queries
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
+    from qgmg.workers import run_lockstep
 
-    cfg = C.preset("tiny")
+    cfg = config.override(config.preset("tiny"), ["stage2.repeats=2", "stage2.max_iterations=2"])
     tree = make_tree(cfg.tree)
-    world = World(tree, cfg.sim, batch=1)
-    query = sample_queries(world, cfg, 0, [0, 1]).queries[0]
+    worlds: dict[int, World] = {}
+
+    def world(batch: int) -> World:  # one World per batch size, as a worker keeps them
+        if batch not in worlds:
+            worlds[batch] = World(tree, cfg.sim, batch)
+        return worlds[batch]
+
+    query = sample_queries(world(1), cfg, 0, [0, 1]).queries[0]
     torch.manual_seed(0)
     model = DynamicsModel(cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history)
     model.target_norm.set(np.zeros(3), np.full(3, 1e-4))
     dyn = GNNDynamics(model, make_resolution(tree, cfg.graph), cfg.sim, tree, device="cpu")
+    asked: list[int] = []
 
-    def evaluate(omega: np.ndarray) -> float:
-        ep = run_episode(world, dyn, query.s1, query.sg, omega, cfg.plan, seed=0)
-        return ep.final_cost
+    def run(specs: list) -> list:
+        asked.append(len(specs))
+        return run_lockstep(world, dyn, specs, cfg.plan, cfg.ray.lockstep_episodes)
 
     prior = np.ones(tree.n_segments, dtype=np.int8)
-    s2 = dataclasses.replace(cfg.stage2, max_iterations=4)
-    res = stage2(evaluate, prior, s2, seed=0)
+    s2 = cfg.stage2
+    (label,) = label_queries(run, [query], [prior], s2, run_seed=5)
+    res = label.result
+    assert not s2.require_progress and label.feasible  # the tiny preset labels every query
     check_invariants(res, prior, s2)
     assert res.n_mpc <= s2.max_iterations and np.isfinite(res.c_star)
-    # Each episode is seeded, so a candidate's cost is reproducible.
-    assert evaluate(res.history[0].omega) == res.history[0].cost
+    assert asked == [s2.repeats] * res.n_mpc  # each round: the one candidate's R episodes
+    # A candidate's cost is the mean over R episodes on the query's common MPPI seeds, the
+    # do-nothing cost theirs; run again, they give the same figures.
+    seeds = mpc_seeds(5, query.query_id, s2.repeats)
+    assert len(set(seeds)) == s2.repeats
+    again = run([EpisodeSpec(query.s1, query.sg, prior, seed=sd) for sd in seeds])
+    assert label.prior_cost == res.history[0].cost == float(np.mean([e.final_cost for e in again]))
+    assert label.nothing_cost == again[0].nothing_cost == again[1].nothing_cost
+    assert not np.array_equal(again[0].actions, again[1].actions)  # two draws, not one twice
+    assert label.reason is None
 
 
 # --------------------------------------------------------------------------------------------
@@ -353,3 +381,16 @@ def test_a_query_no_plan_beats_doing_nothing_on_is_infeasible_not_labelled():
     assert "0.2990 m" in bad.reason and "do-nothing cost 0.3000 m" in bad.reason
     assert feasibility(0.2979, 0.30, cfg) is None and feasibility(math.inf, 0.30, cfg)
     assert feasibility(0.5, 0.30, cfg2()) is None  # the paper's procedure labels every query
+
+
+def test_the_common_mppi_seeds_keep_the_single_episode_seed_first():
+    # Labels stored with R = 1 planned with derive(seed, "stage2-mpc", q): R > 1 keeps that
+    # seed first and adds R - 1 of its own, every one distinct and the same on every call.
+    from qgmg.optimize.stage2 import mpc_seeds
+    from qgmg.seeds import derive
+
+    one, three = mpc_seeds(5, "train-3-7", 1), mpc_seeds(5, "train-3-7", 3)
+    assert one == [derive(5, "stage2-mpc", "train-3-7")] == three[:1]
+    assert three[1:] == [derive(5, "stage2-mpc", "train-3-7", r) for r in (1, 2)]
+    assert len(set(three)) == 3 and mpc_seeds(5, "train-3-7", 3) == three
+    assert mpc_seeds(5, "train-3-8", 3)[0] != three[0]  # each query draws its own

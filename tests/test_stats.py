@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.data.stats import (
     QUANTILES,
     STATS_FILE,
     Partial,
     exact_stats,
     from_key,
+    normaliser_of,
     read_stats,
     to_key,
     write_stats,
@@ -97,8 +98,8 @@ def _interactions(rng, n: int, t: int, m: int, h: int, k: int) -> dict[str, np.n
 
 
 def test_a_runs_stats_file_is_written_once_and_refreshed_when_labels_land(tmp_path):
-    cfg = C.preset("tiny")
-    run = Run.create(str(tmp_path / "run"), C.to_dict(cfg), seed=1)
+    cfg = config.preset("tiny")
+    run = Run.create(str(tmp_path / "run"), config.to_dict(cfg), seed=1)
     assert read_stats(run) is None
     rng = np.random.default_rng(0)
     h, k, t = cfg.sim.velocity_history, run.dims["K"], cfg.interactions.steps_per_trajectory
@@ -142,3 +143,20 @@ def _label(qid: str, c: float, feasible: bool, k: int) -> dict:
         "traj_shard": None,
         "traj_index": None,
     }
+
+
+def test_normaliser_stats_stay_while_their_interactions_do(tmp_path):
+    cfg = config.preset("tiny")
+    run = Run.create(str(tmp_path / "run"), config.to_dict(cfg), seed=1)
+    rng = np.random.default_rng(1)
+    h, k, t = cfg.sim.velocity_history, run.dims["K"], cfg.interactions.steps_per_trajectory
+    run.write_arrays("interactions", "i00000", _interactions(rng, 2, t, 6, h, k))
+    inputs = {"interactions": run.content_digest("interactions", "arrays"), "config": "c"}
+    entry = {"inputs": inputs, "stats": {"node": {"mean": [0.25], "std": [1.5]}}}
+    write_stats(run, {"dynamics": entry})
+    assert normaliser_of(run, "dynamics") == entry and normaliser_of(run, "generator") is None
+    run.write_rows("stage2", "s0", [_label("q0", 0.2, True, k)])
+    assert write_stats(run)["normaliser"] == {"dynamics": entry}  # labels landing keep it
+    run.write_arrays("interactions", "i00001", _interactions(rng, 1, t, 6, h, k))
+    assert "normaliser" not in write_stats(run)  # of other interactions now: dropped
+    assert normaliser_of(run, "dynamics") is None

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.optimize.stage2 import STOP_REASONS, Stage2Label, stage2, stage2_queries
 from qgmg.records import stage2_row
 from qgmg.store import Run, load_schema
@@ -21,8 +21,8 @@ def needed_cost(omega: np.ndarray) -> float:
     return 0.05 + 0.1 * sum(1 for k in (1, 4, 6) if omega[k] == 0) + 0.001 * int(omega.sum())
 
 
-def cfg2(**kw) -> C.Stage2Config:
-    return dataclasses.replace(C.Stage2Config(), **kw)
+def cfg2(**kw) -> config.Stage2Config:
+    return dataclasses.replace(config.Stage2Config(), **kw)
 
 
 def _label(res, feasible=True, reason=None) -> Stage2Label:
@@ -52,7 +52,7 @@ def labels() -> dict[str, Stage2Label]:
 
 @pytest.fixture
 def run(tmp_path) -> Run:
-    return Run.create(str(tmp_path / "run"), C.to_dict(C.preset("tiny")), seed=3)
+    return Run.create(str(tmp_path / "run"), config.to_dict(config.preset("tiny")), seed=3)
 
 
 def test_the_schema_allows_exactly_the_stop_reasons():

@@ -19,8 +19,10 @@ pytest.importorskip("moto")
 from s3_proxy import S3Proxy  # noqa: E402
 from servers import S3Server  # noqa: E402
 
-from qgmg import config as C  # noqa: E402
-from qgmg import records  # noqa: E402
+from qgmg import (
+    config,  # noqa: E402
+    records,  # noqa: E402
+)
 from qgmg.store import Run, StoreError  # noqa: E402
 from qgmg.store.lock import LockLostError  # noqa: E402
 from qgmg.store.objects import ObjectStore, client_settings  # noqa: E402
@@ -120,7 +122,7 @@ def test_a_bad_client_setting_is_one_clear_error(monkeypatch):
 def test_a_driver_stalled_past_its_lock_stops_writing_and_leaves_the_successor_alone(proxy):
     # A beat that never comes (as in a stopped process), a stale time of one second.
     overrides = {"store.lock_heartbeat_s": 3600.0, "store.lock_stale_s": 1.0}
-    cfg = C.to_dict(C.preset("tiny", overrides=overrides))
+    cfg = config.to_dict(config.preset("tiny", overrides=overrides))
     run = Run.create(f"s3://{BUCKET}/runs/{uuid.uuid4().hex[:8]}", cfg, seed=1)
     lock_path = f"{run.root}/lock.json"
     with pytest.raises(LockLostError, match="lost the run's lock"):
@@ -137,7 +139,7 @@ def test_a_driver_stalled_past_its_lock_stops_writing_and_leaves_the_successor_a
 
 @pytest.mark.slow
 def test_a_seeded_storm_on_s3_ends_in_the_clean_runs_digests(tmp_path):
-    from benchmarks.chaos import store_storm
+    from benchmarks.chaos_store import store_storm
 
     storm = store_storm(11, "s3", tmp_path, {}, rate=0.05, shards=4, kinds=["kill", "stall"])
     assert not storm.problems, (storm.problems, storm.notes)
@@ -148,11 +150,11 @@ def test_a_seeded_storm_on_s3_ends_in_the_clean_runs_digests(tmp_path):
 
 @pytest.mark.slow
 def test_a_seeded_storm_on_a_local_disk_that_fills_up_ends_in_the_clean_runs_digests(tmp_path):
-    from benchmarks.chaos import _mount_tmpfs, store_storm
+    from benchmarks.chaos_store import mount_tmpfs, store_storm
 
     probe = tmp_path / "probe"
     probe.mkdir()
-    if not _mount_tmpfs(probe, "1m"):
+    if not mount_tmpfs(probe, "1m"):
         pytest.skip("cannot mount a tmpfs here (needs root and mount rights): no full disk")
     subprocess.run(["umount", "-l", str(probe)], check=True)
     storm = store_storm(12, "local", tmp_path, {}, shards=4, kinds=["kill", "fill"])
@@ -161,10 +163,26 @@ def test_a_seeded_storm_on_a_local_disk_that_fills_up_ends_in_the_clean_runs_dig
     assert any("disk full: writer exit" in n and not n.endswith(" 0") for n in storm.notes)
 
 
-def test_a_rewritten_interaction_shard_keeps_the_interactions_tables_content(tmp_path):
-    from test_store import sample_arrays
+@pytest.mark.slow
+@pytest.mark.storm
+def test_a_generation_storm_on_two_nodes_over_s3_ends_in_the_clean_runs_digests(tmp_path):
+    # The whole tiny generation on a two-node cluster through the faulting proxy, with a worker,
+    # the non-head node and the driver killed and the driver stalled past its lock: minutes, so
+    # `make test-storm` runs it and `make test` leaves it to the benchmark (benchmarks.chaos).
+    from benchmarks.chaos_generate import generate_storm
 
-    run = Run.create(str(tmp_path / "run"), C.to_dict(C.preset("tiny")), seed=1)
+    storm = generate_storm(7, "s3", tmp_path, {})
+    assert not storm.problems, (storm.problems, storm.notes)
+    # The first fault comes 8-45 s into a generation that takes minutes, so at least it fires;
+    # the rest fire until a rerun completes first (their moments are wall-clock).
+    assert sum(storm.faults[k] for k in ("worker", "node", "driver", "stall")) >= 1, storm.faults
+    assert sum(v for k, v in storm.faults.items() if k.startswith("s3_")) > 0, storm.faults
+
+
+def test_a_rewritten_interaction_shard_keeps_the_interactions_tables_content(tmp_path):
+    from store_helpers import sample_arrays
+
+    run = Run.create(str(tmp_path / "run"), config.to_dict(config.preset("tiny")), seed=1)
     arrays = sample_arrays("interactions", run.dims, seed=3)
 
     def write_shard() -> str:  # as Worker.interactions writes one shard: arrays, then its row

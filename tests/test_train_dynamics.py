@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.graph import make_resolution
 from qgmg.interactions import collect_interactions, random_omegas
 from qgmg.models.interaction_data import InteractionSet, check_shard
 from qgmg.models.train_dynamics import (
     DynamicsTask,
+    dynamics_stats,
+    fit_dynamics,
     omega_batches,
     random_walk_noise,
-    train_dynamics,
 )
 from qgmg.sim.push import sample_push
 
@@ -47,7 +48,7 @@ def world(taichi):
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
 
-    cfg = C.preset("tiny", LEARN)
+    cfg = config.preset("tiny", LEARN)
     tree = make_tree(cfg.tree)
     return cfg, tree, make_resolution(tree, cfg.graph), World(tree, cfg.sim, batch=32)
 
@@ -143,10 +144,10 @@ def test_random_walk_noise_statistics():
 
 def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
     cfg, tree, res, w = world
-    quick = C.override(
+    quick = config.override(
         cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=4"]
     )
-    first = train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
+    first = fit_dynamics([small_shard], tree, quick, tmp_path, progress=False)
     assert first.epochs == 2 and len(first.history) == 2
     assert len(first.epoch_seconds) == 2 and all(t > 0 for t in first.epoch_seconds)
     assert first.best_path.exists() and first.last_path.exists()
@@ -156,45 +157,69 @@ def test_train_resumes_stops_early_and_draws(world, small_shard, tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert len(metrics["error_model"]) == 4 and metrics["one_step_error_constant_velocity"] > 0
     # resume: two more epochs continue the same history
-    more = C.override(quick, ["train.max_epochs=4"])
-    second = train_dynamics(lambda: [small_shard], tree, more, tmp_path, progress=False)
+    more = config.override(quick, ["train.max_epochs=4"])
+    second = fit_dynamics(lambda: [small_shard], tree, more, tmp_path, progress=False)
     assert second.epochs == 4 and second.history[:2] == first.history
     assert len(second.epoch_seconds) == 2  # this call's epochs only
     # early stopping: no epoch can improve by half, so it stops after `patience` epochs
-    stop = C.override(
+    stop = config.override(
         quick, ["train.max_epochs=10", "train.patience=2", "train.min_improvement=0.5"]
     )
-    third = train_dynamics([small_shard], tree, stop, tmp_path / "stop", progress=False)
+    third = fit_dynamics([small_shard], tree, stop, tmp_path / "stop", progress=False)
     assert third.stopped_early and third.epochs == 3 and third.best_epoch == 1
     bad = dict(small_shard, particles=small_shard["particles"][::-1].copy())
     with pytest.raises(ValueError, match="different particles"):
-        train_dynamics([small_shard, bad], tree, quick, tmp_path / "bad", progress=False)
+        fit_dynamics([small_shard, bad], tree, quick, tmp_path / "bad", progress=False)
 
 
 def test_a_retrain_writes_the_same_files_byte_for_byte(world, small_shard, tmp_path):
     # The stage's identity digests these files: a retrain that reproduces the model must leave
-    # what follows it valid (no wall time or other measurement may reach them).
+    # what follows it valid (no wall time or other measurement may reach them). The retrain is
+    # given the normaliser stats computed beforehand and read back from JSON (as a run's
+    # stats.json holds them): it must train the very same model as computing them does.
     cfg, tree, res, w = world
-    quick = C.override(
+    quick = config.override(
         cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=2"]
     )
 
-    def digests(out: Path) -> dict[str, str]:
-        train_dynamics([small_shard], tree, quick, out, progress=False)
+    def digests(out: Path, **kw) -> dict[str, str]:
+        fit_dynamics([small_shard], tree, quick, out, progress=False, **kw)
         files = sorted(p for p in out.rglob("*") if p.is_file())
         return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
     first = digests(tmp_path / "a")
     assert {"best.pt", "last.pt", "loss.png"} <= set(first)
-    assert digests(tmp_path / "b") == first
+    (tmp_path / "stats.json").write_text(json.dumps(dynamics_stats([small_shard], tree, quick)))
+    stored = json.loads((tmp_path / "stats.json").read_text())
+    assert digests(tmp_path / "b", stats=stored) == first
+
+
+def test_precomputed_stats_are_the_trainers_and_bad_ones_are_refused(world, small_shard, tmp_path):
+    cfg, tree, res, w = world
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    stats = dynamics_stats(lambda: [small_shard], tree, cfg)
+    assert torch.equal(torch.random.get_rng_state(), before)  # the global draws are untouched
+    data = InteractionSet.from_shards([small_shard], tree.n_particles, 5, cfg.sim.dt)
+    task = DynamicsTask(data, tree, cfg)
+    task.start()  # a fresh run computes them: the same numbers installed
+    given = DynamicsTask(data, tree, cfg, stats=json.loads(json.dumps(stats)))
+    given.start()
+    for k, v in task.module.state_dict().items():
+        assert torch.equal(given.module.state_dict()[k], v), k
+    assert torch.equal(task.module.node_norm.mean, torch.tensor(stats["node"]["mean"]).float())
+    short = dict(stats, edge={"mean": stats["edge"]["mean"][:-1], "std": stats["edge"]["std"]})
+    with pytest.raises(ValueError, match="edge.mean must be a list of"):
+        fit_dynamics([small_shard], tree, cfg, tmp_path / "bad", progress=False, stats=short)
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
 
 
 def test_resume_refuses_another_config_or_other_data(world, small_shard, tmp_path):
     cfg, tree, res, w = world
-    quick = C.override(
+    quick = config.override(
         cfg, ["train.max_epochs=1", "train.batch_graphs=32", "train.rollout_steps=2"]
     )
-    train_dynamics([small_shard], tree, quick, tmp_path, progress=False)
+    fit_dynamics([small_shard], tree, quick, tmp_path, progress=False)
     before = (tmp_path / "last.pt").read_bytes()
     # Another network, loss or seed would continue someone else's run: refused, naming the key.
     for item, match in (
@@ -204,14 +229,16 @@ def test_resume_refuses_another_config_or_other_data(world, small_shard, tmp_pat
         ("seed=3", "seed 0, not 3"),
     ):
         with pytest.raises(ValueError, match=match):
-            train_dynamics([small_shard], tree, C.override(quick, [item]), tmp_path, progress=False)
+            fit_dynamics(
+                [small_shard], tree, config.override(quick, [item]), tmp_path, progress=False
+            )
     other = dict(small_shard, actions=small_shard["actions"] * 0.5)
     with pytest.raises(ValueError, match="other examples"):
-        train_dynamics([other], tree, quick, tmp_path, progress=False)
+        fit_dynamics([other], tree, quick, tmp_path, progress=False)
     assert (tmp_path / "last.pt").read_bytes() == before  # nothing was touched
     # How long to train (and how inference runs) may change on a resume.
-    longer = C.override(quick, ["train.max_epochs=2", "train.patience=9", "model.bf16=false"])
-    again = train_dynamics([small_shard], tree, longer, tmp_path, progress=False)
+    longer = config.override(quick, ["train.max_epochs=2", "train.patience=9", "model.bf16=false"])
+    again = fit_dynamics([small_shard], tree, longer, tmp_path, progress=False)
     assert again.resumed and again.epochs == 2
 
 
@@ -242,13 +269,11 @@ def test_loss_picture_plots_the_history_it_was_given(tmp_path):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_training_on_cuda_matches_cpu(world, small_shard, tmp_path):
     cfg, tree, res, w = world
-    quick = C.override(
+    quick = config.override(
         cfg, ["train.max_epochs=2", "train.batch_graphs=32", "train.rollout_steps=2"]
     )
-    cpu = train_dynamics([small_shard], tree, quick, tmp_path / "cpu", progress=False)
-    gpu = train_dynamics(
-        [small_shard], tree, quick, tmp_path / "gpu", device="cuda", progress=False
-    )
+    cpu = fit_dynamics([small_shard], tree, quick, tmp_path / "cpu", progress=False)
+    gpu = fit_dynamics([small_shard], tree, quick, tmp_path / "gpu", device="cuda", progress=False)
     assert next(gpu.model.parameters()).device.type == "cuda"
     for a, b in zip(cpu.history, gpu.history, strict=True):
         assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-3)
@@ -261,7 +286,7 @@ def test_trained_model_beats_constant_velocity(world, tmp_path):
     # with the wooden tree: one step 0.62x and 10 steps 0.61x the constant-velocity error.
     cfg, tree, res, w = world
     shard = collect_interactions(w, res, cfg, np.random.default_rng(0), 800)
-    result = train_dynamics([shard], tree, cfg, tmp_path, progress=False)
+    result = fit_dynamics([shard], tree, cfg, tmp_path, progress=False)
     m = result.metrics
     assert m["held_out_trajectories"] >= 50
     # one step over every held-out sample, and 10-step rollouts from random held-out steps

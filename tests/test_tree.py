@@ -3,14 +3,16 @@
 import numpy as np
 import pytest
 
-from qgmg import config as C
-from qgmg.sim.tree import Tree, connected_components, make_rod, make_tree, radius_pairs
+from qgmg import config
+from qgmg.sim.particles import radius_pairs
+from qgmg.sim.tree import Tree, make_rod, make_tree
+from qgmg.union_find import connected_components
 
 SEEDS = range(5)
 
 
 def _tree(preset: str, seed: int, **over) -> Tree:
-    cfg = C.preset(preset, {"tree.seed": seed, **{f"tree.{k}": v for k, v in over.items()}})
+    cfg = config.preset(preset, {"tree.seed": seed, **{f"tree.{k}": v for k, v in over.items()}})
     return make_tree(cfg.tree)
 
 
@@ -21,7 +23,7 @@ def trees() -> dict[tuple[str, int], Tree]:
 
 @pytest.mark.parametrize("preset", ["paper", "local", "tiny"])
 def test_particle_count_within_ten_percent(trees, preset):
-    target = C.preset(preset).tree.n_particles
+    target = config.preset(preset).tree.n_particles
     for s in SEEDS:
         t = trees[(preset, s)]
         assert abs(t.n_particles - target) <= 0.1 * target, (preset, s, t.n_particles)
@@ -89,7 +91,7 @@ def test_shapes_dtypes_and_geometry(trees):
         # every particle lies inside its branch volume, within its slice's cross-section
         off = np.linalg.norm(t.rest - t.slice_center[t.slice_of], axis=1)
         assert (off <= t.radius + 1e-5).all()
-        assert t.radius.min() >= C.preset(preset).tree.thin_min * t.spacing - 1e-6
+        assert t.radius.min() >= config.preset(preset).tree.thin_min * t.spacing - 1e-6
 
 
 def test_edges_valid_and_graph_connected(trees):
@@ -125,7 +127,7 @@ def test_slices_carry_the_true_wood_whatever_the_spacing(trees):
 
 
 def test_rod_is_a_straight_pinned_cylinder():
-    cfg = C.preset("tiny").tree
+    cfg = config.preset("tiny").tree
     rod = make_rod(cfg, 0.5, 0.02, 0.025)
     assert rod.n_segments == 1 and rod.segment_names == ("rod",)
     assert np.abs(rod.slice_center[:, :2]).max() < 1e-9
@@ -144,7 +146,7 @@ def test_rods_cut_the_tree_into_pieces_of_the_segment_length():
     from qgmg.sim.rods import build_rods
 
     for preset in ("local", "paper"):
-        cfg = C.preset(preset)
+        cfg = config.preset(preset)
         tree = make_tree(cfg.tree)
         rods = build_rods(tree, cfg.sim)
         free = ~rods.pinned
@@ -162,7 +164,8 @@ def test_rods_cut_the_tree_into_pieces_of_the_segment_length():
         bend = rods.k_rot[free].trace(axis1=1, axis2=2)
         assert np.argmax(bend) == 0 or rods.parent[np.flatnonzero(free)[np.argmax(bend)]] <= 1
     local, paper = (
-        build_rods(make_tree(C.preset(p).tree), C.preset(p).sim) for p in ("local", "paper")
+        build_rods(make_tree(config.preset(p).tree), config.preset(p).sim)
+        for p in ("local", "paper")
     )
     assert abs(local.n_bodies - paper.n_bodies) < 0.15 * paper.n_bodies
 
@@ -197,7 +200,7 @@ def test_load_rejects_other_files(tmp_path):
 
 def test_bad_input_is_a_value_error():
     with pytest.raises(ValueError, match="TreeConfig"):
-        make_tree(C.preset("tiny"))  # the whole config, not its tree section
+        make_tree(config.preset("tiny"))  # the whole config, not its tree section
     with pytest.raises(ValueError, match="n_segments"):
         _tree("tiny", 0, n_segments=64)
     with pytest.raises(ValueError, match="trunk_fork_lo"):

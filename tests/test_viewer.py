@@ -4,7 +4,7 @@ GIF hold what they should (read back, not just written)."""
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 
 PLAN = ["plan.episode_steps=6", "plan.replan_every=2", "plan.horizon=3", "plan.samples=6"]
 
@@ -15,15 +15,15 @@ def stored(taichi, tmp_path_factory):
     with the oracle dynamics), stored as the evaluation stores one."""
     from qgmg import records
     from qgmg.graph import make_resolution
-    from qgmg.planning.dynamics import OracleDynamics
     from qgmg.planning.episode import run_episode
+    from qgmg.planning.oracle import OracleDynamics
     from qgmg.planning.push_query import sample_push_query
     from qgmg.queries import Query
     from qgmg.sim.tree import make_tree
     from qgmg.sim.world import World
     from qgmg.store import Run
 
-    cfg = C.preset("tiny", PLAN)
+    cfg = config.preset("tiny", PLAN)
     tree = make_tree(cfg.tree)
     world = World(tree, cfg.sim, batch=1)
     res = make_resolution(tree, cfg.graph)
@@ -32,7 +32,7 @@ def stored(taichi, tmp_path_factory):
     query = Query(
         qid, 0, len(pq.actions), pq.s1, pq.goal, pq.actions, (0,), "0", pq.target, 0, "test"
     )
-    run = Run.create(str(tmp_path_factory.mktemp("view") / "run"), C.to_dict(cfg), cfg.seed)
+    run = Run.create(str(tmp_path_factory.mktemp("view") / "run"), config.to_dict(cfg), cfg.seed)
     rows, arrays = records.query_shard([query], "q-test-00000", 0, cfg.plan.delta, pq.s1)
     run.write_arrays("queries", "q-test-00000", arrays)
     run.write_rows("queries", "q-test-00000", rows)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.sim.state import State
 from qgmg.sim.tree import make_tree
 
@@ -22,7 +22,7 @@ PARTICLE_TOL = 1e-5
 def tiny(taichi):
     from qgmg.sim.world import World
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     return World(tree, cfg.sim, batch=2)
 
@@ -31,7 +31,7 @@ def tiny(taichi):
 def local(taichi):
     from qgmg.sim.world import World
 
-    cfg = C.preset("local")
+    cfg = config.preset("local")
     return World(make_tree(cfg.tree), cfg.sim, batch=1)
 
 
@@ -121,7 +121,7 @@ def test_capsule_never_ends_a_step_inside_the_tree(taichi):
     """Random max-speed pushes into random particles (trunk, branches, twigs), in and out."""
     from qgmg.sim.world import World, approach
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     rng = np.random.default_rng(3)
     picks = rng.choice(np.flatnonzero(~tree.pinned), size=6, replace=False)
@@ -270,7 +270,7 @@ def test_genuine_blow_ups_are_flagged_with_their_reason(taichi):
     the solve diverge; ramming a branch at 10 m/s whips it past any plausible speed."""
     from qgmg.sim.world import UNSTABLE_REASONS, World, approach
 
-    base = C.preset("tiny")
+    base = config.preset("tiny")
     tree = make_tree(base.tree)
     tip = _tip(tree)
     cases = {
@@ -292,7 +292,7 @@ def test_hard_pushes_are_not_instabilities(taichi):
     presses hard (kN) and the tree carries it, unflagged and at balanced energy."""
     from qgmg.sim.world import World, approach
 
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     tree = make_tree(cfg.tree)
     trunk = np.flatnonzero(tree.branch == 0)
     mid = int(trunk[np.argmin(np.abs(tree.rest[trunk, 2] - 0.5 * tree.rest[:, 2].max()))])
@@ -355,21 +355,23 @@ def test_demo_world_makes_both_pictures(tmp_path, taichi):
     from qgmg.sim.tree import Tree
     from qgmg.sim.viz import demo_world
 
-    out = demo_world(C.preset("tiny"), tmp_path / "demo")
+    out = demo_world(config.preset("tiny"), tmp_path / "demo")
     for key in ("tree", "push"):
         assert out[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert Tree.load(out["tree_npz"]).n_particles == make_tree(C.preset("tiny").tree).n_particles
+    assert (
+        Tree.load(out["tree_npz"]).n_particles == make_tree(config.preset("tiny").tree).n_particles
+    )
     assert out["push_max_m"] > 0.05 and out["push_residual_m"] < 0.01 and not out["unstable"]
 
 
 _THREADS_SCRIPT = """
 import sys, numpy as np
-from qgmg import config as C
+from qgmg import config
 from qgmg.sim.runtime import init_taichi
 init_taichi("cpu", 2)
 from qgmg.sim.tree import make_tree
 from qgmg.sim.world import World
-cfg = C.preset("tiny")
+cfg = config.preset("tiny")
 w = World(make_tree(cfg.tree), cfg.sim, 4)
 rng = np.random.default_rng(0)
 for _ in range(5):
@@ -387,7 +389,7 @@ def test_same_result_on_two_threads(tmp_path, taichi):
 
     out = tmp_path / "pos.npy"
     subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(out)], check=True, timeout=600)
-    cfg = C.preset("tiny")
+    cfg = config.preset("tiny")
     w = World(make_tree(cfg.tree), cfg.sim, 4)
     rng = np.random.default_rng(0)
     for _ in range(5):

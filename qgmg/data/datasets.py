@@ -21,9 +21,10 @@ import pyarrow.compute as pc
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.data.cache import DatasetError, RunHandle, ShardCache
 from qgmg.models.interaction_data import InteractionSet, split_rng, trajectory_split
+from qgmg.records import labels_view
 from qgmg.store import Run, StoreError
 
 STATE_FIELDS = ("pos", "vel", "ee_pos", "ee_hist", "vel_hist")  # a stored state, per prefix
@@ -81,7 +82,7 @@ def _setting(run: Run, dotted: str) -> Any:
     the whole config is not parsed, so a run of an older qgmg still reads)."""
     section, key = dotted.split(".")
     got = run.config.get(section, {}).get(key)
-    return got if got is not None else getattr(C.section(section, {}), key)
+    return got if got is not None else getattr(config.section(section, {}), key)
 
 
 def _check_split(uri: str, what: str, split: str | None, present: Sequence[str]) -> None:
@@ -214,7 +215,7 @@ class InteractionGraphs:
     ``free`` (rows,) bool, the rows the loss counts: the same rows the dynamics trainer builds.
     """
 
-    def __init__(self, tree: Any, cfg: C.Config):
+    def __init__(self, tree: Any, cfg: config.Config):
         from qgmg.graph import GraphBuilder, make_resolution
 
         self.builder = GraphBuilder(tree, make_resolution(tree, cfg.graph), cfg.graph, cfg.sim)
@@ -372,9 +373,10 @@ class QueryDataset(_QueryRows):
 
 
 class LabelDataset(_QueryRows):
-    """One item per stage-2 label: a query joined with its stage-2 row (``Run.training_view``'s
-    rows, in its order). ``feasible_only`` (default) keeps the labels; False adds the infeasible
-    queries (their ``omega_star`` is the prior's). ``split`` as in ``QueryDataset``. Items:
+    """One item per stage-2 label: a query joined with its stage-2 row (the rows of
+    ``qgmg.records.labels_view``, in its order). ``feasible_only`` (default) keeps the labels;
+    False adds the infeasible queries (their ``omega_star`` is the prior's). ``split`` as in
+    ``QueryDataset``. Items:
 
     - ``s1_*`` and ``sg_*``: the start and goal states, as in ``QueryDataset``
     - ``omega_star`` (K,) float32 in {0, 1}: ω*, 1 = segment at full resolution
@@ -396,9 +398,8 @@ class LabelDataset(_QueryRows):
         _read(r, "queries", columns=["query_id"])
         _read(r, "stage2", columns=["query_id"])
         try:
-            view = r.training_view(
-                feasible_only=feasible_only, extra=("prior_cost", "nothing_cost", "feasible")
-            )
+            extra = ("prior_cost", "nothing_cost", "feasible")
+            view = labels_view(r, feasible_only=feasible_only, extra=extra)
         except StoreError as e:
             raise DatasetError(f"{r.uri}: {e}") from None
         present = sorted(set(view.column("split").to_pylist()))

@@ -284,11 +284,32 @@ def read_stats(run: Run) -> dict[str, Any] | None:
     return run.read_json(STATS_FILE) if run.exists(STATS_FILE) else None
 
 
-def write_stats(run: Run) -> dict[str, Any]:
-    """(Re)write ``stats.json`` unless it is already of what the run holds now; returns it."""
-    old = read_stats(run)
-    if old is not None and old.get("inputs") == inputs_digest(run):
+def write_stats(run: Run, normaliser: dict[str, Any] | None = None) -> dict[str, Any]:
+    """(Re)write ``stats.json`` unless it is already of what the run holds now; returns it.
+
+    ``normaliser``: {model: stats} that a trainer's normaliser reads (``qgmg.trainers``), each
+    carrying its own ``inputs``; given ones replace the file's, the file's others are kept while
+    the interactions they were computed on are still what the run holds."""
+    old = read_stats(run) or {}
+    fresh = old.get("inputs") == inputs_digest(run)
+    interactions = run.content_digest("interactions", "arrays")
+    kept = {
+        k: v
+        for k, v in old.get("normaliser", {}).items()
+        if isinstance(v, dict) and v.get("inputs", {}).get("interactions") == interactions
+    }
+    kept |= normaliser or {}
+    if fresh and kept == old.get("normaliser", {}):
         return old
-    stats = compute_stats(run)
+    stats = {k: v for k, v in (old if fresh else compute_stats(run)).items() if k != "normaliser"}
+    if kept:
+        stats["normaliser"] = kept
     run.write_json(STATS_FILE, stats)
     return stats
+
+
+def normaliser_of(run: Run, model: str) -> dict[str, Any] | None:
+    """The normaliser stats ``stats.json`` holds for ``model`` (with their ``inputs``), or None."""
+    stats = read_stats(run)
+    entry = (stats or {}).get("normaliser", {}).get(model)
+    return entry if isinstance(entry, dict) else None

@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from qgmg import config as C
+from qgmg import config
 
 # Where a run keeps each trained model (paths relative to the run).
 DYNAMICS_CKPT = "models/dynamics/best.pt"
@@ -49,7 +49,7 @@ class Format:
 def save_checkpoint(
     path: str | Path,
     fmt: Format,
-    cfg: C.Config,
+    cfg: config.Config,
     state_dict: dict[str, torch.Tensor],
     model: dict[str, Any],
     meta: dict[str, Any] | None = None,
@@ -62,7 +62,7 @@ def save_checkpoint(
         "format": fmt.name,
         "format_version": fmt.version,
         "data_schema_version": fmt.data_schema,
-        "config": C.dumps(cfg),
+        "config": config.dumps(cfg),
         "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
         "model": model,
         "meta": dict(meta or {}),
@@ -113,6 +113,6 @@ def read_checkpoint(path: str | Path, fmt: Format, *, resume: bool = False) -> d
     return blob
 
 
-def checkpoint_config(blob: dict[str, Any]) -> C.Config:
+def checkpoint_config(blob: dict[str, Any]) -> config.Config:
     """The Config a checkpoint was written with."""
-    return C.from_dict(json.loads(blob["config"]))
+    return config.from_dict(json.loads(blob["config"]))

@@ -1,4 +1,5 @@
-"""DDPM maths for the model generator: the cosine schedule, forward noising, the reverse step.
+"""DDPM maths for the model generator: the cosine schedule, forward noising, the training loss,
+the reverse step.
 
 Ho et al. (DDPM) with the cosine β schedule of Nichol & Dhariwal: ω ∈ {0,1} is mapped to {-1,1},
 sampling uses the posterior q(x_{t-1} | x_t, x̂_0) with the fixed-small variance β̃_t and x̂_0
@@ -10,11 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from qgmg import config as C
+from qgmg import config
 
 
 def cosine_alpha_bar(t: np.ndarray, steps: int, s: float) -> np.ndarray:
@@ -99,7 +101,7 @@ def respace(sched: Schedule, steps: int) -> tuple[Schedule, torch.Tensor]:
     return Schedule(*t64), torch.from_numpy(kept)
 
 
-def schedule_from_config(cfg: C.GeneratorConfig) -> Schedule:
+def schedule_from_config(cfg: config.GeneratorConfig) -> Schedule:
     """The cosine schedule named by a ``GeneratorConfig``."""
     return cosine_schedule(cfg.diffusion_steps, cfg.cosine_s, cfg.beta_max)
 
@@ -120,6 +122,20 @@ def q_sample(
     _check_steps(sched, t, x0.shape[0])
     ab = sched.at("alpha_bars", t, x0)
     return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
+
+
+def diffusion_loss(
+    net: torch.nn.Module,
+    schedule: Schedule,
+    batch: Any,
+    x0: torch.Tensor,
+    t: torch.Tensor,
+    noise: torch.Tensor,
+) -> torch.Tensor:
+    """The simplified DDPM loss mean ||ε - ε_θ(x_t, s_1, s_G, t)||² over a batch (per element);
+    ``batch`` is whatever ``net`` reads beside (x_t, t)."""
+    x_t = q_sample(schedule, x0, t, noise)
+    return torch.mean((net(x_t, t, batch) - noise) ** 2)
 
 
 def predict_x0(

@@ -5,8 +5,8 @@ A dynamics takes a true state, a resolution omega and action sequences, builds i
 particles. Three calls cover every use: ``rollout`` (S action sequences at one omega: MPPI),
 ``rollouts`` (many such rollouts at once, of different states and omegas: lockstep episodes) and
 ``rollout_omegas`` (one action sequence at N omegas: a CMA-ES population in stage 1). The GNN
-implements them batched (``qgmg.models.dynamics``); the oracle backed by the true physics
-(``qgmg.planning.dynamics``) implements them plainly, so MPPI, MPC and stage 1 can be tested
+implements them batched (``qgmg.models.gnn_dynamics``); the oracle backed by the true physics
+(``qgmg.planning.oracle``) implements them plainly, so MPPI, MPC and stage 1 can be tested
 apart from model quality. This module sits low in ``models`` so that both can use it.
 """
 

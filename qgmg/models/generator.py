@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
 from qgmg.models.diffusion import (
     Schedule,
@@ -73,7 +73,7 @@ def majority(omegas: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
 class EpsilonTheta(nn.Module):
     """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, a scalar per vertex, segment means."""
 
-    def __init__(self, n_segments: int, cfg: C.GeneratorConfig) -> None:
+    def __init__(self, n_segments: int, cfg: config.GeneratorConfig) -> None:
         super().__init__()
         if cfg.time_embed % 2:
             raise ValueError(f"generator.time_embed must be even, got {cfg.time_embed}")
@@ -116,7 +116,7 @@ class ModelGenerator:
         net: EpsilonTheta,
         layout: QueryLayout,
         scales: QueryScales,
-        cfg: C.Config,
+        cfg: config.Config,
         device: torch.device | str = "cpu",
         inference: bool = False,
     ) -> None:
@@ -134,7 +134,7 @@ class ModelGenerator:
         cls,
         layout: QueryLayout,
         scales: QueryScales,
-        cfg: C.Config,
+        cfg: config.Config,
         device: torch.device | str = "cpu",
         seed: int = 0,
         inference: bool = False,

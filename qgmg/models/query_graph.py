@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.graph.resolution import Resolution
 
 # Edge types of z_{1-G}: within s_1 or s_G (k-NN), correspondence z_1 -> z_G and z_G -> z_1
@@ -71,7 +71,7 @@ class QueryLayout:
 
     @classmethod
     def from_tree(
-        cls, tree: Any, cfg: C.Config, resolution: Resolution | None = None
+        cls, tree: Any, cfg: config.Config, resolution: Resolution | None = None
     ) -> QueryLayout:
         """BuildGraph's full-resolution topology of ``tree`` (ω = 1^K) as a query layout."""
         from qgmg.graph.build import GraphBuilder

@@ -25,12 +25,12 @@ from qgmg.graph import Graph, GraphBatch, GraphBuilder, make_graph, make_resolut
 from qgmg.models.dynamics import (
     DYNAMICS_FORMAT,
     DynamicsModel,
-    RunningStats,
     load_dynamics,
     save_dynamics,
     step,
 )
 from qgmg.models.interaction_data import InteractionSet, split_rng, trajectory_split
+from qgmg.models.normalise import check_stats, normaliser_stats
 from qgmg.models.training import LoopSpec, TrainResult, fit, resolve_device
 
 # Config keys a resume may change: how long to train, and how inference and the physics run.
@@ -96,8 +96,15 @@ class DynamicsTask:
     fmt = DYNAMICS_FORMAT
 
     def __init__(
-        self, data: InteractionSet, tree: Any, cfg: Config, device: str | torch.device = "cpu"
+        self,
+        data: InteractionSet,
+        tree: Any,
+        cfg: Config,
+        device: str | torch.device = "cpu",
+        stats: Mapping[str, Any] | None = None,
     ) -> None:
+        """``stats``: the normaliser's stats if computed beforehand (``data_stats``'s dict, e.g.
+        read back from a run's ``stats.json``); None computes them when a fresh run starts."""
         self.data, self.cfg = data, cfg
         self.device = torch.device(device)
         self.loss_label = _LOSS_LABEL[cfg.train.loss]
@@ -128,6 +135,9 @@ class DynamicsTask:
         self.module = DynamicsModel(
             cfg.model, cfg.graph, tree.n_segments, cfg.sim.velocity_history
         ).to(self.device)
+        if stats is not None:
+            check_stats(stats, self.module.stats_sizes())  # refused before any training
+        self.stats = stats
         self._fresh = True
 
     # ---- batches ---------------------------------------------------------------------------
@@ -178,24 +188,18 @@ class DynamicsTask:
 
     # ---- training.Task ---------------------------------------------------------------------
 
+    def data_stats(self) -> dict[str, dict[str, list[float]]]:
+        """The normaliser's stats from ``train.stats_samples`` of the training split's samples
+        (``normaliser_stats``), as a JSON-able dict."""
+        tc = self.cfg.train
+        sizes = self.module.stats_sizes()
+        return normaliser_stats(
+            self.train_samples, self.graph, sizes, self.cfg.seed, tc.stats_samples, tc.batch_graphs
+        )
+
     def start(self) -> None:
-        """A fresh run: normalisation stats from a sample of the training data."""
-        model = self.module
-        rng = np.random.default_rng([self.cfg.seed, 11])
-        k = min(self.cfg.train.stats_samples, len(self.train_samples))
-        pick = self.train_samples[rng.choice(len(self.train_samples), k, replace=False)]
-        node = RunningStats(model.node_norm.mean.numel())
-        edge = RunningStats(model.edge_norm.mean.numel())
-        glob = RunningStats(model.global_norm.mean.numel())
-        target = RunningStats(3)
-        bs = self.cfg.train.batch_graphs
-        for i in range(0, len(pick), bs):
-            g, acc, free = self.graph(pick[i : i + bs])
-            node.add(g.nodes)
-            edge.add(g.edges)
-            glob.add(g.globals)
-            target.add(acc[free])
-        model.set_stats(node, edge, glob, target)
+        """A fresh run: normalisation stats as given, or from a sample of the training data."""
+        self.module.set_stats(self.stats if self.stats is not None else self.data_stats())
 
     def n_batches(self) -> int:
         """Minibatches per epoch: ``train.batch_graphs`` samples each (the last may hold fewer),
@@ -262,17 +266,12 @@ class DynamicsTask:
         return metrics, {"rollout": plot_rollout(rollout, metrics, out_dir / "rollout.png")}
 
 
-def train_dynamics(
-    shards: Iterable[Mapping[str, np.ndarray]] | Callable[[], Iterable[Mapping[str, np.ndarray]]],
-    tree: Any,
-    cfg: Config,
-    out_dir: str | Path,
-    *,
-    device: str | torch.device = "cpu",
-    progress: bool = True,
-) -> TrainResult:
-    """Train (or resume) on the shards on ``device`` (``auto``: CUDA when present); checkpoints,
-    ``loss.png``, ``rollout.png`` and ``metrics.json`` in ``out_dir``."""
+Shards = Iterable[Mapping[str, np.ndarray]] | Callable[[], Iterable[Mapping[str, np.ndarray]]]
+"""Interaction shards, or a callable that returns them (read when needed)."""
+
+
+def _interaction_set(shards: Shards, tree: Any, cfg: Config) -> InteractionSet:
+    """The shards' samples in memory, checked against the tree."""
     if callable(shards):
         shards = shards()
     data = InteractionSet.from_shards(
@@ -282,7 +281,38 @@ def train_dynamics(
         raise ValueError(
             f"shards hold K={data.omega.shape[2]} omegas, the tree K={tree.n_segments}"
         )
-    task = DynamicsTask(data, tree, cfg, resolve_device(device))
+    return data
+
+
+def dynamics_stats(
+    shards: Shards, tree: Any, cfg: Config, device: str | torch.device = "cpu"
+) -> dict[str, dict[str, list[float]]]:
+    """The normaliser stats ``fit_dynamics`` computes on these shards' training split, as a
+    JSON-able dict: ``fit_dynamics(..., stats=)`` trains the same model from them. The graphs'
+    features are computed on ``device``: pass the trainer's (a GPU's float rounding may differ
+    from the CPU's). Leaves torch's global random state as it was (building the task seeds the
+    initial weights)."""
+    data = _interaction_set(shards, tree, cfg)
+    with torch.random.fork_rng():  # the CPU generator, and CUDA's where there is one
+        return DynamicsTask(data, tree, cfg, resolve_device(device)).data_stats()
+
+
+def fit_dynamics(
+    shards: Shards,
+    tree: Any,
+    cfg: Config,
+    out_dir: str | Path,
+    *,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    stats: Mapping[str, Any] | None = None,
+) -> TrainResult:
+    """Train (or resume) on the shards on ``device`` (``auto``: CUDA when present); checkpoints,
+    ``loss.png``, ``rollout.png`` and ``metrics.json`` in ``out_dir``. ``stats``: the normaliser
+    stats of ``dynamics_stats`` (or its dict read back from JSON) instead of computing them; a
+    resume keeps the stats it stored."""
+    data = _interaction_set(shards, tree, cfg)
+    task = DynamicsTask(data, tree, cfg, resolve_device(device), stats)
     guarded = ("tree", "sim", "graph", "model", "train")
     spec = LoopSpec.from_section(cfg.train, guarded, RESUMABLE)
     return fit(task, spec, out_dir, progress=progress)

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from qgmg import config as C
-from qgmg.models.diffusion import Schedule, q_sample, to_signed
+from qgmg import config
+from qgmg.models.diffusion import diffusion_loss, to_signed
 from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
 from qgmg.models.query_graph import QueryLayout, QueryScales
 from qgmg.models.training import (
@@ -298,20 +298,7 @@ def check_seed(seed: Any) -> int:
 _MAX_SEED = 2**31 - 1  # the range of Config.seed
 
 
-def diffusion_loss(
-    net: torch.nn.Module,
-    schedule: Schedule,
-    batch: Any,
-    x0: torch.Tensor,
-    t: torch.Tensor,
-    noise: torch.Tensor,
-) -> torch.Tensor:
-    """The simplified DDPM loss mean ||ε - ε_θ(x_t, s_1, s_G, t)||² over a batch (per element)."""
-    x_t = q_sample(schedule, x0, t, noise)
-    return torch.mean((net(x_t, t, batch) - noise) ** 2)
-
-
-def _layout(tree_or_layout: Any, cfg: C.Config) -> QueryLayout:
+def _layout(tree_or_layout: Any, cfg: config.Config) -> QueryLayout:
     if isinstance(tree_or_layout, QueryLayout):
         return tree_or_layout
     if hasattr(tree_or_layout, "rest") and hasattr(tree_or_layout, "segment"):
@@ -330,7 +317,7 @@ class GeneratorTask:
     loss_label = "||ε - ε_θ||² (per element)"
 
     def __init__(
-        self, data: GeneratorData, layout: QueryLayout, cfg: C.Config, device: torch.device
+        self, data: GeneratorData, layout: QueryLayout, cfg: config.Config, device: torch.device
     ) -> None:
         gcfg = cfg.generator
         self.cfg, self.layout, self.device = cfg, layout, device
@@ -481,10 +468,10 @@ class GeneratorTask:
         return {"n_train": len(self.train_idx), "n_val": len(self.val_idx)}, {}
 
 
-def train_generator(
+def fit_generator(
     data: GeneratorData,
     tree_or_layout: Any,
-    cfg: C.Config,
+    cfg: config.Config,
     out_dir: str | Path,
     *,
     device: str | torch.device = "cpu",

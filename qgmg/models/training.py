@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qgmg import config as C
+from qgmg import config
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint
 
 LAST, BEST, LOSS_PNG = "last.pt", "best.pt", "loss.png"
@@ -76,7 +76,7 @@ class Task(Protocol):
     name: str  # "dynamics", "generator": progress label and picture title
     loss_label: str  # what the loss is, for the picture's y axis
     fmt: Format  # its checkpoint format
-    cfg: C.Config  # the full config it trains with
+    cfg: config.Config  # the full config it trains with
     module: nn.Module  # the network whose parameters are optimised
 
     def start(self) -> None:

@@ -27,11 +27,13 @@ import torch
 
 from qgmg.config import Stage1Config
 from qgmg.graph import check_omega
+from qgmg.seeds import derive
 
 if TYPE_CHECKING:
     from qgmg.config import Config
     from qgmg.models.dynamics_interface import Dynamics
     from qgmg.queries import Query
+    from qgmg.sim.tree import Tree
 
 BatchedCost = Callable[[np.ndarray], np.ndarray]
 """Maps distinct binary resolutions (N, K) int8 to their dynamics costs (N,) (one batched call)."""
@@ -210,3 +212,16 @@ def stage1(
     ``keep``: segments held at full resolution throughout (``stage1.keep_contact``)."""
     cost = make_dynamics_cost(query, dynamics, cfg.plan.delta, cfg.stage1.batch_graphs)
     return cmaes_omega(cost, dynamics.resolution.n_segments, cfg.stage1, seed, keep)
+
+
+def query_prior(
+    query: Query, dynamics: Dynamics, tree: Tree, cfg: Config, run_seed: int
+) -> Stage1Result:
+    """Stage 1 as the pipeline runs it for one query: CMA-ES seeded from ``run_seed`` and the
+    query id, the segment nearest the capsule kept where ``stage1.keep_contact`` asks."""
+    keep = None
+    if cfg.stage1.keep_contact:
+        from qgmg.queries import contact_omega
+
+        keep = contact_omega(tree, cfg, query.s1.pos[0], query.s1.ee_pos[0])
+    return stage1(query, dynamics, cfg, derive(run_seed, "stage1", query.query_id), keep)

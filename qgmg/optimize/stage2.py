@@ -9,7 +9,10 @@ paper writes the while condition inverted; it is run here as "while omega* chang
 I_grace iterations and |omega*|_1 > 0" (plus a cap of max_iterations episodes).
 
 The episode itself is the caller's ``evaluate_omega`` closure, so the algorithm can be tested
-against a synthetic cost and run against the real MPC episode unchanged.
+against a synthetic cost and run against the real MPC episode unchanged. ``label_queries`` is stage
+2 as the pipeline runs it: the common-random-number MPPI seeds, each candidate's cost the mean over
+R episodes, the do-nothing reference and the feasibility test, around any episode runner (the
+worker's lockstep, or a benchmark's).
 """
 
 from __future__ import annotations
@@ -18,11 +21,17 @@ import math
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from qgmg.config import Stage2Config
 from qgmg.graph import check_omega
+from qgmg.seeds import derive
+
+if TYPE_CHECKING:
+    from qgmg.planning.episode import EpisodeResult, EpisodeSpec
+    from qgmg.queries import Query
 
 EvaluateOmega = Callable[[np.ndarray], float]
 """Runs one closed-loop MPC episode at a (K,) int8 resolution; returns its task cost (m)."""
@@ -30,6 +39,10 @@ EvaluateOmega = Callable[[np.ndarray], float]
 RunCandidates = Callable[[list[tuple[int, np.ndarray]]], list[tuple[float, float]]]
 """Runs the episodes of (query index, candidate omega) pairs, all together; returns for each its
 (task cost, do-nothing cost): the cost the mean over the query's R seeds (m)."""
+
+RunEpisodes = Callable[[list["EpisodeSpec"]], list["EpisodeResult"]]
+"""Runs closed-loop episodes side by side (e.g. ``qgmg.workers.run_lockstep``); results in the
+order of the specs."""
 
 STOP_REASONS = (
     "grace",  # i_grace rejections in a row, at least one of them of an untried candidate
@@ -268,3 +281,58 @@ def stage2_queries(
         Stage2Label(a.result(), reasons[i] is None, reasons[i], *first[i])
         for i, a in enumerate(algos)
     ]
+
+
+def mpc_seeds(run_seed: int, query_id: str, repeats: int) -> list[int]:
+    """The ``repeats`` (R) MPPI seeds every candidate of a query plans with."""
+    # Common random numbers: every candidate of a query plans with the same R MPPI seeds, so
+    # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
+    # episode per candidate always used.)
+    return [derive(run_seed, "stage2-mpc", query_id)] + [
+        derive(run_seed, "stage2-mpc", query_id, r) for r in range(1, repeats)
+    ]
+
+
+def candidate_runner(
+    run_episodes: RunEpisodes, queries: list[Query], mpc: list[list[int]], repeats: int
+) -> RunCandidates:
+    """``stage2_queries``' episode call: each asked (query index, omega) runs as ``repeats``
+    closed-loop episodes, one per seed of ``mpc[i]``, all asks' episodes in one
+    ``run_episodes`` call; a candidate's cost is the mean over its episodes, its do-nothing cost
+    that of the query (the same in each of them)."""
+    from qgmg.planning.episode import EpisodeSpec
+
+    def run_candidates(asks: list[tuple[int, np.ndarray]]) -> list[tuple[float, float]]:
+        specs = [
+            EpisodeSpec(queries[i].s1, queries[i].sg, omega, seed=s)
+            for i, omega in asks
+            for s in mpc[i]
+        ]
+        eps = run_episodes(specs)
+        r = repeats
+        return [
+            (
+                float(np.mean([e.final_cost for e in eps[j * r : (j + 1) * r]])),
+                eps[j * r].nothing_cost,
+            )
+            for j in range(len(asks))
+        ]
+
+    return run_candidates
+
+
+def label_queries(
+    run_episodes: RunEpisodes,
+    queries: list[Query],
+    priors: list[np.ndarray],
+    cfg: Stage2Config,
+    run_seed: int,
+) -> list[Stage2Label]:
+    """Stage 2 as the pipeline runs it: Algorithm 1 for ``queries`` from their stage-1
+    ``priors``, side by side (``stage2_queries``), with R = ``cfg.repeats`` episodes per candidate
+    on the query's common MPPI seeds and candidates drawn from the query's own seed, both derived
+    from ``run_seed`` and the query id; nothing stored."""
+    ids = [q.query_id for q in queries]
+    mpc = [mpc_seeds(run_seed, q, cfg.repeats) for q in ids]
+    run_candidates = candidate_runner(run_episodes, queries, mpc, cfg.repeats)
+    return stage2_queries(run_candidates, priors, cfg, [derive(run_seed, "stage2", q) for q in ids])

@@ -62,8 +62,8 @@ def show_episode(args: argparse.Namespace) -> int:
     from qgmg.config import from_arguments
     from qgmg.graph import capsule_axis, make_resolution
     from qgmg.planning.cost import moved_mask
-    from qgmg.planning.dynamics import OracleDynamics
     from qgmg.planning.episode import run_episode
+    from qgmg.planning.oracle import OracleDynamics
     from qgmg.planning.push_query import sample_push_query
     from qgmg.planning.viz import draw_episode
     from qgmg.sim.runtime import init_taichi
@@ -89,7 +89,7 @@ def show_episode(args: argparse.Namespace) -> int:
     world = World(tree, cfg.sim, batch=1)
     query = sample_push_query(world, cfg, seed=args.seed, steps=args.push_steps)
     if kind == "gnn":
-        from qgmg.models.dynamics import GNNDynamics
+        from qgmg.models.gnn_dynamics import GNNDynamics
 
         dynamics = GNNDynamics(model, resolution, cfg.sim, tree)
     else:

@@ -7,11 +7,11 @@ import argparse
 
 
 def _config(args):
-    from qgmg import config as C
+    from qgmg import config
 
-    cfg = C.from_arguments(args)
+    cfg = config.from_arguments(args)
     if args.seed is not None:
-        cfg = C.override(cfg, {"tree.seed": args.seed})
+        cfg = config.override(cfg, {"tree.seed": args.seed})
     return cfg
 
 

@@ -47,7 +47,7 @@ import numpy as np
 import taichi as ti
 
 from qgmg.config import SimConfig
-from qgmg.sim import kernels as K
+from qgmg.sim import kernels, packing
 from qgmg.sim.capsule import AXES, axis_vector, capsule_distance
 from qgmg.sim.layout import Layout, build_layout, contact_margin
 from qgmg.sim.rods import Rods, build_rods
@@ -160,27 +160,28 @@ class World:
         s_n, f_n = rods.n_bodies, lay.n_free
         c_n, d_n = int(cfg.max_contacts), int(lay.depth)
         fi = lay.body_of_free
-        self._fp = np.zeros(K.N_FP, np.float32)
-        self._fp[K.P_H] = lay.h
-        self._fp[K.P_BH] = cfg.stiffness_damping / lay.h
-        self._fp[K.P_DAMP] = math.exp(-cfg.mass_damping * lay.h)
-        self._fp[K.P_MARGIN] = contact_margin(cfg)
-        self._fp[K.P_DEP] = cfg.depenetration_speed * lay.h
-        self._fp[K.P_RAD] = cfg.capsule_radius
-        self._fp[K.P_HL] = cfg.capsule_half_length
-        self._fp[K.P_AX : K.P_AX + 3] = AXES[cfg.capsule_axis]
-        self._fp[K.P_G] = cfg.gravity
-        self._fp[K.P_VMAX] = cfg.unstable_speed
-        self._fp[K.P_EGAIN] = cfg.unstable_energy_gain
-        self._fp[K.P_EFLOOR] = cfg.unstable_energy_floor
-        self._fp[K.P_DT] = cfg.dt
-        self._fp[K.P_TURN] = cfg.max_turn
-        self._ip = np.zeros(K.N_IP, np.int32)
-        self._ip[K.I_B], self._ip[K.I_P], self._ip[K.I_S], self._ip[K.I_F] = b, p, s_n, f_n
-        self._ip[K.I_C], self._ip[K.I_H] = c_n, h
-        self._ip[K.I_SUB], self._ip[K.I_IT] = cfg.substeps, cfg.solver_iterations
-        self._ip[K.I_CIT] = cfg.contact_iterations
-        self._ip[K.I_PAD] = max(1, -(-cfg.parallel_items // self.batch))
+        self._fp = np.zeros(packing.N_FP, np.float32)
+        self._fp[packing.P_H] = lay.h
+        self._fp[packing.P_BH] = cfg.stiffness_damping / lay.h
+        self._fp[packing.P_DAMP] = math.exp(-cfg.mass_damping * lay.h)
+        self._fp[packing.P_MARGIN] = contact_margin(cfg)
+        self._fp[packing.P_DEP] = cfg.depenetration_speed * lay.h
+        self._fp[packing.P_RAD] = cfg.capsule_radius
+        self._fp[packing.P_HL] = cfg.capsule_half_length
+        self._fp[packing.P_AX : packing.P_AX + 3] = AXES[cfg.capsule_axis]
+        self._fp[packing.P_G] = cfg.gravity
+        self._fp[packing.P_VMAX] = cfg.unstable_speed
+        self._fp[packing.P_EGAIN] = cfg.unstable_energy_gain
+        self._fp[packing.P_EFLOOR] = cfg.unstable_energy_floor
+        self._fp[packing.P_DT] = cfg.dt
+        self._fp[packing.P_TURN] = cfg.max_turn
+        self._ip = np.zeros(packing.N_IP, np.int32)
+        self._ip[packing.I_B], self._ip[packing.I_P] = b, p
+        self._ip[packing.I_S], self._ip[packing.I_F] = s_n, f_n
+        self._ip[packing.I_C], self._ip[packing.I_H] = c_n, h
+        self._ip[packing.I_SUB], self._ip[packing.I_IT] = cfg.substeps, cfg.solver_iterations
+        self._ip[packing.I_CIT] = cfg.contact_iterations
+        self._ip[packing.I_PAD] = max(1, -(-cfg.parallel_items // self.batch))
         # static data (read-only in the kernels)
         sf = _pack(
             [
@@ -198,10 +199,10 @@ class World:
             ],
             f_n,
         )
-        assert sf.shape[1] == K.N_SF
+        assert sf.shape[1] == packing.N_SF
         si = np.stack([fi, lay.parent, lay.parent_free], axis=1).astype(np.int32)
         ss = _pack([rods.center, lay.fit_frame, lay.fit_mean, lay.fit_inertia_inv], s_n)
-        assert ss.shape[1] == K.N_SS
+        assert ss.shape[1] == packing.N_SS
         ssi = np.zeros((s_n + 1, 2), np.int32)
         ssi[:, 0] = lay.p_ptr
         ssi[:s_n, 1] = rods.pinned
@@ -215,16 +216,16 @@ class World:
         self._envi = ti.ndarray(ti.i32, shape=(b, 2))
         self._envf = ti.ndarray(ti.f32, shape=(b, 6))
         scratch = [
-            ti.ndarray(ti.f32, shape=(b, s_n, K.N_BD)),
-            ti.ndarray(ti.f32, shape=(b, f_n, K.N_FS)),
-            ti.ndarray(K.M6, shape=(b, f_n, 2)),
-            ti.ndarray(K.V6, shape=(b, f_n, 3)),
+            ti.ndarray(ti.f32, shape=(b, s_n, packing.N_BD)),
+            ti.ndarray(ti.f32, shape=(b, f_n, packing.N_FS)),
+            ti.ndarray(packing.M6, shape=(b, f_n, 2)),
+            ti.ndarray(packing.V6, shape=(b, f_n, 3)),
             ti.ndarray(ti.i32, shape=(b, c_n, 2)),
-            ti.ndarray(ti.f32, shape=(b, c_n, K.N_CF)),
-            ti.ndarray(K.V6, shape=(b, c_n)),
+            ti.ndarray(ti.f32, shape=(b, c_n, packing.N_CF)),
+            ti.ndarray(packing.V6, shape=(b, c_n)),
             ti.ndarray(ti.f32, shape=(b, c_n, c_n)),
             ti.ndarray(ti.i32, shape=(b, c_n, d_n)),
-            ti.ndarray(K.V6, shape=(b, c_n, d_n)),
+            ti.ndarray(packing.V6, shape=(b, c_n, d_n)),
         ]
         self._args = [
             self._nd(self._fp),
@@ -266,7 +267,7 @@ class World:
         per axis to ``max_action``; returns the (sticky) unstable flags (B,) bool."""
         a = self._check_array("actions", actions, (self.batch, 3))
         a = np.clip(a, -self.cfg.max_action, self.cfg.max_action).astype(np.float32)
-        K.step_kernel(np.ascontiguousarray(a), *self._args)
+        kernels.step_kernel(np.ascontiguousarray(a), *self._args)
         return self.unstable()
 
     def get_state(self) -> State:
@@ -297,7 +298,7 @@ class World:
         self._ee.from_numpy(np.ascontiguousarray(np.concatenate([ee_pos[:, None], ee_hist], 1)))
         self._vh.from_numpy(np.ascontiguousarray(vel_hist))
         self._envi.from_numpy(np.zeros((b, 2), np.int32))
-        K.check_kernel(self._args[1], self._px, self._envi)
+        kernels.check_kernel(self._args[1], self._px, self._envi)
 
     def unstable(self) -> np.ndarray:
         """(B,) bool: blown up (see ``unstable_reason``) since the last reset/set_state."""

@@ -5,8 +5,9 @@ read data; ``data_schema/`` declares every table and array group.
 """
 
 from qgmg.store.errors import StoreError
+from qgmg.store.integrity import Problem, VerifyReport
 from qgmg.store.manifest import ShardRecord
-from qgmg.store.run import Problem, Run, VerifyReport
+from qgmg.store.run import Run
 from qgmg.store.schema import SCHEMA_VERSION, SchemaError, load_schema
 
 __all__ = [

@@ -158,7 +158,7 @@ def sql_query(run: Any, sql: str):
 
 def view_command(args: argparse.Namespace) -> int:
     """Write the recording (and GIF) of one stored query or evaluation episode."""
-    from qgmg import config as C
+    from qgmg import config
     from qgmg.store.run import Run
     from qgmg.viewer import episode_name, view
 
@@ -171,7 +171,7 @@ def view_command(args: argparse.Namespace) -> int:
     out = args.out
     if out is None and args.gif is None:
         out = episode_name(args.query_id, args.method) + ".rrd"
-    threads = args.threads or C.section("sim", run.config.get("sim", {})).threads
+    threads = args.threads or config.section("sim", run.config.get("sim", {})).threads
     written = view(run, args.query_id, args.method, out=out, gif=args.gif, threads=threads)
     for kind, path in written.items():
         print(f"wrote {kind}: {path}")

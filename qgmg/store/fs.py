@@ -7,6 +7,7 @@ on shared or object storage. Paths inside a run are '/'-separated and relative t
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import posixpath
 import uuid
@@ -48,6 +49,11 @@ def join(*parts: str) -> str:
 def sha256_hex(data: bytes | pa.Buffer | memoryview) -> str:
     """The sha256 hex digest of a buffer."""
     return hashlib.sha256(data).hexdigest()
+
+
+def json_bytes(obj: Any) -> bytes:
+    """``obj`` as the store writes every JSON file: indented, keys sorted, no NaN."""
+    return (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
 
 
 def write_file(fs: pafs.FileSystem, path: str, data: bytes | pa.Buffer) -> None:

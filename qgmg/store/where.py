@@ -20,6 +20,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from qgmg.store.errors import StoreError
 
@@ -174,3 +175,21 @@ class _Parser:
             return text.lower() == "true"
         self.pos -= 1
         raise self._fail("a number, a quoted string, true or false")
+
+
+def filter_expression(filters: Any, columns: tuple[str, ...]) -> pc.Expression | None:
+    """A read's ``filters`` (an Expression, a WHERE string or pyarrow.parquet's list of
+    (column, op, value) tuples) as one Expression over ``columns`` (None: no filter)."""
+    if filters is None or isinstance(filters, pc.Expression):
+        return filters
+    if isinstance(filters, str):
+        return parse_where(filters, columns)
+    if isinstance(filters, list):
+        for item in filters:
+            for term in item if item and isinstance(item[0], (list, tuple)) else [item]:
+                if term[0] not in columns:
+                    raise StoreError(f"filter on unknown column {term[0]!r}")
+        return pq.filters_to_expression(filters)
+    raise StoreError(
+        f"filters must be an Expression, a WHERE string or a list of tuples, got {type(filters)}"
+    )

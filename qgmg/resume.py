@@ -1,0 +1,165 @@
+"""The resume bookkeeping of a run's stages: what each reads and writes, and its end markers.
+
+A stage that ends leaves ``stages/<name>.json``: how many items it planned and committed, the
+identity of its outputs (a digest of what they hold, not a token minted at each finish) and the
+identities of the stages it read. A stage is fresh when it completed on the current identities
+of its upstream stages and its outputs still have the identity it left; one whose inputs changed
+is withdrawn (``invalidate``) and redone. The pipeline (``qgmg.pipeline``) runs the stages; this
+module only keeps their records.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from typing import Any
+
+from qgmg.store import Run
+from qgmg.store import fs as sfs
+
+STAGES: tuple[str, ...] = (
+    "interactions",
+    "train_dynamics",
+    "queries",
+    "stage1",
+    "stage2",
+    "train_generator",
+    "evaluate",
+    "report",
+)
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    "interactions": (),
+    "train_dynamics": ("interactions",),
+    "queries": (),
+    "stage1": ("queries", "train_dynamics"),
+    "stage2": ("stage1",),
+    "train_generator": ("stage2",),
+    "evaluate": ("queries", "train_dynamics", "train_generator"),
+    "report": ("evaluate",),
+}
+# What each stage writes, the one description of it: the shards it commits and the files it
+# writes. Its identity is a digest of their content; when redone on new inputs it clears those
+# shards and removes those files (when merely interrupted, it resumes over what it committed).
+OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
+    "interactions": {"shards": ("interactions",)},
+    "train_dynamics": {"files": ("models/dynamics",)},
+    "queries": {"shards": ("queries",)},
+    "stage1": {"shards": ("stage1",)},
+    "stage2": {"shards": ("stage2",)},
+    "train_generator": {"files": ("models/generator",)},
+    "evaluate": {"shards": ("eval", "trajectories")},
+    "report": {"files": ("eval/report.md", "eval/plots")},
+}
+
+
+# Stages that read their inputs' measured columns (the report shows planning times): they
+# depend on those tables' exact bytes, not only on their content.
+READS_MEASURED: frozenset[str] = frozenset({"report"})
+
+
+def marker_name(stage: str) -> str:
+    """The run-relative file of ``stage``'s marker."""
+    return f"stages/{stage}.json"
+
+
+def marker(run: Run, stage: str) -> dict | None:
+    """The record of ``stage``'s last end, or None if it never ended."""
+    name = marker_name(stage)
+    return run.read_json(name) if run.exists(name) else None
+
+
+def identity(run: Run, stage: str, *, exact: bool = False) -> str:
+    """A digest of what ``stage``'s outputs hold now: the content digests of its shards
+    (measured times left out, unless ``exact``) and the sha256 of every file it wrote."""
+    h = hashlib.sha256(stage.encode())
+    out = OUTPUTS[stage]
+    for name in out.get("shards", ()):
+        h.update(f"\nshards {name} {run.content_digest(name, exact=exact)}".encode())
+    for rel in out.get("files", ()):
+        h.update(f"\nfiles {rel}".encode())
+        for path in _files_under(run, rel):
+            h.update(f"\n{path} {sfs.sha256_hex(sfs.read_file(run.fs, path))}".encode())
+    return "sha256:" + h.hexdigest()
+
+
+def _files_under(run: Run, rel: str) -> list[str]:
+    """Every file at or under ``rel`` in the run, sorted (temp files of a writer left out)."""
+    path = run.path(rel, mkdir=False)
+    info = sfs.file_info(run.fs, [path])[0]
+    if sfs.is_file(info):
+        return [path]
+    if not sfs.is_dir(info):
+        return []
+    found = sfs.list_dir(run.fs, path, recursive=True)
+    return sorted(i.path for i in found if sfs.is_file(i) and ".tmp-" not in i.path)
+
+
+def current_inputs(run: Run, stage: str) -> dict[str, str | None] | None:
+    """The identities of the upstream stages as they now stand, or None if one is unfinished."""
+    inputs = {}
+    for up in UPSTREAM[stage]:
+        up_mark = marker(run, up)
+        if up_mark is None or not up_mark.get("complete"):
+            return None
+        inputs[up] = up_mark.get("exact" if stage in READS_MEASURED else "identity")
+    return inputs
+
+
+def inputs_match(run: Run, stage: str, mark: dict) -> bool:
+    """True when every upstream stage is complete and is what ``stage`` last ended on."""
+    return current_inputs(run, stage) == mark.get("inputs")
+
+
+def is_fresh(run: Run, stage: str) -> bool:
+    """True when ``stage`` completed on the current outputs of its upstream stages and its own
+    outputs still hold what it left."""
+    mark = marker(run, stage)
+    return (
+        mark is not None
+        and bool(mark.get("complete"))
+        and inputs_match(run, stage, mark)
+        and identity(run, stage) == mark.get("identity")
+    )
+
+
+def invalidate(run: Run, stage: str) -> None:
+    """Withdraw a stage's outputs (its inputs changed): shards cleared, files removed."""
+    out = OUTPUTS[stage]
+    for name in out.get("shards", ()):
+        run.clear(name)
+    for rel in out.get("files", ()):
+        run.remove(rel)
+
+
+def mark_started(run: Run, stage: str) -> None:
+    """Until it ends, the marker says what ``stage`` runs on and that it is not complete: nothing
+    downstream trusts it, and a rerun after a crash knows whether to resume or redo."""
+    started = {"stage": stage, "inputs": current_inputs(run, stage), "complete": False}
+    run.write_json(marker_name(stage), {**started, "started": time.time()})
+
+
+def mark_finished(
+    run: Run, stage: str, summary: dict, *, planned: int, failed: int, committed: int
+) -> dict[str, Any]:
+    """Write and return the marker of ``stage``'s end: complete when no item ``failed``."""
+    mark = {
+        "stage": stage,
+        "identity": identity(run, stage),
+        "exact": identity(run, stage, exact=True),
+        "inputs": current_inputs(run, stage),
+        "planned": planned,
+        "committed": committed,
+        "failed": failed,
+        "complete": not failed,
+        "summary": summary,
+        "finished": time.time(),
+    }
+    run.write_json(marker_name(stage), mark)
+    return mark
+
+
+def note_time(run: Run, stage: str, wall_s: float, cores: float | None) -> None:
+    """Add how long ``stage`` took and the CPUs Ray had to its marker (for the dataset card);
+    neither is part of what a rerun compares."""
+    name = marker_name(stage)
+    run.write_json(name, {**run.read_json(name), "wall_s": wall_s, "cores": cores})
