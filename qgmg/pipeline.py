@@ -27,6 +27,7 @@ from qgmg.card import CARD_FILE, write_card
 from qgmg.errors import QgmgError
 from qgmg.evaluate import eval_episodes, eval_plan, write_report
 from qgmg.queries import STORED_STREAMS, query_ids, stream_size
+from qgmg.records import labels_view
 from qgmg.store import Run
 
 
@@ -206,6 +207,16 @@ def _write_stats(ctx: Context, normaliser: dict | None = None) -> None:
     write_stats(ctx.run, normaliser)
 
 
+def _generator_normaliser(ctx: Context) -> dict | None:
+    """The generator's input scales over the labels, once, for stats.json (None without labels:
+    nothing to train on yet). Plain float64 numpy on the driver: no device rounds them."""
+    from qgmg import trainers
+
+    if labels_view(ctx.run).num_rows == 0:
+        return None
+    return {"generator": trainers.generator_normaliser(ctx.cfg, ctx.run)}
+
+
 def _count(counts) -> dict[str, int]:
     """The sum of several {reason: count} dicts."""
     out: dict[str, int] = {}
@@ -307,7 +318,7 @@ def run_stage2(ctx: Context) -> dict:
         "mean_full_segments": float(np.mean([sum(o) for o in stars])) if stars else 0.0,
         "mpc_episodes": int(np.sum(t2.column("n_mpc").to_numpy())) if t2.num_rows else 0,
     }
-    _write_stats(ctx)
+    _write_stats(ctx, _generator_normaliser(ctx))
     return _finish(ctx, "stage2", summary, planned=len(prior), failed=failed, committed=t2.num_rows)
 
 

@@ -47,9 +47,16 @@ def summary(res: TrainResult, device: str, **inputs: int | float) -> dict[str, A
     }
 
 
-# What the dynamics normaliser's stats depend on besides the interactions: the trainer's guarded
-# sections (the tree, the graphs, the model's sizes, the split and the sample draw) and the seed.
-NORMALISER_SECTIONS = ("tree", "sim", "graph", "model", "train")
+# What each model's normaliser is of besides the config: the stored data it is computed on, and
+# the config sections it reads (with the seed, which draws the split and the samples).
+NORMALISER_DATA = {
+    "dynamics": (("arrays", "interactions"),),
+    "generator": (("table", "stage2"), ("table", "queries"), ("arrays", "queries")),
+}
+NORMALISER_SECTIONS = {
+    "dynamics": ("tree", "sim", "graph", "model", "train"),
+    "generator": ("tree", "sim", "graph", "generator"),
+}
 
 
 def _interaction_shards(run: Run) -> list[str]:
@@ -59,14 +66,15 @@ def _interaction_shards(run: Run) -> list[str]:
     return shard_ids
 
 
-def normaliser_inputs(cfg: config.Config, run: Run, device: str) -> dict[str, str]:
-    """What a dynamics normaliser is of: the run's interactions, the config sections and seed it
-    reads, and the device its graph features are computed on (a GPU rounds differently)."""
+def normaliser_inputs(cfg: config.Config, run: Run, model: str, device: str) -> dict[str, Any]:
+    """What ``model``'s normaliser is of: the content digests of the data it reads, the config
+    sections and seed it reads, and the device its features are computed on (a GPU rounds
+    differently)."""
     d = config.to_dict(cfg)
-    keyed = {"seed": cfg.seed, **{k: d[k] for k in NORMALISER_SECTIONS}}
+    keyed = {"seed": cfg.seed, **{k: d[k] for k in NORMALISER_SECTIONS[model]}}
     text = json.dumps(keyed, sort_keys=True, separators=(",", ":"))
     return {
-        "interactions": run.content_digest("interactions", "arrays"),
+        "data": {f"{k}:{n}": run.content_digest(n, k) for k, n in NORMALISER_DATA[model]},
         "config": "sha256:" + hashlib.sha256(text.encode()).hexdigest(),
         "device": device,
     }
@@ -81,15 +89,25 @@ def dynamics_normaliser(cfg: config.Config, run: Run, device: str = "cpu") -> di
 
     data = InteractionDataset(run, shards=_interaction_shards(run), cache_shards=1)
     stats = dynamics_stats(data.shard_arrays, make_tree(cfg.tree), cfg, device=device)
-    return {"inputs": normaliser_inputs(cfg, run, device), "stats": stats}
+    return {"inputs": normaliser_inputs(cfg, run, "dynamics", device), "stats": stats}
 
 
-def stored_normaliser(cfg: config.Config, run: Run, device: str) -> dict[str, Any] | None:
-    """The dynamics normaliser's stats from ``stats.json`` if they are of exactly these inputs."""
+def generator_normaliser(cfg: config.Config, run: Run, device: str = "cpu") -> dict[str, Any]:
+    """The generator's input scales on the training split of the run's labels (the pipeline's
+    split: ``cfg.seed``, every label), computed once when the labels land, with their inputs."""
+    from qgmg.models.train_generator import input_scales
+    from qgmg.sim.tree import make_tree
+
+    scales = input_scales(generator_data(run), make_tree(cfg.tree), cfg)
+    return {"inputs": normaliser_inputs(cfg, run, "generator", device), "stats": scales.to_dict()}
+
+
+def stored_normaliser(cfg: config.Config, run: Run, model: str, device: str) -> Any:
+    """``model``'s normaliser stats from ``stats.json`` if they are of exactly these inputs."""
     from qgmg.data.stats import normaliser_of
 
-    entry = normaliser_of(run, "dynamics")
-    if entry is None or entry.get("inputs") != normaliser_inputs(cfg, run, device):
+    entry = normaliser_of(run, model)
+    if entry is None or entry.get("inputs") != normaliser_inputs(cfg, run, model, device):
         return None
     return entry.get("stats")
 
@@ -107,7 +125,7 @@ def train_dynamics(
     shard_ids = _interaction_shards(run)
     source = "given"
     if stats is None:
-        stats = stored_normaliser(cfg, run, device)
+        stats = stored_normaliser(cfg, run, "dynamics", device)
         source = "stats.json" if stats is not None else "computed"
     # The users' dataset, read a shard at a time (its batches draw from every trajectory at
     # random, so the trainer keeps the samples in memory: InteractionSet).
@@ -167,7 +185,7 @@ def train_generator(
       validation split, the batches' draws); it is the seed the checkpoint's config records. None
       (or ``cfg.seed``) trains exactly the pipeline's model.
     - ``fraction``: train on a seeded subset of whole trajectories holding about this fraction of
-      the labels (``models.train_generator.trajectory_subset``), drawn with the training seed;
+      the labels (``models.generator_split.trajectory_subset``), drawn with the training seed;
       1.0 is every label. Subsets are nested: for one seed the trajectories of fraction 0.25 are
       among those of 0.5. The validation split is then made within the subset.
     - ``out``: a local folder for the checkpoints (``best.pt``, ``last.pt``, ``loss.png``;
@@ -178,12 +196,9 @@ def train_generator(
     Returns the trainer summary, with ``examples`` (labels trained and validated on),
     ``trajectories``, ``seed`` and ``fraction``.
     """
-    from qgmg.models.train_generator import (
-        check_fraction,
-        check_seed,
-        fit_generator,
-        trajectory_subset,
-    )
+    from qgmg.models.generator_split import check_fraction, check_seed, trajectory_subset
+    from qgmg.models.query_graph import QueryScales
+    from qgmg.models.train_generator import fit_generator
     from qgmg.sim.tree import make_tree
 
     used = cfg.seed if seed is None else check_seed(seed)
@@ -194,7 +209,12 @@ def train_generator(
     fraction = check_fraction(fraction, len(data))
     if fraction < 1.0:
         data = data.take(trajectory_subset(data.groups, fraction, used))
-    kw = {"device": device, "progress": True, "seed": used}
+    kw: dict[str, Any] = {"device": device, "progress": True, "seed": used}
+    source = "computed"
+    if used == cfg.seed and fraction == 1.0:  # the pipeline's split: what stats.json is of
+        stored = stored_normaliser(cfg, run, "generator", device)
+        if stored is not None:
+            kw["scales"], source = QueryScales.from_dict(stored), "stats.json"
     if out is not None:
         res = fit_generator(data, make_tree(cfg.tree), cfg, Path(out), **kw)
     else:
@@ -207,7 +227,7 @@ def train_generator(
         trajectories=len(np.unique(data.groups)),
         seed=used,
         fraction=fraction,
-    )
+    ) | {"normaliser": source}
 
 
 def generator_checkpoint(folder: str | Path) -> Path:

@@ -16,6 +16,7 @@ from qgmg.evaluate import mode_baseline
 from qgmg.graph import GraphBuilder, make_resolution
 from qgmg.models.diffusion import to_signed
 from qgmg.models.generator import EpsilonTheta, ModelGenerator
+from qgmg.models.generator_split import split_indices
 from qgmg.models.query_graph import (
     EDGE_BACKWARD,
     EDGE_FORWARD,
@@ -24,7 +25,7 @@ from qgmg.models.query_graph import (
     QueryLayout,
     QueryScales,
 )
-from qgmg.models.train_generator import GeneratorData, fit_generator, split_indices
+from qgmg.models.train_generator import GeneratorData, fit_generator
 from qgmg.sim.tree import make_tree
 
 # Small, fast generator for the learning tests (1 thread): ~15-20 s per training run.

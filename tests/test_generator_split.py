@@ -12,13 +12,9 @@ import pytest
 import torch
 
 from qgmg import config, trainers
+from qgmg.models.generator_split import split_indices, trajectory_subset
 from qgmg.models.query_graph import QueryLayout
-from qgmg.models.train_generator import (
-    GeneratorData,
-    GeneratorTask,
-    split_indices,
-    trajectory_subset,
-)
+from qgmg.models.train_generator import GeneratorData, GeneratorTask
 from qgmg.models.train_generator import fit_generator as train_arrays
 from qgmg.sim.tree import make_tree
 from qgmg.store import Run

@@ -29,6 +29,9 @@ STAGES = ["interactions", "train_dynamics", "queries", "stage1", "stage2"]
 SETTINGS = ["ray.trainer_cpus=1", "ray.task_timeout_s=60", "train.max_epochs=2"]
 
 
+LIMIT_S = 900  # seconds each generation may take
+
+
 @pytest.fixture
 def cluster(tmp_path, monkeypatch):
     s3 = S3Server(tmp_path / "s3").start()
@@ -78,8 +81,12 @@ def test_two_node_generation_to_s3_survives_a_killed_node_and_a_rerun_completes(
 
     reader = threading.Thread(target=watch, daemon=True)
     reader.start()
+    # Generous limits: on 2 loaded cores (three test processes, another cluster beside it) the
+    # two one-CPU nodes take several minutes; a hang still fails, with the driver's log.
     try:
-        first.wait(timeout=420)
+        first.wait(timeout=LIMIT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the first run did not end in {LIMIT_S} s:\n" + "".join(log)[-4000:])
     finally:
         if first.poll() is None:
             first.kill()
@@ -95,7 +102,12 @@ def test_two_node_generation_to_s3_survives_a_killed_node_and_a_rerun_completes(
     # The stage went on without the node (its items retried on the head) or stopped naming
     # them; either way the rerun finishes the run and redoes nothing that was committed.
     again = subprocess.run(
-        _generate(nodes, uri), env=nodes.env, cwd=ROOT, capture_output=True, text=True, timeout=420
+        _generate(nodes, uri),
+        env=nodes.env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=LIMIT_S,
     )
     assert again.returncode == 0, (again.stdout + again.stderr)[-4000:]
     if first.returncode == 0:

@@ -3,6 +3,8 @@
 One run is built once for the module (with injected faults); the tests then read it. Tests that
 rerun it, delete parts of it or kill a driver mid-stage work on it through ``scratch``, which
 restores it afterwards, so no test sees what another one did and their order does not matter.
+The tests of that run are marked slow (it takes minutes to build): `make test-quick` leaves them
+out.
 """
 
 import os
@@ -85,6 +87,7 @@ def scratch(built, tmp_path):
     shutil.move(pristine, built.out)  # the same file system: a rename
 
 
+@pytest.mark.slow
 def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypatch):
     import copy
 
@@ -107,6 +110,7 @@ def test_stage1_rolls_float32_where_planning_rolls_bf16(built, taichi, monkeypat
     assert w_on.stage1_dynamics().bf16
 
 
+@pytest.mark.slow
 def test_every_table_holds_exactly_the_expected_rows(built, taichi):
     from qgmg.queries import sample_queries
     from qgmg.sim.tree import make_tree
@@ -197,20 +201,27 @@ def test_methods_with_the_same_omega_share_one_evaluation_episode(monkeypatch, r
     )
 
 
+@pytest.mark.slow
 def test_the_dynamics_normaliser_is_computed_once_and_read_from_the_stats_file(built):
     from qgmg import trainers
     from qgmg.data.stats import normaliser_of
 
     run = built.ctx.run
-    entry = normaliser_of(run, "dynamics")
-    assert entry["inputs"] == trainers.normaliser_inputs(built.ctx.cfg, run, "cpu")
-    assert set(entry["stats"]) == {"node", "edge", "global", "target"}
-    assert resume.marker(run, "train_dynamics")["summary"]["normaliser"] == "stats.json"
-    assert trainers.stored_normaliser(built.ctx.cfg, run, "cpu") == entry["stats"]
-    other = config.override(built.ctx.cfg, {"train.stats_samples": 7})  # another draw: not these
-    assert trainers.stored_normaliser(other, run, "cpu") is None
+    cfg = built.ctx.cfg
+    for model, stage in (("dynamics", "train_dynamics"), ("generator", "train_generator")):
+        entry = normaliser_of(run, model)
+        assert entry["inputs"] == trainers.normaliser_inputs(cfg, run, model, "cpu")
+        assert trainers.stored_normaliser(cfg, run, model, "cpu") == entry["stats"]
+        assert resume.marker(run, stage)["summary"]["normaliser"] == "stats.json"
+    assert set(normaliser_of(run, "dynamics")["stats"]) == {"node", "edge", "global", "target"}
+    assert normaliser_of(run, "generator")["stats"]["pos_scale"] > 0
+    other = config.override(cfg, {"train.stats_samples": 7})  # another draw: not these stats
+    assert trainers.stored_normaliser(other, run, "dynamics", "cpu") is None
+    other = config.override(cfg, {"generator.val_frac": 0.3})  # another split: not these scales
+    assert trainers.stored_normaliser(other, run, "generator", "cpu") is None
 
 
+@pytest.mark.slow
 def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
     first, train, run = built.first, built.train, built.ctx.run
     # The first run: the item recorded with its error, the stage not complete, the run stopped.
@@ -230,6 +241,7 @@ def test_a_failing_item_stops_the_run_and_its_rerun_retries_exactly_it(built):
     assert "queries" not in built.result["stages_s"]
 
 
+@pytest.mark.slow
 def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follows(built, scratch):
     ctx, run = scratch, scratch.run
     rec = next(r for r in run.shards("stage1") if r.shard_id == built.train[-1])
@@ -245,6 +257,7 @@ def test_a_stage_that_reads_a_corrupt_shard_heals_it_without_redoing_what_follow
     assert run.committed("stage1") == set(built.train) and run.verify().problems == []
 
 
+@pytest.mark.slow
 def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     ctx, out = built.ctx, built.out
     text = (out / "eval" / "report.md").read_text()
@@ -262,6 +275,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
     assert "one sample of 10 respaced reverse steps of the 20 trained" in text  # how ω was drawn
 
 
+@pytest.mark.slow
 def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     from benchmarks.fresh_queries import main
 
@@ -294,6 +308,7 @@ def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     assert np.isfinite(other["cost_gap"])
 
 
+@pytest.mark.slow
 def test_generator_seeds_retrain_on_the_runs_labels_and_pair_with_its_episodes(built, tmp_path):
     from benchmarks.generator_seeds import main
 
@@ -317,6 +332,7 @@ def _manifest_times(out: Path) -> dict[str, float]:
     return {str(p): p.stat().st_mtime_ns for p in (out / "manifest").rglob("*.json")}
 
 
+@pytest.mark.slow
 def test_the_label_audit_reruns_labels_and_full_resolution_on_fresh_seeds(built):
     from benchmarks.labels import class_ratio, main
 
@@ -332,6 +348,7 @@ def test_the_label_audit_reruns_labels_and_full_resolution_on_fresh_seeds(built)
     )
 
 
+@pytest.mark.slow
 def test_bf16_rollouts_of_the_runs_model_compare_with_float32_and_the_simulator(
     built, taichi, one_torch_thread
 ):
@@ -345,6 +362,7 @@ def test_bf16_rollouts_of_the_runs_model_compare_with_float32_and_the_simulator(
     assert res["fp32_vs_sim_mm"] > 0  # a model of a few epochs is not the simulator
 
 
+@pytest.mark.slow
 def test_rerunning_a_finished_pipeline_does_no_work(built):
     ctx = pipeline.Context(cfg=built.ctx.cfg, run=Run.open(str(built.out)), log=lambda m: None)
     out = built.out
@@ -355,6 +373,7 @@ def test_rerunning_a_finished_pipeline_does_no_work(built):
     assert _manifest_times(out) == before
 
 
+@pytest.mark.slow
 def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built, scratch):
     from qgmg.store.lock import RunLockedError
 
@@ -375,6 +394,7 @@ def test_a_second_driver_of_a_run_is_refused_and_writes_nothing(built, scratch):
         other.wait()
 
 
+@pytest.mark.slow
 def test_deleting_a_stage_output_redoes_that_stage_and_those_after_only(built, scratch):
     ctx, out = scratch, built.out
     before = resume.marker(ctx.run, "train_generator")["identity"]
@@ -451,6 +471,7 @@ def test_lockstep_groups_keep_order_and_shrink_with_the_work_left(n, size, worke
         assert sizes[-1] == 1  # the tail is single items, so workers finish together
 
 
+@pytest.mark.slow
 def test_the_planning_sweep_pairs_white_and_icem_on_the_validation_stream(built, tmp_path):
     from benchmarks.planning import main
 
@@ -464,6 +485,7 @@ def test_the_planning_sweep_pairs_white_and_icem_on_the_validation_stream(built,
         main(["--sweep", "--grid", "4x1x1"])  # no run: nothing to plan with
 
 
+@pytest.mark.slow
 def test_throughput_labels_the_same_queries_with_both_settings_and_audits_each(built, capsys):
     import json
 

@@ -151,7 +151,7 @@ def test_normaliser_stats_stay_while_their_interactions_do(tmp_path):
     rng = np.random.default_rng(1)
     h, k, t = cfg.sim.velocity_history, run.dims["K"], cfg.interactions.steps_per_trajectory
     run.write_arrays("interactions", "i00000", _interactions(rng, 2, t, 6, h, k))
-    inputs = {"interactions": run.content_digest("interactions", "arrays"), "config": "c"}
+    inputs = {"data": {"arrays:interactions": run.content_digest("interactions", "arrays")}}
     entry = {"inputs": inputs, "stats": {"node": {"mean": [0.25], "std": [1.5]}}}
     write_stats(run, {"dynamics": entry})
     assert normaliser_of(run, "dynamics") == entry and normaliser_of(run, "generator") is None

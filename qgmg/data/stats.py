@@ -287,17 +287,12 @@ def read_stats(run: Run) -> dict[str, Any] | None:
 def write_stats(run: Run, normaliser: dict[str, Any] | None = None) -> dict[str, Any]:
     """(Re)write ``stats.json`` unless it is already of what the run holds now; returns it.
 
-    ``normaliser``: {model: stats} that a trainer's normaliser reads (``qgmg.trainers``), each
-    carrying its own ``inputs``; given ones replace the file's, the file's others are kept while
-    the interactions they were computed on are still what the run holds."""
+    ``normaliser``: {model: entry} that a trainer's normaliser reads (``qgmg.trainers``), each
+    entry's ``inputs.data`` the {"kind:name": content digest} of what it was computed on; given
+    entries replace the file's, the file's others are kept while that data is what the run holds."""
     old = read_stats(run) or {}
     fresh = old.get("inputs") == inputs_digest(run)
-    interactions = run.content_digest("interactions", "arrays")
-    kept = {
-        k: v
-        for k, v in old.get("normaliser", {}).items()
-        if isinstance(v, dict) and v.get("inputs", {}).get("interactions") == interactions
-    }
+    kept = {k: v for k, v in old.get("normaliser", {}).items() if _still_of(run, v)}
     kept |= normaliser or {}
     if fresh and kept == old.get("normaliser", {}):
         return old
@@ -306,6 +301,21 @@ def write_stats(run: Run, normaliser: dict[str, Any] | None = None) -> dict[str,
         stats["normaliser"] = kept
     run.write_json(STATS_FILE, stats)
     return stats
+
+
+def _still_of(run: Run, entry: Any) -> bool:
+    """Whether a normaliser entry's data digests are those of what the run holds now."""
+    data = entry.get("inputs", {}).get("data") if isinstance(entry, dict) else None
+    if not isinstance(data, dict) or not data:
+        return False
+    for key, digest in data.items():
+        kind, _, name = str(key).partition(":")
+        names = {"table": run.schema.tables, "arrays": run.schema.groups}.get(kind, ())
+        if name not in names:
+            return False
+        if run.content_digest(name, kind) != digest:
+            return False
+    return True
 
 
 def normaliser_of(run: Run, model: str) -> dict[str, Any] | None:

@@ -13,5 +13,6 @@
 - ``interaction_data``: the interaction-shard layout the dynamics model trains on;
 - ``training``: the one trainer skeleton (checkpoints, resume, early stopping, loss picture);
   ``train_dynamics`` (``fit_dynamics``) and ``train_generator`` (``fit_generator``): each model's
-  side of it; ``checkpoint``: the one checkpoint layout and where a run keeps its models.
+  side of it; ``generator_split``: which labels the generator trains and validates on;
+  ``checkpoint``: the one checkpoint layout and where a run keeps its models.
 """
