@@ -58,6 +58,7 @@ def test_episodes_refuses_zero_rounds(capsys):
     assert "--rounds must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # times the GNN at every resolution: about a minute
 def test_gnn_prints_each_resolution(capsys):
     from benchmarks.gnn import main
 
