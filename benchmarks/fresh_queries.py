@@ -12,6 +12,13 @@ headline statistics (paired bootstrap intervals over trajectories). ``--stream t
 test stream (the run's own test queries, re-run): for the final figures only, once. The queries
 of the first trajectories (``--timed`` of them) are planned alone, for the paper's planning
 times; the rest in lockstep, for their costs. Nothing is written to the run.
+
+Each paired cost difference the JSON reports (``cost_gap``, ``generator_minus_contact``, the
+hybrid's and the hard queries' the same, ``minimal_minus_full``) comes with ``<name>_sd``, the SD
+over queries of the per-query difference, and ``<name>_resolvable``, the half-width of its
+bootstrap 95% interval (over trajectories): the smallest mean difference these queries tell from
+zero. ``--stream test --first 50 --trajectories 200`` draws 400 test queries (at two a
+trajectory) beyond the 100 of a ``local`` run's own evaluation.
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ import sys
 import time
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from benchmarks import require_at_least_one
 from benchmarks.workers import run_on_workers
@@ -35,6 +44,7 @@ from qgmg.evaluate import (
     nothing_costs,
     paired,
 )
+from qgmg.evaluate.compare import hard_queries
 from qgmg.queries import stream_size
 from qgmg.store import Run
 
@@ -117,17 +127,62 @@ def stream_items(
     ]
 
 
+def paired_spread(
+    cost: dict[str, dict[str, float]], a: str, b: str, among: Sequence[str] | None = None
+) -> tuple[float | None, int]:
+    """(SD over queries of cost(a) - cost(b), queries) over the queries both have (of
+    ``among``); None with fewer than two."""
+    qs = set(cost.get(a, {})) & set(cost.get(b, {}))
+    if among is not None:
+        qs &= set(among)
+    d = np.array([cost[a][q] - cost[b][q] for q in sorted(qs)])
+    return (float(d.std(ddof=1)) if len(d) > 1 else None), len(d)
+
+
+def half_width(ci: Sequence[float] | None) -> float | None:
+    """Half the width of an interval (lo, hi): the resolvable difference; None without one."""
+    if ci is None or any(not np.isfinite(v) for v in ci):
+        return None
+    return float(ci[1] - ci[0]) / 2
+
+
+def add_resolution(
+    figures: dict[str, Any], cost: dict, hard: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """``figures`` (``headline``'s) with ``<key>_sd`` and ``<key>_resolvable`` beside each
+    paired cost difference ``<key>`` it reports (``hard``: the hard queries, for its gaps)."""
+
+    def put(part: dict, key: str, a: str, b: str, among=None) -> None:
+        if f"{key}_ci" in part:
+            part[f"{key}_sd"] = paired_spread(cost, a, b, among)[0]
+            part[f"{key}_resolvable"] = half_width(part[f"{key}_ci"])
+
+    for part, m in ((figures, "generator"), (figures.get("hybrid", {}), "generator+contact")):
+        put(part, "cost_gap", m, "full")
+        put(part, "generator_minus_contact", m, "contact")
+    for m, gap in figures.get("hard", {}).items():
+        if isinstance(gap, dict):
+            put(gap, "cost_gap", m, "full", hard)
+    if "minimal_minus_full_ci" in figures:
+        figures["minimal_minus_full_sd"] = paired_spread(cost, "minimal", "full")[0]
+        figures["minimal_minus_full_resolvable"] = half_width(figures["minimal_minus_full_ci"])
+    return figures
+
+
 def summarise(rows: list[dict], cfg: config.Config) -> dict[str, Any]:
     """The queries counted, each method's mean cost and planning time, and the report's
-    headline figures (``qgmg.evaluate.headline``) over ``fresh_query_rows`` rows."""
+    headline figures (``qgmg.evaluate.headline``) over ``fresh_query_rows`` rows, each paired
+    difference with its SD and resolvable difference (``add_resolution``)."""
     cost, time_ = paired(rows, "final_cost"), paired(rows, "planning_s")
+    nothing = nothing_costs(rows)
+    _threshold, hard = hard_queries(nothing, cfg.eval.hard_quantile)
     return {
         "n_queries": len({r["query_id"] for r in rows}),
         "methods": {
             r["method"]: {"cost_mean": r["cost_mean"], "planning_s_mean": r["planning_s_mean"]}
             for r in method_table(cost, time_)
         },
-        **headline(cost, time_, cfg, nothing_costs(rows)),
+        **add_resolution(headline(cost, time_, cfg, nothing), cost, hard),
     }
 
 
@@ -220,6 +275,8 @@ def main(argv: list[str] | None = None) -> dict:
                 if key in part:
                     ci = part.get(f"{key}_ci")
                     interval = f" (95% CI {ci[0]:.4g}, {ci[1]:.4g})" if ci else ""
+                    if part.get(f"{key}_resolvable") is not None:
+                        interval += f" resolves {part[f'{key}_resolvable']:.4g}"
                     print(f"  {name} {key} {part[key]:.4g}{interval}")
         if "minimal_over_full_cost" in out:
             print(f"  minimal_over_full_cost {out['minimal_over_full_cost']:.4g}")

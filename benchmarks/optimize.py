@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from qgmg import config
+from qgmg.optimize.stage2 import episodes_per_round
 
 
 def _untrained_gnn(cfg: config.Config, tree, resolution, device: str, bf16: bool | None = None):
@@ -43,12 +44,22 @@ def stage2_labels(worlds, dynamics, queries: list, priors: list, cfg: config.Con
     """Stage 2's labels of ``queries`` as a worker gives them (``label_queries`` with
     ``cfg.seed`` as the run seed, episodes in ``run_lockstep`` on ``worlds(batch)``)."""
     from qgmg.optimize.stage2 import label_queries
+    from qgmg.queries import removal_order
     from qgmg.workers import run_lockstep
 
     def run(specs: list) -> list:
         return run_lockstep(worlds, dynamics, specs, cfg.plan, cfg.ray.lockstep_episodes)
 
-    return label_queries(run, queries, priors, cfg.stage2, cfg.seed)
+    orders = [removal_order(worlds.tree, cfg, q) for q in queries]
+    return label_queries(
+        run,
+        queries,
+        priors,
+        cfg.stage2,
+        cfg.seed,
+        orders=orders,
+        round_episodes=cfg.ray.lockstep_episodes,
+    )
 
 
 class Worlds:
@@ -131,7 +142,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     # their kernels compiled up front (by a first step), so that no compile is timed and the run
     # does not depend on the source files staying put.
     worlds = Worlds(tree, cfg.sim)
-    group = min(args.stage2_queries * cfg.stage2.repeats, max(cfg.ray.lockstep_episodes, 1))
+    per_round = episodes_per_round(cfg.stage2)
+    group = min(args.stage2_queries * per_round, max(cfg.ray.lockstep_episodes, 1))
     for b in sorted({1 << i for i in range((group - 1).bit_length() + 1)} | {1}):
         worlds(b).step(np.zeros((b, 3), np.float32))
     world = worlds(1)
@@ -181,12 +193,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     t0 = time.perf_counter()
     labels = stage2_labels(worlds, dyn, todo, priors, cfg)
     wall = time.perf_counter() - t0
-    episodes = sum(lab.result.n_mpc for lab in labels) * cfg.stage2.repeats
+    episodes = sum(lab.result.n_mpc for lab in labels)
     fig2 = {
         "bench": "stage2",
         "preset": cfg.preset,
         "device": args.device,
         "prior": args.prior,
+        "rule": cfg.stage2.rule,
         "repeats": cfg.stage2.repeats,
         "s_per_query": wall / len(todo),
         "mpc_episodes_per_query": episodes / len(todo),

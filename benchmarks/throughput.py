@@ -6,11 +6,16 @@ On the first ``--queries`` training queries of a finished run (its dynamics mode
 setting labels every query: stage 1 (CMA-ES) then stage 2 (Algorithm 1, its episodes in
 lockstep), with nothing stored. ``old`` is the run's config with ``--old`` overrides (default:
 the local preset's planner before the iCEM-style sampler), ``new`` the run's config with
-``--new`` overrides (default: none). Items of the two alternate on ``--workers`` one-thread
-processes, so a machine that slows mid-run slows both alike. Core-hours are the processes' CPU
-time. Each label set is then audited as ``benchmarks.labels`` does: omega* against full
-resolution 1^K, each with ``--seeds`` fresh MPPI seeds under the planner that made the label;
-the regret is cost(omega*) - cost(1^K), with its 95% interval over trajectories. The last line:
+``--new`` overrides (default: none). The paper's one-episode stage-2 rule against the evidence
+rule, same planner: ``--old stage2.rule=paper`` on a run whose config has
+``stage2.rule=evidence`` (or ``--old stage2.rule=paper --new stage2.rule=evidence`` on any
+run); ``--old`` replaces the default planner overrides, it does not add to them. Items of the
+two alternate on ``--workers`` one-thread processes, so a machine that slows mid-run slows both
+alike. Core-hours are the processes' CPU time. Each label set is then audited as
+``benchmarks.labels`` does: omega* against full resolution 1^K, each with ``--seeds`` fresh
+MPPI seeds under the planner that made the label; the regret is cost(omega*) - cost(1^K), with
+its 95% interval over trajectories, and ``label_minus_contact_mm`` is cost(omega*) -
+cost(contact) on the same seeds. The last line:
 
     {"bench": "throughput", "old_labels_per_core_hour": .., "new_labels_per_core_hour": ..,
      "ratio": .., "new_regret": .., "new_regret_ci_high": .., "new_moved_over_unmoved": ..}
@@ -29,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import require_at_least_one
-from benchmarks.labels import class_ratio, label_regret
+from benchmarks.labels import class_ratio, label_regret, mean_costs, paired_figures
 from qgmg import config
 
 # The local preset's planner before the iCEM-style sampler: white noise, 32 samples, 4 + 2.
@@ -71,7 +76,8 @@ def _label(job: tuple[str, list[str]]) -> dict:
         "query_ids": ids,
         "feasible": [bool(lab.feasible) for lab in labels],
         "omega_star": [lab.result.omega_star.tolist() for lab in labels],
-        "n_mpc": sum(lab.result.n_mpc for lab in labels) * w.cfg.stage2.repeats,
+        # n_mpc counts the episodes run under either rule (R per candidate under the paper's).
+        "n_mpc": sum(lab.result.n_mpc for lab in labels),
         "stage1_cpu_s": c1 - c0,
         "stage2_cpu_s": time.process_time() - c1,
     }
@@ -106,7 +112,9 @@ def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: config.
     }
     cpu1 = sum(r["stage1_cpu_s"] for r in mine)
     cpu2 = sum(r["stage2_cpu_s"] for r in mine)
-    qs, regret = label_regret([r for r in audited if r["setting"] == name])
+    rows = [r for r in audited if r["setting"] == name]
+    qs, regret = label_regret(rows)
+    vs_contact = paired_figures(mean_costs(rows), "star", "contact", cfg, seed_offset=3)
     ci = bootstrap_ci(regret, np.mean, cfg.eval.bootstrap, cfg.seed, groups=trajectories(qs))
     hours = (cpu1 + cpu2) / 3600
     return {
@@ -123,12 +131,23 @@ def summarise(name: str, labelled: list[dict], audited: list[dict], cfg: config.
         else None,
         "regret_mm": round(1000 * float(regret.mean()), 2) if len(regret) else None,
         "regret_ci_mm": [round(1000 * v, 2) for v in ci],
+        "label_minus_contact_mm": round(1000 * vs_contact["mean"], 2)
+        if vs_contact["mean"] is not None
+        else None,
+        "label_minus_contact_ci_mm": [round(1000 * v, 2) for v in vs_contact["ci"]]
+        if vs_contact["ci"]
+        else None,
         "moved_over_unmoved": round(
             class_ratio(list(feasible.values()), [classes[q] for q in feasible]), 2
         )
         if feasible
         else None,
     }
+
+
+def _m(mm: float | None) -> float | None:
+    """Millimetres as metres (None stays None)."""
+    return mm / 1000 if mm is not None else None
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -170,7 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
         for i, res in enumerate(ex.map(_label, jobs)):
             labelled.append(res)
             print(f"[throughput] labelled {i + 1}/{len(jobs)} items", file=sys.stderr)
-        per = max(1, old.ray.lockstep_episodes // (2 * args.seeds))  # queries per item
+        per = max(1, old.ray.lockstep_episodes // (3 * args.seeds))  # queries per item
         audits = {}
         for name in ("old", "new"):
             stars = {
@@ -185,7 +204,12 @@ def main(argv: list[str] | None = None) -> dict:
             audits[name] = [
                 (
                     name,
-                    {"query_ids": c, "seeds": args.seeds, "omega_star": {q: stars[q] for q in c}},
+                    {
+                        "query_ids": c,
+                        "seeds": args.seeds,
+                        "omega_star": {q: stars[q] for q in c},
+                        "contact": True,
+                    },
                 )
                 for c in parts
             ]
@@ -214,6 +238,8 @@ def main(argv: list[str] | None = None) -> dict:
         "eps_tol": new.stage2.eps_tol,
         "old_regret": o["regret_mm"] / 1000 if o["regret_mm"] is not None else None,
         "old_moved_over_unmoved": o["moved_over_unmoved"],
+        "new_label_minus_contact": _m(n["label_minus_contact_mm"]),
+        "old_label_minus_contact": _m(o["label_minus_contact_mm"]),
         "new_overrides": args.new,
         "old_overrides": list(args.old or BEFORE),
     }

@@ -24,6 +24,24 @@ class BenchWorker(Worker):
 
         return fresh_query_rows(self, payload)
 
+    def label_bench(self, payload: dict) -> Any:
+        """``benchmarks.labels``' units on one pool: ``audit`` or ``relabel`` (``unit``)."""
+        if payload["unit"] == "relabel":
+            return self.relabel(payload)
+        return self.audit(payload)
+
+    def relabel(self, payload: dict) -> dict:
+        """``benchmarks.labels.relabel``: stage 2 again from stored priors, other seeds."""
+        from benchmarks.labels import relabel
+
+        return relabel(self, payload)
+
+    def headroom(self, payload: dict) -> list[dict]:
+        """``benchmarks.headroom.headroom_rows`` on this worker."""
+        from benchmarks.headroom import headroom_rows
+
+        return headroom_rows(self, payload)
+
 
 def run_on_workers(
     cfg: config.Config, run_uri: str, method: str, items: list[tuple[str, Any]], workers: int

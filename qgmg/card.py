@@ -29,6 +29,7 @@ SEED_RULES: tuple[tuple[str, str], ...] = (
     ("interaction shard", '"interactions", shard id'),
     ("stage 1 (CMA-ES) of a query", '"stage1", query id'),
     ("stage 2 MPPI noise, seed r of a query", '"stage2-mpc", query id[, r]'),
+    ("stage 2 candidate draws (paper rule) of a query", '"stage2", query id'),
     ("evaluation MPPI noise of a query", '"eval-mpc", query id'),
     ("evaluation generator sample of a query", '"eval-generator", query id'),
 )

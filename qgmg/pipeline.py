@@ -26,6 +26,7 @@ from qgmg import config, orchestrate, resume
 from qgmg.card import CARD_FILE, write_card
 from qgmg.errors import QgmgError
 from qgmg.evaluate import eval_episodes, eval_plan, write_report
+from qgmg.optimize.stage2 import item_size
 from qgmg.queries import STORED_STREAMS, query_ids, stream_size
 from qgmg.records import labels_view
 from qgmg.store import Run
@@ -293,15 +294,15 @@ def pool_size(ctx: Context, n_items: int) -> int:
 
 
 def run_stage2(ctx: Context) -> dict:
-    """Stage 2 (Algorithm 1) for every query that has a stage-1 prior, in groups of queries a
-    worker runs side by side (``ray.lockstep_episodes`` episodes: R seeds per query)."""
+    """Stage 2 for every query that has a stage-1 prior, in groups of queries a worker runs
+    side by side (``ray.lockstep_episodes`` episodes in a query's first round)."""
     t = ctx.run.read_table("stage1", columns=["query_id", "omega_prior"])
     prior = dict(
         zip(t.column("query_id").to_pylist(), t.column("omega_prior").to_pylist(), strict=True)
     )
     done = ctx.run.committed("stage2")
     todo = sorted(q for q in prior if q not in done)
-    per = max(1, ctx.cfg.ray.lockstep_episodes // ctx.cfg.stage2.repeats)
+    per = item_size(ctx.cfg.stage2, ctx.cfg.ray.lockstep_episodes, ctx.cfg.ray.stage2_item_batches)
     items = [
         (g[0], {"queries": [{"query_id": q, "omega_prior": prior[q]} for q in g]})
         for g in orchestrate.lockstep_groups(todo, per, pool_size(ctx, len(todo)))

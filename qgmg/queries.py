@@ -159,6 +159,19 @@ def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarra
     return omega
 
 
+def removal_order(tree: Tree, cfg: Config, query: Query) -> np.ndarray:
+    """The K segments least important first: the evidence rule of stage 2 tries removing them
+    in this order. A segment's importance is the largest displacement of its particles from s1
+    to sG (what the plan must reproduce); the contact segment (``contact_omega``) comes last,
+    since the capsule acts on it first whatever the goal."""
+    s1, sg = np.asarray(query.s1.pos[0], np.float64), np.asarray(query.sg.pos[0], np.float64)
+    moved = np.linalg.norm(sg - s1, axis=1)
+    importance = np.zeros(tree.n_segments)
+    np.maximum.at(importance, np.asarray(tree.segment), moved)
+    importance[np.argmax(contact_omega(tree, cfg, s1, query.s1.ee_pos[0]))] = np.inf
+    return np.argsort(importance, kind="stable").astype(np.int64)
+
+
 def plan_trajectory(
     tree: Tree, cfg: Config, seed: int, trajectory_id: int, stream: str = "train"
 ) -> TrajectoryPlan | None:

@@ -7,6 +7,7 @@ so workers and trainers never assemble column names by hand.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -140,9 +141,8 @@ def stage1_row(query_id: str, res: Stage1Result) -> dict[str, Any]:
     }
 
 
-def stage2_row(query_id: str, label: Stage2Label, seeds: int) -> dict[str, Any]:
-    """One ``stage2`` row (the full Algorithm 1 history included) from ``seeds`` episodes per
-    candidate."""
+def stage2_row(query_id: str, label: Stage2Label) -> dict[str, Any]:
+    """One ``stage2`` row (the whole history of decisions included)."""
     res = label.result
     return {
         "query_id": query_id,
@@ -153,20 +153,39 @@ def stage2_row(query_id: str, label: Stage2Label, seeds: int) -> dict[str, Any]:
                 "omega": [int(v) for v in s.omega],
                 "cost": float(s.cost),
                 "accepted": bool(s.accepted),
+                "episodes": int(s.episodes),
+                "upper": float(s.upper) if math.isfinite(s.upper) else None,
             }
             for s in res.history
         ],
         "feasible": bool(label.feasible),
         "reason": label.reason,
-        "seeds": int(seeds),
+        "seeds": int(res.n_seeds),
         "prior_cost": float(label.prior_cost),
         "nothing_cost": float(label.nothing_cost),
         "stop_reason": res.stop_reason,
-        "n_mpc": int(res.n_mpc * seeds),
+        "n_mpc": int(res.n_mpc),
         "wall_s": float(res.wall_s),
         "traj_shard": None,
         "traj_index": None,
     }
+
+
+def stage2_episode_rows(query_id: str, label: Stage2Label) -> list[dict[str, Any]]:
+    """The ``stage2_episodes`` rows of one query: every episode its stage 2 ran, in order."""
+    return [
+        {
+            "query_id": query_id,
+            "episode": i,
+            "omega": [int(v) for v in e.omega],
+            "seed": int(label.seeds[e.seed_index]),
+            "seed_index": int(e.seed_index),
+            "cost": float(e.cost),
+            "planning_s": float(e.planning_s),
+            "reference": bool(e.reference),
+        }
+        for i, e in enumerate(label.episodes)
+    ]
 
 
 def episode_arrays(episodes: list[EpisodeResult]) -> dict[str, np.ndarray]:

@@ -45,7 +45,7 @@ OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
     "train_dynamics": {"files": ("models/dynamics",)},
     "queries": {"shards": ("queries",)},
     "stage1": {"shards": ("stage1",)},
-    "stage2": {"shards": ("stage2",)},
+    "stage2": {"shards": ("stage2", "stage2_episodes")},
     "train_generator": {"files": ("models/generator",)},
     "evaluate": {"shards": ("eval", "trajectories")},
     "report": {"files": ("eval/report.md", "eval/plots")},

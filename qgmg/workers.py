@@ -201,22 +201,36 @@ class Worker:
         priors = [np.asarray(it["omega_prior"], np.int8) for it in items]
         t0 = time.perf_counter()
         labels = self.label(queries, priors)
-        cfg = self.cfg.stage2
         for q, label in zip(ids, labels, strict=True):
-            self.run.write_rows("stage2", q, [records.stage2_row(q, label, cfg.repeats)])
+            # Its episodes first, its label last: once the label is committed the query counts
+            # as done, so a crash in between reruns it whole (and replaces the episodes).
+            self.run.write_rows("stage2_episodes", q, records.stage2_episode_rows(q, label))
+            self.run.write_rows("stage2", q, [records.stage2_row(q, label)])
         return {
             "queries": ids,
             "feasible": sum(lab.feasible for lab in labels),
-            "n_mpc": sum(lab.result.n_mpc for lab in labels) * cfg.repeats,
+            "n_mpc": sum(lab.result.n_mpc for lab in labels),
             "work_s": time.perf_counter() - t0,
         }
 
-    def label(self, queries: list, priors: list[np.ndarray]) -> list:
+    def label(self, queries: list, priors: list[np.ndarray], run_seed: int | None = None) -> list:
         """Stage 2's labels (``label_queries``) of ``queries`` (``Query``) from their stage-1
-        ``priors``, every episode in this worker's lockstep; nothing stored."""
+        ``priors``, every episode in this worker's lockstep, the evidence rule's removal order
+        from ``removal_order``; ``run_seed`` (default the run's) seeds it. Nothing stored."""
         from qgmg.optimize.stage2 import label_queries
+        from qgmg.queries import removal_order
 
-        return label_queries(self.lockstep, queries, priors, self.cfg.stage2, self.run.seed)
+        orders = [removal_order(self.tree, self.cfg, q) for q in queries]
+        return label_queries(
+            self.lockstep,
+            queries,
+            priors,
+            self.cfg.stage2,
+            self.run.seed if run_seed is None else run_seed,
+            orders=orders,
+            # A round as full as one lockstep batch: the searches end at different rounds.
+            round_episodes=self.cfg.ray.lockstep_episodes,
+        )
 
     def episode_spec(
         self, query: Any, method: str, omega: Any = None, generator_ckpt: str | None = None

@@ -113,7 +113,9 @@ def stage2_row(k: int, **kw) -> dict:
         "query_id": "q0",
         "omega_star": [1] * k,
         "c_star": 0.1,
-        "history": [{"omega": [1] * k, "cost": 0.1, "accepted": True}],
+        "history": [
+            {"omega": [1] * k, "cost": 0.1, "accepted": True, "episodes": 2, "upper": None}
+        ],
         "feasible": True,
         "reason": None,
         "seeds": 1,

@@ -72,7 +72,7 @@ def test_the_card_says_what_the_run_holds_and_where_it_came_from(run):
     assert "| `queries` | 1 | 5 |" in card and "| `stage2` | 4 | 4 |" in card
     assert "stage2 stop reasons: grace 2, exhausted 1, infeasible 1" in card
     assert "| queries | yes | 2/2 | 0 | 12.5 | 2 | 2027-01-15T08:00:00+00:00 |" in card
-    assert f"config digest {facts['config_digest']}" in card and "schema version 3" in card
+    assert f"config digest {facts['config_digest']}" in card and "schema version 4" in card
     assert "| `final_cost` | float64 | m |" in card and "| `plans` | float32 |" in card
     assert "\n".join(load_snippet(run.uri)) in card
 

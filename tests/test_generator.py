@@ -252,7 +252,9 @@ def test_generator_learns_which_segments_move(tree, trained):
     assert mode_exact <= exact - 0.5, f"mode baseline {mode_exact:.3f} vs generator {exact:.3f}"
     h = result.history
     assert h[result.best_epoch - 1]["val_loss"] < 0.5 * h[0]["val_loss"]
-    assert result.metrics == {"n_val": 20, "n_train": 180}
+    assert {k: result.metrics[k] for k in ("n_val", "n_train")} == {"n_val": 20, "n_train": 180}
+    assert result.metrics["val_fit"]["n_queries"] == 20
+    assert 0.0 <= h[-1]["val_agreement"] <= 1.0  # the fit is logged every epoch
     assert (out / "best.pt").exists() and (out / "last.pt").exists()
     assert result.loss_png == out / "loss.png" and result.loss_png.stat().st_size > 1000
 
@@ -304,7 +306,7 @@ def test_checkpoint_round_trip(tree, trained):
     b, _ = result.model.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
     assert np.array_equal(a, b)
     blob = torch.load(out / "best.pt", weights_only=True)
-    assert blob["format_version"] == 4 and blob["data_schema_version"] == 1
+    assert blob["format_version"] == 5 and blob["data_schema_version"] == 1
     assert blob["meta"]["epoch"] == result.best_epoch and "resume" not in blob
     assert config.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
@@ -351,7 +353,7 @@ def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained
     blob = torch.load(out / "last.pt", weights_only=True)
     blob["format_version"] = 3
     torch.save(blob, old / "last.pt")
-    with pytest.raises(ValueError, match="format_version 3; this code writes 4"):
+    with pytest.raises(ValueError, match="format_version 3; this code writes 5"):
         fit_generator(data, tree, cfg, old, progress=False)
 
 
@@ -483,3 +485,100 @@ def test_cuda_sampling_matches_cpu(trained):
     a, _ = cpu.sample(data.s1[0], data.sg[0], 32, seed=1, **_ee(data, 0))
     b, _ = gpu.sample(data.s1[0], data.sg[0], 32, seed=1, **_ee(data, 0))
     assert (a == b).mean() > 0.95  # float differences may flip a sample sitting on 0
+
+
+# ---- readouts, fit figures, model selection by fit ---------------------------------------
+
+
+@pytest.mark.parametrize("readout", ["mean", "max", "attention"])
+def test_each_readout_gives_one_output_per_segment_and_keeps_queries_apart(tree, layout, readout):
+    cfg = config.preset("tiny", {"generator.readout": readout})
+    pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
+    gen = ModelGenerator.create(layout, QueryScales.fit(layout, pos), cfg, seed=0)
+    x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([1, 7, 20])
+    with torch.no_grad():
+        together = gen.net(x, t, gen.batches.build(pos))
+        alone = gen.net(x[1:2], t[1:2], gen.batches.build(pos[1:2]))
+    assert together.shape == (3, 8) and torch.isfinite(together).all()
+    torch.testing.assert_close(together[1:2], alone, atol=1e-5, rtol=1e-5)
+
+
+def test_max_and_attention_readouts_follow_one_vertex_that_the_mean_dilutes(tree, layout):
+    from qgmg.models.generator import segment_pool
+
+    pos = layout.query_positions(*_queries(tree, 1, 5, [[1]]))
+    batch = BatchBuilder(layout, QueryScales.fit(layout, pos)).build(pos)
+    n, k = batch.node_slot.shape[0], layout.n_segments
+    out = torch.zeros(n, 2)
+    one = int(np.flatnonzero(layout.segment == 3)[0])  # a vertex of segment 3 in z_1
+    bumped = out.clone()
+    bumped[one, 0] = 1.0  # that vertex's value rises by 1
+    bumped[one, 1] = 10.0  # and, for attention, it is the vertex to look at
+    count = float(batch.slot_count[3])
+    for readout, want in (("mean", 1.0 / count), ("max", 1.0), ("attention", 1.0)):
+        before = segment_pool(out, batch, readout, k)
+        after = segment_pool(bumped, batch, readout, k)
+        assert after.shape == (1, k)
+        assert float(after[0, 3] - before[0, 3]) == pytest.approx(want, rel=1e-3), readout
+        others = [s for s in range(k) if s != 3]
+        torch.testing.assert_close(after[0, others], before[0, others])
+    assert count > 1  # the mean moved by only 1/count
+
+
+def test_fit_figures_on_hand_made_omegas():
+    from qgmg.models.fit import fit_figures
+
+    labels = np.array([[1, 0, 0], [1, 1, 0], [0, 0, 1], [0, 1, 0]], np.int8)
+    contact = np.array([[1, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 1]], np.int8)
+    sampled = np.array([[1, 0, 0], [0, 0, 0], [0, 0, 1], [0, 0, 1]], np.int8)
+    f = fit_figures(sampled, labels, contact)
+    assert f["agreement"] == pytest.approx(8 / 12)
+    assert f["contact_rule_agreement"] == pytest.approx(7 / 12)
+    assert f["keep_contact"] == pytest.approx(2 / 4)  # queries 0 and 3 keep their contact
+    assert f["labels_keep_contact"] == pytest.approx(2 / 4)  # queries 0 and 1
+    assert f["segment_freq"] == [0.25, 0.0, 0.5]
+    assert f["labels_segment_freq"] == [0.5, 0.5, 0.25]
+    assert f["n_queries"] == 4
+    assert fit_figures(labels, labels, contact)["agreement"] == 1.0
+    with pytest.raises(ValueError, match="share one"):
+        fit_figures(sampled[:2], labels, contact)
+    with pytest.raises(ValueError, match="0/1"):
+        fit_figures(sampled * 2, labels, contact)
+
+
+def test_a_version_4_checkpoint_loads_with_the_mean_readout(trained, tmp_path):
+    # Version 4 had no readout key; a local checkpoint's config names the local preset, whose
+    # readout is no longer the mean, so the upgrade must write the mean out.
+    cfg, data, out, result = trained
+    blob = torch.load(out / "best.pt", weights_only=True)
+    old_cfg = json.loads(blob["config"])
+    old_cfg["preset"] = "local"
+    for key in ("readout", "select", "fit_steps"):
+        old_cfg["generator"].pop(key, None)
+    torch.save({**blob, "format_version": 4, "config": json.dumps(old_cfg)}, tmp_path / "v4.pt")
+    old = ModelGenerator.load(tmp_path / "v4.pt")
+    assert old.cfg.generator.readout == "mean" and old.net.readout == "mean"
+    assert old.cfg.generator.select == "loss"
+
+
+def test_selection_by_fit_keeps_the_epoch_of_best_validation_agreement(tree, tmp_path):
+    cfg = config.preset(
+        "tiny",
+        {**_LEARN, "generator.max_epochs": 6, "generator.select": "fit", "generator.fit_steps": 3},
+    )
+    data = _multiclass(tree, 60, seed=5)
+    result = fit_generator(data, tree, cfg, tmp_path, progress=False)
+    h = result.history
+    assert all(0.0 <= e["val_agreement"] <= 1.0 for e in h)
+    assert {"val_contact_rule_agreement", "val_keep_contact", "val_labels_keep_contact"} <= set(
+        h[0]
+    )
+    best = max(e["val_agreement"] for e in h)
+    first_best = next(e["epoch"] for e in h if e["val_agreement"] == best)
+    chosen = h[result.best_epoch - 1]
+    # The kept epoch is one of best agreement (ties go to the lower loss), and its score is
+    # 1 - agreement plus the small loss tie-break.
+    assert chosen["val_agreement"] == best and result.best_epoch >= 1
+    assert result.best_val == pytest.approx(1 - best + 1e-3 * chosen["val_loss"])
+    assert first_best <= result.best_epoch

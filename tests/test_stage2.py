@@ -87,6 +87,8 @@ def check_invariants(res: Stage2Result, prior: np.ndarray, cfg: config.Stage2Con
         "exhausted": grace and streak_reused,
         "max_iterations": bool(star.any()) and not grace and len(res.history) >= cfg.max_iterations,
         "infeasible": False,
+        "decided": False,  # the evidence rule's stops, never Algorithm 1's
+        "budget": False,
     }
     assert set(reason) == set(STOP_REASONS)
     assert [r for r, holds in reason.items() if holds] == [res.stop_reason]
@@ -292,7 +294,10 @@ def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
     from qgmg.sim.world import World
     from qgmg.workers import run_lockstep
 
-    cfg = config.override(config.preset("tiny"), ["stage2.repeats=2", "stage2.max_iterations=2"])
+    cfg = config.override(
+        config.preset("tiny"),
+        ["stage2.rule=paper", "stage2.repeats=2", "stage2.max_iterations=2"],
+    )
     tree = make_tree(cfg.tree)
     worlds: dict[int, World] = {}
 
@@ -317,9 +322,14 @@ def test_stage2_with_the_real_episode_on_the_tiny_preset(taichi):
     (label,) = label_queries(run, [query], [prior], s2, run_seed=5)
     res = label.result
     assert not s2.require_progress and label.feasible  # the tiny preset labels every query
-    check_invariants(res, prior, s2)
-    assert res.n_mpc <= s2.max_iterations and np.isfinite(res.c_star)
-    assert asked == [s2.repeats] * res.n_mpc  # each round: the one candidate's R episodes
+    # PaperSearch counts every candidate's R episodes; Algorithm 1's own invariants hold for
+    # its distinct candidates.
+    check_invariants(dataclasses.replace(res, n_mpc=res.n_mpc // s2.repeats), prior, s2)
+    assert res.n_mpc <= s2.max_iterations * s2.repeats and np.isfinite(res.c_star)
+    assert asked == [s2.repeats] * (res.n_mpc // s2.repeats)  # a round: one candidate's R
+    assert len(label.episodes) == res.n_mpc and label.seeds == tuple(
+        mpc_seeds(5, query.query_id, 2)
+    )
     # A candidate's cost is the mean over R episodes on the query's common MPPI seeds, the
     # do-nothing cost theirs; run again, they give the same figures.
     seeds = mpc_seeds(5, query.query_id, s2.repeats)
@@ -349,9 +359,9 @@ def test_queries_side_by_side_label_as_each_query_alone():
     alone = [stage2(NoisyCost(seed=i), p, cfg2(), seed=100 + i) for i, p in enumerate(priors)]
     rounds = []
 
-    def run_candidates(asks):
+    def run_candidates(asks):  # (query, omega, seed index): R = 1, one episode per candidate
         rounds.append(len(asks))
-        return [(costs[i](om), 1.0) for i, om in asks]  # doing nothing costs 1 m: all feasible
+        return [(costs[i](om), 1.0) for i, om, _r in asks]  # doing nothing costs 1 m: feasible
 
     labels = stage2_queries(run_candidates, priors, cfg2(), [100 + i for i in range(6)])
     assert max(rounds) == 6 and sum(rounds) == sum(r.n_mpc for r in alone)
@@ -372,7 +382,7 @@ def test_a_query_no_plan_beats_doing_nothing_on_is_infeasible_not_labelled():
     nothing = [0.30, 0.30]
 
     def run_candidates(asks):
-        return [(needed_cost(om) + (0.0 if i == 0 else 0.241), nothing[i]) for i, om in asks]
+        return [(needed_cost(om) + (0.0 if i == 0 else 0.241), nothing[i]) for i, om, _r in asks]
 
     ok, bad = stage2_queries(run_candidates, [prior, prior], cfg, [0, 1])
     assert ok.feasible and all(ok.result.omega_star[k] == 1 for k in NEEDED)

@@ -40,10 +40,23 @@ def labels() -> dict[str, Stage2Label]:
     }
     # Doing nothing (0.05 m) beats MPC at the prior: stopped after the prior, no label.
     (out["infeasible"],) = stage2_queries(
-        lambda asks: [(needed_cost(om), 0.05) for _, om in asks],
+        lambda asks: [(needed_cost(om), 0.05) for _, om, _r in asks],
         [ones],
         cfg2(require_progress=True),
         [0],
+    )
+    # The evidence rule's own stops: every segment decided, and the episode budget spent.
+    evidence = cfg2(rule="evidence", r0=2, r_max=4, max_episodes=64)
+    order = np.arange(K)
+    (out["decided"], out["budget"]) = stage2_queries(
+        lambda asks: [(needed_cost(om), 0.3) for _, om, _r in asks],
+        [FEW, ones],
+        dataclasses.replace(evidence, max_episodes=10),
+        [0, 1],
+        [order, order],
+    )
+    (out["decided"],) = stage2_queries(
+        lambda asks: [(needed_cost(om), 0.3) for _, om, _r in asks], [FEW], evidence, [0], [order]
     )
     for reason, label in out.items():
         assert label.result.stop_reason == reason
@@ -64,16 +77,14 @@ def test_the_schema_allows_exactly_the_stop_reasons():
 
 
 def test_a_stage2_row_round_trips_its_stop_reason(run):
-    rows = {
-        r: stage2_row(f"train-{i}-5", lab, seeds=2) for i, (r, lab) in enumerate(labels().items())
-    }
+    rows = {r: stage2_row(f"train-{i}-5", lab) for i, (r, lab) in enumerate(labels().items())}
     for i, (reason, row) in enumerate(rows.items()):
         assert row["stop_reason"] == reason
         run.write_rows("stage2", f"s{i}", [row])
     back = run.read_table("stage2").to_pylist()
     assert [r["stop_reason"] for r in back] == list(rows)
     assert back == list(rows.values())
-    assert [r["feasible"] for r in back] == [True] * 4 + [False]
+    assert [r["feasible"] for r in back] == [True] * 4 + [False] + [True] * 2
     assert Run.open(run.uri).read_table("stage2", filters="stop_reason = 'exhausted'").num_rows == 1
 
 
@@ -86,7 +97,7 @@ def test_qgmg_info_counts_the_stop_reasons(run, monkeypatch, capsys):
     labs = labels()
     order = ["grace", "grace", "max_iterations", "infeasible", "grace", "exhausted", "infeasible"]
     for i, reason in enumerate(order):
-        run.write_rows("stage2", f"s{i}", [stage2_row(f"train-{i}-5", labs[reason], seeds=1)])
+        run.write_rows("stage2", f"s{i}", [stage2_row(f"train-{i}-5", labs[reason])])
     assert qgmg.cli.main(["info", run.uri, "--verify"]) == 0
     out = capsys.readouterr().out
     assert "stage2 stop reasons: grace 3, exhausted 1, max_iterations 1, infeasible 2\n" in out

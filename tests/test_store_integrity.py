@@ -40,7 +40,7 @@ def test_parquet_file_of_another_version_is_refused(run):
     pq.write_table(table, path)
     rewrite_record(run, "table", "eval", "e0", path)
     with pytest.raises(
-        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '2', the run's is 3"
+        StoreError, match=r"e0\.[0-9a-f]{16}\.parquet: schema_version '2', the run's is 4"
     ):
         run.read_table("eval")
 

@@ -35,12 +35,19 @@ def cli(monkeypatch):
 
 
 def test_schema_declares_every_table_and_group_with_version():
-    assert SCHEMA.version == SCHEMA_VERSION == 3
-    assert list(SCHEMA.tables) == ["queries", "stage1", "stage2", "eval", "interactions"]
+    assert SCHEMA.version == SCHEMA_VERSION == 4
+    assert list(SCHEMA.tables) == [
+        "queries",
+        "stage1",
+        "stage2",
+        "stage2_episodes",
+        "eval",
+        "interactions",
+    ]
     assert list(SCHEMA.groups) == ["interactions", "queries", "trajectories"]
     for spec in SCHEMA.tables.values():
         meta = spec.arrow_schema().metadata
-        assert meta[b"qgmg.schema_version"] == b"3"
+        assert meta[b"qgmg.schema_version"] == b"4"
     omega = SCHEMA.table("stage2").column("omega_star")
     assert omega.arrow_type == pa.list_(pa.int8())
     assert omega.checks[0].length == "K" and omega.checks[0].allowed == (0, 1)
@@ -68,15 +75,15 @@ def test_type_strings_parse_and_reject_garbage():
 
 
 def test_schema_with_another_version_is_refused(tmp_path):
-    d = tmp_path / "v3"
+    d = tmp_path / "v4"
     (d / "tables").mkdir(parents=True)
     index = json.loads((schema_dir() / "index.json").read_text())
-    index["schema_version"] = 4
+    index["schema_version"] = 5
     (d / "index.json").write_text(json.dumps(index))
-    with pytest.raises(SchemaError, match="index.json: schema_version 4, expected 3"):
+    with pytest.raises(SchemaError, match="index.json: schema_version 5, expected 4"):
         load_schema(d)
-    with pytest.raises(SchemaError, match="schema_version 4: this qgmg reads 1, 2, 3"):
-        load_schema(version=4)
+    with pytest.raises(SchemaError, match="schema_version 5: this qgmg reads 1, 2, 3, 4"):
+        load_schema(version=5)
 
 
 @pytest.mark.parametrize(
@@ -85,7 +92,7 @@ def test_schema_with_another_version_is_refused(tmp_path):
         ({"omega_star": [1] * 7}, r"column 'omega_star'.*7 values, expected K=8"),
         ({"omega_star": [1] * 7 + [2]}, r"column 'omega_star'.*value 2 not in \[0, 1\]"),
         (
-            {"history": [{"omega": [0] * 9, "cost": 0.2, "accepted": False}]},
+            {"history": [{**stage2_row(8)["history"][0], "omega": [0] * 9}]},
             r"history\[\]\.omega.*9 values, expected K=8",
         ),
         ({"c_star": "cheap"}, r"column 'c_star'"),
@@ -247,6 +254,7 @@ def test_a_v2_run_is_never_written(v2_run):
     with pytest.raises(StoreError, match=r"schema v2, which this qgmg reads but does not write"):
         row = stage2_row(8)
         del row["stop_reason"]  # a row as v2 declares it: refused all the same
+        row["history"] = [{k: h[k] for k in ("omega", "cost", "accepted")} for h in row["history"]]
         v2_run.write_rows("stage2", "s9", [row])
     with pytest.raises(StoreError, match="does not write"):
         Run.create(v2_run.uri, v2_run.config, seed=v2_run.seed)  # no resuming into it either

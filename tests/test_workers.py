@@ -12,11 +12,8 @@ from qgmg import config, records
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-# R = 2 episodes per candidate and the contact segment kept in stage 1, so that both are exercised.
-CFG = config.override(
-    config.preset("tiny"),
-    ["stage2.repeats=2", "stage2.max_iterations=2", "stage1.keep_contact=true"],
-)
+# The evidence rule (tiny's) and the contact segment kept in stage 1, so that both are exercised.
+CFG = config.override(config.preset("tiny"), ["stage1.keep_contact=true"])
 
 
 def _untrained_model(cfg: config.Config, tree):
@@ -88,9 +85,18 @@ def test_stage2_stores_the_labels_the_benchmark_computes(worker):
     dyn = _dynamics(worker, resolve_bf16(None, CFG.model, "cpu"))
     (label,) = stage2_labels(Worlds(worker.tree, CFG.sim), dyn, [query], [prior], CFG)
     (row,) = worker.run.read_table("stage2").to_pylist()
-    want = records.stage2_row(query.query_id, label, CFG.stage2.repeats)
+    want = records.stage2_row(query.query_id, label)
     assert _timeless(row) == _timeless(want)
-    assert row["seeds"] == 2 and row["n_mpc"] == 2 * label.result.n_mpc == out["n_mpc"]
+    assert row["n_mpc"] == label.result.n_mpc == out["n_mpc"] >= CFG.stage2.r0
+    # Every episode is stored, paired by seed index with the reference's.
+    episodes = worker.run.read_table("stage2_episodes").to_pylist()
+    untimed = [{k: v for k, v in e.items() if k != "planning_s"} for e in episodes]
+    want_eps = records.stage2_episode_rows(query.query_id, label)
+    assert untimed == [{k: v for k, v in e.items() if k != "planning_s"} for e in want_eps]
+    assert len(episodes) == row["n_mpc"] and episodes[0]["reference"]
+    assert {e["seed_index"] for e in episodes if not e["reference"]} <= {
+        e["seed_index"] for e in episodes if e["reference"]
+    }
     assert out["queries"] == [query.query_id] and out["feasible"] == int(label.feasible)
 
 

@@ -193,6 +193,8 @@ def check_cross_fields(cfg: Any) -> None:
         )
     if not cfg.stage2.k_max_min <= cfg.stage2.k_max0 <= cfg.stage2.k_max_max:
         raise ConfigError("stage2 needs k_max_min <= k_max0 <= k_max_max")
+    if cfg.stage2.r0 > cfg.stage2.r_max:
+        raise ConfigError("stage2 needs r0 <= r_max (the evidence rule's episodes per candidate)")
     if cfg.graph.n_full_vertices > cfg.tree.n_particles:
         raise ConfigError("graph.n_full_vertices must be <= tree.n_particles")
     for use in dataclasses.fields(cfg.push):

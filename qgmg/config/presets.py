@@ -59,6 +59,8 @@ _LOCAL: dict[str, Any] = {
     "stage2.eps_tol": 0.003,  # the paper's 0.006 is too loose here decisions.md#stage2-eps-tol
     # no label where MPC at the prior cannot beat doing nothing decisions.md#stage2-require-progress
     "stage2.require_progress": True,
+    # paired episodes against the prior, an ordered search (measured) decisions.md#stage2-rule
+    "stage2.rule": "evidence",
     "generator.latent": 48,
     "generator.mp_steps": 3,
     "generator.lr": 1e-3,
@@ -68,6 +70,10 @@ _LOCAL: dict[str, Any] = {
     "generator.ema_decay": 0.99,  # sample the weights' moving average (decisions.md#gen-ema)
     "generator.diffusion_steps": 50,  # sampling time is planning time decisions.md#gen-sampling
     "generator.sample_steps": 10,
+    # pool a segment's vertices by attention, not the mean (chosen) decisions.md#gen-readout
+    "generator.readout": "attention",
+    # keep the epoch whose samples agree best with held-out ω* (chosen) decisions.md#gen-select
+    "generator.select": "fit",
     "eval.n_test": 100,
     "eval.n_alone": 30,  # 30 planned alone for their times (chosen) decisions.md#eval-n-alone
     "eval.bootstrap": 1000,
@@ -110,6 +116,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "stage1.max_generations": 3,
         "stage2.max_iterations": 3,
         "stage2.i_grace": 1,
+        "stage2.rule": "evidence",
+        "stage2.r_max": 4,
+        "stage2.max_episodes": 16,
         "generator.diffusion_steps": 20,
         "generator.sample_steps": 10,
         "generator.latent": 16,

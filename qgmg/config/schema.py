@@ -315,6 +315,19 @@ class Stage2Config:
     require_progress: bool = False
     # by how much it must beat doing nothing (m; chosen) decisions.md#stage2-require-progress
     progress_margin: float = num(0.002, 0.0, 10.0)
+    # how a candidate is judged: "paper" (Algorithm 1: one mean of R episodes against the best
+    # cost seen) or "evidence" (paired episodes against the prior) decisions.md#stage2-rule
+    rule: str = choice("paper", "paper", "evidence")
+    # evidence: episodes a candidate starts with, on seeds 0..r0-1 (count; chosen)
+    r0: int = num(2, 2, 64)  # decisions.md#stage2-evidence
+    r_max: int = num(8, 2, 64)  # evidence: episodes a candidate gets at most (count; chosen)
+    r_step: int = num(2, 1, 64)  # evidence: episodes added while undecided (count; chosen)
+    # evidence: one-sided confidence of the paired t bound (probability; chosen)
+    confidence: float = num(0.9, 0.5, 0.9999)  # decisions.md#stage2-evidence
+    # evidence: least spread the bound assumes (m; measured) decisions.md#stage2-evidence
+    sd_floor: float = num(0.001, 0.0, 1.0)
+    # evidence: episodes per query at most, reference included (count; chosen)
+    max_episodes: int = num(64, 2, 100_000)  # decisions.md#stage2-evidence
 
 
 @dataclass(frozen=True)
@@ -344,6 +357,13 @@ class GeneratorConfig:
     plot_every: int = num(10, 1, 100_000)  # epochs between loss-curve redraws (count; chosen)
     # omega = per-segment majority of this many samples (count; paper: 1) decisions.md#gen-votes
     votes: int = num(1, 1, 1000)
+    # a segment's output from its vertices': mean (paper), max or attention pooling (chosen)
+    # decisions.md#gen-readout
+    readout: str = choice("mean", "mean", "max", "attention")
+    # best weights and early stop by validation diffusion loss (paper) or by validation fit
+    # (per-segment agreement of sampled ω with ω*; chosen) decisions.md#gen-select
+    select: str = choice("loss", "loss", "fit")
+    fit_steps: int = num(5, 1, 10_000)  # reverse steps of the per-epoch fit samples (count; chosen)
 
 
 @dataclass(frozen=True)
@@ -380,6 +400,8 @@ class RayConfig:
     progress_every_s: float = num(5.0, 0.1, 3600.0)  # progress line period off a tty (s; chosen)
     # episodes a worker plans side by side, in lockstep (count; chosen) decisions.md#ray-lockstep
     lockstep_episodes: int = num(16, 1, 4096)
+    # stage-2 queries per item, in lockstep batches (count; chosen) decisions.md#ray-stage2-item
+    stage2_item_batches: int = num(4, 1, 1024)
 
 
 @dataclass(frozen=True)

@@ -3,13 +3,16 @@
 ε_θ(ω, s_1, s_G, t) (paper, Algorithm "Procedure for ε_θ") runs the shared Encode-Process-Decode
 core on the query graph z_{1-G} (``qgmg.models.query_graph``) with the noisy ω of each tree
 vertex's segment added to its features and a sinusoidal embedding of the diffusion step as the
-global input. The per-vertex scalar outputs are averaged over each segment's tree vertices (both
-copies) to give the K noise predictions. Sampling runs the DDPM reverse chain
+global input. The per-vertex outputs are pooled over each segment's tree vertices (both copies)
+to give the K noise predictions (``segment_pool``): the paper's mean, or (``generator.readout``)
+a max or an attention pooling, which do not dilute the few vertices beside the effector among a
+segment's hundreds. Sampling runs the DDPM reverse chain
 (``qgmg.models.diffusion``) for many samples of many queries in one flat batch.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -47,15 +50,33 @@ def _upgrade_v3(blob: dict[str, Any]) -> dict[str, Any]:
     best = blob.get("trainer", {})
     return {
         **{k: blob[k] for k in keep},
-        "format_version": GENERATOR_FORMAT.version,
+        "format_version": 4,
         "model": {"layout": blob["layout"], "scales": blob["normaliser"]},
         "meta": {"epoch": best.get("epoch"), "score": best.get("val")} if best else {},
     }
 
 
+def _upgrade_v4(blob: dict[str, Any]) -> dict[str, Any]:
+    """Version 4 had no ``generator.readout`` or ``generator.select``: its models average over
+    each segment and were kept by loss. The keys are written out because a missing key would
+    take the preset's current value, which may differ."""
+    cfg = json.loads(blob["config"])
+    gen = cfg.setdefault("generator", {})
+    gen.setdefault("readout", "mean")
+    gen.setdefault("select", "loss")
+    return {**blob, "format_version": GENERATOR_FORMAT.version, "config": json.dumps(cfg)}
+
+
 # Versions: 2 added the end-effector vertices, 3 the per-vertex effector offset and proximity,
-# 4 the checkpoint layout shared with the dynamics model (``qgmg.models.checkpoint``).
-GENERATOR_FORMAT = Format("qgmg.generator", 4, DATA_SCHEMA_VERSION, upgrade={3: _upgrade_v3})
+# 4 the checkpoint layout shared with the dynamics model (``qgmg.models.checkpoint``), 5 the
+# readout (``generator.readout``) and model selection (``generator.select``) keys.
+GENERATOR_FORMAT = Format(
+    "qgmg.generator",
+    5,
+    DATA_SCHEMA_VERSION,
+    upgrade={3: lambda b: _upgrade_v4(_upgrade_v3(b)), 4: _upgrade_v4},
+)
+READOUTS = ("mean", "max", "attention")
 
 
 def majority(omegas: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
@@ -70,8 +91,41 @@ def majority(omegas: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
     return omega
 
 
+def segment_pool(out: torch.Tensor, batch: FlatBatch, readout: str, k: int) -> torch.Tensor:
+    """(G, K) per-segment values from per-vertex outputs ``out`` (N, 1), or (N, 2) for
+    "attention" (value, logit): the mean, the max or the softmax-weighted mean of the value
+    over each (graph, segment)'s tree vertices. The effector vertices have no segment."""
+    g, slot = batch.n_graphs, batch.node_slot
+    n_slots = g * k + 1  # slot G * K gathers the effectors and is dropped
+    value = out[:, 0]
+    if readout == "mean":
+        sums = value.new_zeros(n_slots).index_add(0, slot, value)[:-1]
+        return (sums / batch.slot_count).reshape(g, k)
+    if readout == "max":
+        top = value.new_zeros(n_slots).scatter_reduce(0, slot, value, "amax", include_self=False)
+        return top[:-1].reshape(g, k)
+    if readout == "attention":
+        logit = out[:, 1]
+        # Subtract each slot's max logit before exp: the softmax is the same, and cannot overflow.
+        m = logit.new_zeros(n_slots).scatter_reduce(
+            0, slot, logit.detach(), "amax", include_self=False
+        )
+        w = torch.exp(logit - m.index_select(0, slot))
+        den = w.new_zeros(n_slots).index_add(0, slot, w)[:-1]
+        num = w.new_zeros(n_slots).index_add(0, slot, w * value)[:-1]
+        return (num / den).reshape(g, k)
+    raise ValueError(f"generator.readout must be one of {READOUTS}, got {readout!r}")
+
+
+def readout_width(readout: str) -> int:
+    """Per-vertex outputs ``segment_pool`` reads for ``readout``: a value, and a logit too."""
+    if readout not in READOUTS:
+        raise ValueError(f"generator.readout must be one of {READOUTS}, got {readout!r}")
+    return 2 if readout == "attention" else 1
+
+
 class EpsilonTheta(nn.Module):
-    """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, a scalar per vertex, segment means."""
+    """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, outputs per vertex, pooled per segment."""
 
     def __init__(self, n_segments: int, cfg: config.GeneratorConfig) -> None:
         super().__init__()
@@ -79,12 +133,13 @@ class EpsilonTheta(nn.Module):
             raise ValueError(f"generator.time_embed must be even, got {cfg.time_embed}")
         self.n_segments = int(n_segments)
         self.time_embed = int(cfg.time_embed)
+        self.readout = str(cfg.readout)
         self.core = EncodeProcessDecode(
             # position, ω of its segment, goal flag, segment one-hot, effector flag, offset to
             # the effector and proximity
             node_in=3 + 1 + 1 + self.n_segments + 1 + EFFECTOR_FEATURES,
             edge_in=EDGE_IN,
-            out_dim=1,
+            out_dim=readout_width(self.readout),
             latent=cfg.latent,
             mp_steps=cfg.mp_steps,
             mlp_layers=cfg.mlp_layers,
@@ -103,9 +158,7 @@ class EpsilonTheta(nn.Module):
         nodes = torch.cat([s[:, :3], omega_v, s[:, 3:]], dim=-1)
         glob = timestep_embedding(t, self.time_embed)
         out = self.core(nodes, batch.edges, batch.senders, batch.receivers, glob, batch.node_graph)
-        sums = torch.zeros(g * k + 1, device=out.device, dtype=out.dtype)
-        sums = sums.index_add(0, batch.node_slot, out[:, 0])[:-1]  # drop the effectors' slot
-        return (sums / batch.slot_count).reshape(g, k)
+        return segment_pool(out, batch, self.readout, k)
 
 
 class ModelGenerator:

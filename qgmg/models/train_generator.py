@@ -6,7 +6,10 @@ validation loss rises (here: ``patience`` epochs without a new best). The held-o
 whole push trajectories where the data says which (``GeneratorData.groups``): queries cut from
 one trajectory share s1 and the push, and a sibling on the training side would flatter the
 validation loss. The validation loss uses the same seeded (t, ε) draws every epoch, so epochs
-are compared on equal terms. The loop itself (checkpoints, resume, early stop, ``loss.png``) is
+are compared on equal terms. Each epoch also samples ω for the held-out queries (seeded, with
+``generator.fit_steps`` reverse steps and ``votes`` samples each) and logs how they fit ω*
+(``qgmg.models.fit``); with ``generator.select = "fit"`` that fit, not the loss, picks the kept
+weights and the early stop. The loop itself (checkpoints, resume, early stop, ``loss.png``) is
 ``qgmg.models.training``.
 """
 
@@ -27,6 +30,7 @@ import torch
 
 from qgmg import config
 from qgmg.models.diffusion import diffusion_loss, to_signed
+from qgmg.models.fit import contact_omegas, fit_figures, sample_omegas
 from qgmg.models.generator import GENERATOR_FORMAT, ModelGenerator
 from qgmg.models.generator_split import check_seed, train_split
 from qgmg.models.query_graph import QueryLayout, QueryScales
@@ -49,6 +53,10 @@ RESUMABLE = (
     "generator.votes",
     "generator.sample_steps",
 )
+
+# With select = "fit", the score is 1 - agreement plus this times the validation loss: ties in
+# agreement (a count over few held-out segments) go to the lower loss (weight; chosen).
+FIT_TIE_BREAK = 1e-3
 
 
 @dataclass
@@ -158,6 +166,19 @@ class GeneratorData:
         )
 
 
+def _contact(
+    data: GeneratorData, layout: QueryLayout, cfg: config.Config, tree: Any = None
+) -> np.ndarray | None:
+    """The ``contact`` rule's ω (N, K) of the examples on ``tree`` (None: ``cfg``'s), or None
+    where that is not the layout's tree (no fit figures then)."""
+    from qgmg.sim.tree import make_tree
+
+    tree = make_tree(cfg.tree) if tree is None else tree
+    if tree.n_particles != layout.n_particles or tree.n_segments != layout.n_segments:
+        return None
+    return contact_omegas(tree, cfg, np.asarray(data.s1), np.asarray(data.ee1))
+
+
 def _layout(tree_or_layout: Any, cfg: config.Config) -> QueryLayout:
     if isinstance(tree_or_layout, QueryLayout):
         return tree_or_layout
@@ -183,14 +204,18 @@ class GeneratorTask:
         cfg: config.Config,
         device: torch.device,
         scales: QueryScales | None = None,  # fitted on the training split when not given
+        tree: Any = None,  # the examples' Tree, for the contact rule (None: cfg's)
     ) -> None:
         self.cfg, self.layout, self.device = cfg, layout, device
         self.positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # once
         self.x0 = to_signed(np.asarray(data.omega_star, dtype=np.int8))
         self._fingerprint = data.fingerprint()
+        self.omega_star = np.asarray(data.omega_star, dtype=np.int8)
+        self.contact = _contact(data, layout, cfg, tree)
         train_idx, val_idx = train_split(data, cfg)
         scales = QueryScales.fit(layout, self.positions[train_idx]) if scales is None else scales
         self.gen = ModelGenerator.create(layout, scales, cfg, device, seed=cfg.seed)
+        self.last_val = math.nan  # the latest validation loss (the fit score's tie-break)
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self._use_split(train_idx, val_idx)
         self._average()
@@ -258,7 +283,8 @@ class GeneratorTask:
         if len(self.val_idx) == 0:
             return math.nan
         with self._averaged():
-            return self._validate()
+            self.last_val = self._validate()
+        return self.last_val
 
     def _validate(self) -> float:
         gen, repeats = self.gen, self.cfg.generator.val_repeats
@@ -276,6 +302,24 @@ class GeneratorTask:
             total += float(loss) * x.numel()
             count += x.numel()
         return total / count
+
+    @torch.no_grad()
+    def epoch_figures(self) -> dict[str, float]:
+        """How the kept weights' ω fit the held-out ω* (``qgmg.models.fit``, scalars only), and
+        with ``generator.select = "fit"`` the ``score`` that picks the best epoch."""
+        if len(self.val_idx) == 0 or self.contact is None:
+            return {}
+        g = self.cfg.generator
+        with self._averaged():
+            sampled = sample_omegas(
+                self.gen, self.positions[self.val_idx], g.votes, g.fit_steps, self.cfg.seed + 2
+            )
+        figs = fit_figures(sampled, self.omega_star[self.val_idx], self.contact[self.val_idx])
+        out = {f"val_{k}": v for k, v in figs.items() if isinstance(v, float)}
+        if g.select == "fit":
+            last = self.last_val if math.isfinite(self.last_val) else 0.0
+            out["score"] = 1.0 - figs["agreement"] + FIT_TIE_BREAK * last
+        return out
 
     def fingerprint(self) -> int:
         """The examples' checksum (ω* and the shapes)."""
@@ -326,8 +370,16 @@ class GeneratorTask:
         return ModelGenerator.load(path, self.device)
 
     def finish(self, best: Any, out_dir: Path) -> tuple[dict[str, Any], dict[str, Path]]:
-        """The split's sizes (no pictures beyond the loss curve)."""
-        return {"n_train": len(self.train_idx), "n_val": len(self.val_idx)}, {}
+        """The split's sizes and the best model's fit to the held-out ω* with the sampling the
+        planner uses (``votes``, ``sample_steps``); no pictures beyond the loss curve."""
+        out: dict[str, Any] = {"n_train": len(self.train_idx), "n_val": len(self.val_idx)}
+        if len(self.val_idx) and self.contact is not None:
+            g = self.cfg.generator
+            pos = self.positions[self.val_idx]
+            sampled = sample_omegas(best, pos, g.votes, g.sample_steps, self.cfg.seed + 2)
+            val = self.omega_star[self.val_idx]
+            out["val_fit"] = fit_figures(sampled, val, self.contact[self.val_idx])
+        return out, {}
 
 
 def fit_generator(
@@ -354,7 +406,8 @@ def fit_generator(
         cfg = dataclasses.replace(cfg, seed=int(seed))
     layout = _layout(tree_or_layout, cfg)
     data.check(layout.n_particles, layout.n_segments)
-    task = GeneratorTask(data, layout, cfg, resolve_device(device), scales)
+    tree = None if isinstance(tree_or_layout, QueryLayout) else tree_or_layout
+    task = GeneratorTask(data, layout, cfg, resolve_device(device), scales, tree)
     spec = LoopSpec.from_section(cfg.generator, ("generator",), RESUMABLE)
     return fit(task, spec, out_dir, progress=progress)
 

@@ -6,9 +6,10 @@ batch's loss is; ``fit`` owns everything else, the same way for every model:
 - Adam (fused where the device has the kernel) over ``task.module``'s parameters, the learning
   rate of each epoch from ``task.lr_at``, gradient clipping, and ``task.after_step`` after every
   optimiser step (where a task keeps a ``WeightAverage``);
-- after each epoch the validation loss (the training loss when nothing is held out) decides
-  the best epoch: an improvement must beat the best by the fraction ``min_improvement``, and
-  ``patience`` epochs without one stop the run early;
+- after each epoch the validation loss (the training loss when nothing is held out), or the
+  ``score`` of a task's optional ``epoch_figures`` (lower is better), decides the best epoch;
+  the figures' other entries join the epoch's history. An improvement must beat the best by the
+  fraction ``min_improvement``, and ``patience`` epochs without one stop the run early;
 - ``best.pt`` at each new best, ``last.pt`` after every epoch with the optimiser, the loop's and
   the task's state; a rerun in the same folder resumes from ``last.pt``, and refuses (with an
   error naming the key) a config or data that differ from the stored run's, except the keys a
@@ -302,10 +303,15 @@ def fit(task: Task, spec: LoopSpec, out_dir: str | Path, *, progress: bool = Tru
         task.module.eval()
         val = task.validate()
         train = total / max(rows, 1)
+        extra = getattr(task, "epoch_figures", None)
+        figures = dict(extra()) if extra is not None else {}
+        selected = figures.pop("score", None)
         state.epoch = epoch
-        state.history.append({"epoch": epoch, "train_loss": train, "val_loss": val})
+        state.history.append({"epoch": epoch, "train_loss": train, "val_loss": val, **figures})
         epoch_seconds.append(time.perf_counter() - epoch_start)
         score = val if math.isfinite(val) else train  # nothing held out: the training loss
+        if selected is not None and math.isfinite(selected):
+            score = float(selected)
         if score < state.best_val * (1.0 - spec.min_improvement):
             state.best_val, state.best_epoch, state.bad = score, epoch, 0
             task.save(best, {"epoch": epoch, "score": score}, None)

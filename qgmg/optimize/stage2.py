@@ -17,11 +17,12 @@ worker's lockstep, or a benchmark's).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -36,9 +37,18 @@ if TYPE_CHECKING:
 EvaluateOmega = Callable[[np.ndarray], float]
 """Runs one closed-loop MPC episode at a (K,) int8 resolution; returns its task cost (m)."""
 
-RunCandidates = Callable[[list[tuple[int, np.ndarray]]], list[tuple[float, float]]]
-"""Runs the episodes of (query index, candidate omega) pairs, all together; returns for each its
-(task cost, do-nothing cost): the cost the mean over the query's R seeds (m)."""
+
+class Outcome(NamedTuple):
+    """What stage 2 needs of one episode."""
+
+    cost: float  # its final task cost (m)
+    nothing_cost: float  # the query's do-nothing cost (m)
+    planning_s: float = 0.0  # its planning time (s)
+
+
+RunAsks = Callable[[list[tuple[int, np.ndarray, int]]], list[Outcome]]
+"""Runs the episodes of (query index, omega, seed index) triples, all together; returns an
+``Outcome`` (or a tuple of its fields) for each, in order."""
 
 RunEpisodes = Callable[[list["EpisodeSpec"]], list["EpisodeResult"]]
 """Runs closed-loop episodes side by side (e.g. ``qgmg.workers.run_lockstep``); results in the
@@ -50,9 +60,13 @@ STOP_REASONS = (
     "all_zero",  # omega* reached all zeros: nothing left to simplify
     "max_iterations",  # the cap of max_iterations iterations (repeats included)
     "infeasible",  # stopped after the prior by the caller: the query is no label
+    "decided",  # evidence rule: every segment of the prior was kept or removed on evidence
+    "budget",  # evidence rule: the stage2.max_episodes budget ran out, the rest kept
 )
 """Why Algorithm 1 stopped (``Stage2Result.stop_reason``, the ``stage2.stop_reason`` column).
-"exhausted" is only a finer label of a stop by grace: the run itself is the same."""
+"exhausted" is only a finer label of a stop by grace: the run itself is the same. The paper's rule
+stops by the first five, the evidence rule (``qgmg.optimize.evidence``) by "decided", "all_zero",
+"budget" or "infeasible"."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +79,8 @@ class Stage2Step:
     c_star: float  # c* after this iteration's update
     k_max: int  # K_max after this iteration's update
     reused: bool = False  # a repeat of an earlier candidate: its cost was reused, no episode run
+    episodes: int = 1  # episodes behind ``cost`` (the paper's rule: R, the same for all)
+    upper: float = math.nan  # evidence rule: the one-sided bound on mean(cand - ref) (m)
 
 
 @dataclass
@@ -75,12 +91,14 @@ class Stage2Result:
     c_star: float  # best task cost seen over all candidates
     cost_star: float  # task cost of omega_star when it was accepted
     history: list[Stage2Step] = field(default_factory=list)
-    n_mpc: int = 0  # closed-loop episodes run (len(history) less the reused repeats)
+    n_mpc: int = 0  # closed-loop episodes run (Algorithm1: one per distinct candidate)
     stop_reason: str = ""  # one of STOP_REASONS
     wall_s: float = 0.0
+    n_seeds: int = 1  # distinct MPPI seeds the query's episodes planned with
 
 
-def _as_cost(value: float) -> float:
+def as_cost(value: float) -> float:
+    """A cost as comparisons may use it: NaN and inf alike are inf."""
     # NaN (e.g. an episode whose world went unstable) must lose every comparison the same way
     # inf does; comparisons with NaN are all False and would silently pass through c* updates.
     c = float(value)
@@ -160,7 +178,7 @@ class Algorithm1:
         """The closed-loop cost of the candidate ``ask`` returned."""
         if self.candidate is None:
             raise ValueError("stage2: tell() after the algorithm stopped")
-        self.costs[self.candidate.tobytes()] = _as_cost(cost)
+        self.costs[self.candidate.tobytes()] = as_cost(cost)
         self._step(reused=False)
 
     def _step(self, reused: bool) -> None:
@@ -234,6 +252,17 @@ def stage2(
 
 
 @dataclass(frozen=True)
+class EpisodeRecord:
+    """One closed-loop episode stage 2 ran for a query (a ``stage2_episodes`` row)."""
+
+    omega: np.ndarray  # (K,) int8 the resolution it planned with
+    seed_index: int  # which of the query's MPPI seeds (``mpc_seeds``) it planned with
+    cost: float  # its final task cost (m; inf when it failed)
+    planning_s: float  # its MPPI planning time (s; measured in lockstep, so shared)
+    reference: bool  # an episode of the fixed reference (the prior), not of a candidate
+
+
+@dataclass(frozen=True)
 class Stage2Label:
     """Algorithm 1's outcome for one query, and whether it is a label at all."""
 
@@ -242,6 +271,8 @@ class Stage2Label:
     reason: str | None  # why not, if not
     prior_cost: float  # the prior's mean closed-loop cost (m)
     nothing_cost: float  # the do-nothing reference of the query (m)
+    episodes: tuple[EpisodeRecord, ...] = ()  # every episode run for it, in order
+    seeds: tuple[int, ...] = ()  # the query's MPPI seeds, by seed index
 
 
 def feasibility(prior_cost: float, nothing_cost: float, cfg: Stage2Config) -> str | None:
@@ -250,7 +281,7 @@ def feasibility(prior_cost: float, nothing_cost: float, cfg: Stage2Config) -> st
     reduction "keeps" the cost and omega* would slide to all zeros: a label of nothing."""
     if not cfg.require_progress:
         return None
-    c = _as_cost(prior_cost)
+    c = as_cost(prior_cost)
     if c <= nothing_cost - cfg.progress_margin:
         return None
     return (
@@ -259,33 +290,126 @@ def feasibility(prior_cost: float, nothing_cost: float, cfg: Stage2Config) -> st
     )
 
 
+class PaperSearch:
+    """The paper's rule (``Algorithm1``) as episode asks: each candidate's R episodes on the
+    query's seeds 0..R-1, its cost their mean."""
+
+    def __init__(self, omega_prior: np.ndarray, cfg: Stage2Config, seed: int) -> None:
+        self.algo, self.r = Algorithm1(omega_prior, cfg, seed), int(cfg.repeats)
+
+    def ask(self) -> list[tuple[np.ndarray, int]] | None:
+        """The next candidate's R episodes, or None when stopped."""
+        cand = self.algo.ask()
+        return None if cand is None else [(cand, r) for r in range(self.r)]
+
+    def tell(self, costs: list[float]) -> None:
+        """The R costs of the last ask."""
+        self.algo.tell(float(np.mean(costs)))
+
+    def stop(self, reason: str) -> None:
+        """End early (see ``Algorithm1.stop``)."""
+        self.algo.stop(reason)
+
+    def result(self) -> Stage2Result:
+        """``Algorithm1.result`` with every candidate's R episodes counted."""
+        res = self.algo.result()
+        return dataclasses.replace(res, n_mpc=res.n_mpc * self.r, n_seeds=self.r)
+
+
+def make_search(prior: np.ndarray, cfg: Stage2Config, seed: int, order: np.ndarray | None):
+    """The search ``cfg.rule`` names for one query: ``PaperSearch`` or ``EvidenceSearch``
+    (which needs the removal ``order``; None tries the segments in a random order drawn from
+    ``seed``)."""
+    if cfg.rule == "paper":
+        return PaperSearch(prior, cfg, seed)
+    from qgmg.optimize.evidence import EvidenceSearch  # evidence builds on this module
+
+    if order is None:
+        order = np.random.default_rng(seed).permutation(np.asarray(prior).size)
+    return EvidenceSearch(prior, order, cfg)
+
+
 def stage2_queries(
-    run_candidates: RunCandidates, priors: list[np.ndarray], cfg: Stage2Config, seeds: list[int]
+    run_asks: RunAsks,
+    priors: list[np.ndarray],
+    cfg: Stage2Config,
+    seeds: list[int],
+    orders: list[np.ndarray] | None = None,
+    round_episodes: int | None = None,
 ) -> list[Stage2Label]:
-    """Algorithm 1 for many queries side by side: each round asks every running query for its
-    next candidate and runs all of their episodes in one ``run_candidates`` call. Each query's
-    iterations stay sequential; its result does not depend on the others (its candidates are
-    drawn from its own ``seeds[i]``). A query whose prior is infeasible stops after the prior."""
-    algos = [Algorithm1(prior, cfg, seed) for prior, seed in zip(priors, seeds, strict=True)]
+    """Stage 2 for many queries side by side: each round asks every running query's search
+    (``make_search``) for the episodes it needs next and runs all of them in one ``run_asks``
+    call. With ``round_episodes``, a query's search starts only once the round has room for
+    it, so a round stays about that full while the queries ahead of it finish (continuous
+    batching: the evidence rule's searches end at very different rounds); None starts all at
+    once. Each query's decisions stay sequential; its result does not depend on the others
+    (its candidates and seeds are its own). A query whose prior is infeasible stops after the
+    prior's first episodes. Every episode is kept in its label's ``episodes``."""
+    orders = orders if orders is not None else [None] * len(priors)
+    if round_episodes is not None and round_episodes < 1:
+        raise ValueError(f"stage2: round_episodes must be >= 1 or None, got {round_episodes}")
+    room = len(priors) * max(1, seeds_needed(cfg)) if round_episodes is None else round_episodes
+    searches: list[Any] = [None] * len(priors)
     first: dict[int, tuple[float, float]] = {}
     reasons: dict[int, str | None] = {}
-    while asks := [(i, c) for i, a in enumerate(algos) if (c := a.ask()) is not None]:
-        for (i, _c), (cost, nothing) in zip(asks, run_candidates(asks), strict=True):
-            algos[i].tell(cost)
-            if i not in first:  # the prior: is this query a label at all?
-                first[i] = (cost, nothing)
-                reasons[i] = feasibility(cost, nothing, cfg)
+    kept: list[list[EpisodeRecord]] = [[] for _ in priors]
+    waiting, running = list(range(len(priors))), []
+    while True:
+        asks = [(i, a) for i in running if (a := searches[i].ask()) is not None]
+        n = sum(len(a) for _i, a in asks)
+        while waiting and (n < room or not asks):  # admit the next query while there is room
+            i = waiting.pop(0)
+            searches[i] = make_search(priors[i], cfg, seeds[i], orders[i])
+            if (a := searches[i].ask()) is not None:
+                asks.append((i, a))
+                n += len(a)
+        running = [i for i, _a in asks]
+        if not asks:
+            break
+        flat = [(i, omega, r) for i, a in asks for omega, r in a]
+        outcomes = [Outcome(*o) for o in run_asks(flat)]
+        if len(outcomes) != len(flat):
+            raise ValueError(f"stage2: {len(flat)} episodes asked, {len(outcomes)} returned")
+        at = 0
+        for i, a in asks:
+            mine = outcomes[at : at + len(a)]
+            at += len(a)
+            prior = np.asarray(priors[i])
+            kept[i] += [
+                EpisodeRecord(
+                    np.asarray(om, np.int8),
+                    int(r),
+                    as_cost(o.cost),
+                    float(o.planning_s),
+                    bool(np.array_equal(om, prior)),
+                )
+                for (om, r), o in zip(a, mine, strict=True)
+            ]
+            searches[i].tell([o.cost for o in mine])
+            if i not in first:  # the prior's first episodes: is this query a label at all?
+                first[i] = (float(np.mean([o.cost for o in mine])), float(mine[0].nothing_cost))
+                reasons[i] = feasibility(first[i][0], first[i][1], cfg)
                 if reasons[i] is not None:
-                    algos[i].stop("infeasible")
-    return [
-        Stage2Label(a.result(), reasons[i] is None, reasons[i], *first[i])
-        for i, a in enumerate(algos)
-    ]
+                    searches[i].stop("infeasible")
+    labels = []
+    for i, s in enumerate(searches):
+        ref = [e.cost for e in kept[i] if e.reference]
+        labels.append(
+            Stage2Label(
+                s.result(),
+                reasons[i] is None,
+                reasons[i],
+                float(np.mean(ref)),
+                first[i][1],
+                tuple(kept[i]),
+            )
+        )
+    return labels
 
 
 def mpc_seeds(run_seed: int, query_id: str, repeats: int) -> list[int]:
-    """The ``repeats`` (R) MPPI seeds every candidate of a query plans with."""
-    # Common random numbers: every candidate of a query plans with the same R MPPI seeds, so
+    """The ``repeats`` MPPI seeds every candidate of a query may plan with, by seed index."""
+    # Common random numbers: every candidate of a query plans with the same MPPI seeds, so
     # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
     # episode per candidate always used.)
     return [derive(run_seed, "stage2-mpc", query_id)] + [
@@ -293,32 +417,36 @@ def mpc_seeds(run_seed: int, query_id: str, repeats: int) -> list[int]:
     ]
 
 
-def candidate_runner(
-    run_episodes: RunEpisodes, queries: list[Query], mpc: list[list[int]], repeats: int
-) -> RunCandidates:
-    """``stage2_queries``' episode call: each asked (query index, omega) runs as ``repeats``
-    closed-loop episodes, one per seed of ``mpc[i]``, all asks' episodes in one
-    ``run_episodes`` call; a candidate's cost is the mean over its episodes, its do-nothing cost
-    that of the query (the same in each of them)."""
+def seeds_needed(cfg: Stage2Config) -> int:
+    """How many MPPI seeds a query's episodes may plan with under ``cfg.rule``."""
+    return int(cfg.repeats if cfg.rule == "paper" else cfg.r_max)
+
+
+def episodes_per_round(cfg: Stage2Config) -> int:
+    """The episodes a query asks for in one round at first: R (paper) or r0 (evidence); a
+    worker's group of queries is sized by it."""
+    return int(cfg.repeats if cfg.rule == "paper" else cfg.r0)
+
+
+def item_size(cfg: Stage2Config, lockstep_episodes: int, batches: int) -> int:
+    """Queries per stage-2 work item: ``batches`` lockstep batches' worth of first rounds. A
+    worker keeps its rounds full from the item's queries (``stage2_queries``), so an item of
+    several batches keeps the lockstep full until its last queries' long searches."""
+    return max(1, batches * lockstep_episodes // episodes_per_round(cfg))
+
+
+def episode_runner(
+    run_episodes: RunEpisodes, queries: list[Query], mpc: list[list[int]]
+) -> RunAsks:
+    """``stage2_queries``' episode call: each asked (query index, omega, seed index) runs as one
+    closed-loop episode on that query's seed, all of them in one ``run_episodes`` call."""
     from qgmg.planning.episode import EpisodeSpec
 
-    def run_candidates(asks: list[tuple[int, np.ndarray]]) -> list[tuple[float, float]]:
-        specs = [
-            EpisodeSpec(queries[i].s1, queries[i].sg, omega, seed=s)
-            for i, omega in asks
-            for s in mpc[i]
-        ]
-        eps = run_episodes(specs)
-        r = repeats
-        return [
-            (
-                float(np.mean([e.final_cost for e in eps[j * r : (j + 1) * r]])),
-                eps[j * r].nothing_cost,
-            )
-            for j in range(len(asks))
-        ]
+    def run_asks(asks: list[tuple[int, np.ndarray, int]]) -> list[Outcome]:
+        specs = [EpisodeSpec(queries[i].s1, queries[i].sg, om, seed=mpc[i][r]) for i, om, r in asks]
+        return [Outcome(e.final_cost, e.nothing_cost, e.planning_s) for e in run_episodes(specs)]
 
-    return run_candidates
+    return run_asks
 
 
 def label_queries(
@@ -327,12 +455,23 @@ def label_queries(
     priors: list[np.ndarray],
     cfg: Stage2Config,
     run_seed: int,
+    orders: list[np.ndarray] | None = None,
+    round_episodes: int | None = None,
 ) -> list[Stage2Label]:
-    """Stage 2 as the pipeline runs it: Algorithm 1 for ``queries`` from their stage-1
-    ``priors``, side by side (``stage2_queries``), with R = ``cfg.repeats`` episodes per candidate
-    on the query's common MPPI seeds and candidates drawn from the query's own seed, both derived
-    from ``run_seed`` and the query id; nothing stored."""
+    """Stage 2 as the pipeline runs it: the search of ``cfg.rule`` for ``queries`` from their
+    stage-1 ``priors``, side by side (``stage2_queries``), every episode on one of the query's
+    common MPPI seeds and candidates drawn from the query's own seed, both derived from
+    ``run_seed`` and the query id; ``orders`` are the evidence rule's removal orders (see
+    ``qgmg.queries.removal_order``); ``round_episodes`` is how full a round is kept
+    (``stage2_queries``). Nothing stored."""
     ids = [q.query_id for q in queries]
-    mpc = [mpc_seeds(run_seed, q, cfg.repeats) for q in ids]
-    run_candidates = candidate_runner(run_episodes, queries, mpc, cfg.repeats)
-    return stage2_queries(run_candidates, priors, cfg, [derive(run_seed, "stage2", q) for q in ids])
+    mpc = [mpc_seeds(run_seed, q, seeds_needed(cfg)) for q in ids]
+    labels = stage2_queries(
+        episode_runner(run_episodes, queries, mpc),
+        priors,
+        cfg,
+        [derive(run_seed, "stage2", q) for q in ids],
+        orders,
+        round_episodes,
+    )
+    return [dataclasses.replace(lab, seeds=tuple(m)) for lab, m in zip(labels, mpc, strict=True)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Any
 
 from qgmg.errors import UsageError
@@ -58,6 +59,11 @@ def register(sub: Any) -> None:
     v.add_argument("--method", default=None, help="the evaluation episode of this method")
     v.add_argument("--out", default=None, help="recording to write (default: <episode>.rrd)")
     v.add_argument("--gif", default=None, help="also (or with --out omitted: only) write a GIF")
+    v.add_argument(
+        "--search",
+        default=None,
+        help="also (or alone) a PNG of the query's stage-2 search, each candidate's episodes",
+    )
     v.add_argument(
         "--threads", type=int, default=None, help="CPU threads to replay a query (sim.threads)"
     )
@@ -164,10 +170,18 @@ def view_command(args: argparse.Namespace) -> int:
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
-    for flag, path, ext in (("--out", args.out, ".rrd"), ("--gif", args.gif, ".gif")):
+    for flag, path, ext in (
+        ("--out", args.out, ".rrd"),
+        ("--gif", args.gif, ".gif"),
+        ("--search", args.search, ".png"),
+    ):
         if path is not None and not path.endswith(ext):
             raise UsageError(f"{flag} {path!r}: expected a file name ending in {ext}")
     run = Run.open(args.run)
+    if args.search is not None:
+        print(f"wrote search: {search_picture(run, args.query_id, args.search)}")
+        if args.out is None and args.gif is None:
+            return 0
     out = args.out
     if out is None and args.gif is None:
         out = episode_name(args.query_id, args.method) + ".rrd"
@@ -178,3 +192,23 @@ def view_command(args: argparse.Namespace) -> int:
     if "rrd" in written:
         print(f"open it with: rerun {written['rrd']}")
     return 0
+
+
+def search_picture(run: Any, query_id: str, path: str) -> Path:
+    """Draw ``query_id``'s stage-2 search (``qgmg.search_view``) from the run's ``stage2`` and
+    ``stage2_episodes`` rows."""
+    import pyarrow.compute as pc
+
+    from qgmg import config
+    from qgmg.search_view import search_figure
+
+    where = pc.field("query_id") == query_id
+    rows = run.read_table("stage2", filters=where).to_pylist()
+    if not rows:
+        raise UsageError(f"{query_id!r}: no stage-2 label in this run (a training query?)")
+    episodes = []
+    if "stage2_episodes" in run.tables():
+        episodes = run.read_table("stage2_episodes", filters=where).to_pylist()
+    episodes.sort(key=lambda e: e["episode"])
+    eps_tol = config.section("stage2", run.config.get("stage2", {})).eps_tol
+    return search_figure(rows[0], episodes, eps_tol, path)

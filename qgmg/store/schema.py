@@ -22,10 +22,10 @@ import pyarrow as pa
 
 from qgmg.store.errors import StoreError
 
-SCHEMA_VERSION = 3  # what this qgmg writes
-# Versions this qgmg reads: a run of an older one (v1, v2) opens read-only (see
+SCHEMA_VERSION = 4  # what this qgmg writes
+# Versions this qgmg reads: a run of an older one (v1, v2, v3) opens read-only (see
 # data_schema/README.md, "Versions", for what changed and how a reader fills in the difference).
-READABLE_VERSIONS = (1, 2, 3)
+READABLE_VERSIONS = (1, 2, 3, 4)
 
 # Metadata keys written into every Parquet file and Zarr group.
 META_VERSION = "qgmg.schema_version"

@@ -1,0 +1,158 @@
+"""Does the generator fit its own labels? Agreement of sampled ω with ω*, beside the contact rule.
+
+    python -m benchmarks.generator_fit --run runs/demo [--json]
+    python -m benchmarks.generator_fit --run runs/demo --retrain --set generator.readout=max
+
+Loads the run's generator (``models/generator/best.pt``) and its labels, splits them as the
+generator's trainer did (``qgmg.models.generator_split.train_split`` under the checkpoint's
+config), samples the ω a planner uses for each query (the per-segment majority of
+``generator.votes`` samples of ``generator.sample_steps`` reverse steps, seeded) and prints one
+line per split (``train``, ``validation``) of ``qgmg.models.fit.fit_figures``: ``agreement``
+(per-segment agreement with ω*), ``contact_rule_agreement`` (the same for
+``qgmg.queries.contact_omega``), ``keep_contact`` / ``labels_keep_contact`` (share of queries whose
+ω / ω* keeps the contact segment) and ``segment_freq`` / ``labels_segment_freq``. A line per split
+of the per-segment classifier baseline (``qgmg.models.segment_classifier``: the same network
+and readout, BCE on ω*, threshold chosen on validation) follows, with ``"model":
+"classifier"``; ``--no-classifier`` skips it.
+
+``--retrain`` first trains a generator of the run's config with the ``--set`` overrides into
+``--out`` (default a temporary folder; never into the run) and measures that one instead. Tune
+on the validation lines only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qgmg import config
+from qgmg.models.fit import contact_omegas, fit_figures, sample_omegas
+
+SPLITS = ("train", "validation")
+
+
+def measure(gen: Any, data: Any, tree: Any, seed: int = 0) -> list[dict[str, Any]]:
+    """A ``fit_figures`` line per split of ``data`` (a ``GeneratorData``) for the generator
+    ``gen``, split by the generator's own config, sampled as planning samples."""
+    from qgmg.models.generator_split import train_split
+
+    cfg = gen.cfg
+    positions = gen.layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)
+    contact = contact_omegas(tree, cfg, np.asarray(data.s1), np.asarray(data.ee1))
+    labels = np.asarray(data.omega_star, np.int8)
+    g = cfg.generator
+    lines = []
+    for split, rows in zip(SPLITS, train_split(data, cfg), strict=True):
+        if not len(rows):
+            continue
+        t0 = time.perf_counter()
+        sampled = sample_omegas(gen, positions[rows], g.votes, g.sample_steps, seed)
+        figs = fit_figures(sampled, labels[rows], contact[rows])
+        lines.append(
+            {
+                "bench": "generator_fit",
+                "model": "generator",
+                "split": split,
+                **figs,
+                "readout": g.readout,
+                "votes": g.votes,
+                "sample_steps": g.sample_steps,
+                "wall_s": round(time.perf_counter() - t0, 2),
+            }
+        )
+    return lines
+
+
+def measure_classifier(
+    data: Any, layout: Any, tree: Any, cfg: config.Config, epochs: int
+) -> list[dict[str, Any]]:
+    """The classifier baseline's ``fit_figures`` per split, trained on the training split."""
+    from qgmg.models.segment_classifier import train_classifier
+
+    t0 = time.perf_counter()
+    clf = train_classifier(data, layout, cfg, epochs=epochs)
+    train_s = time.perf_counter() - t0
+    positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)
+    contact = contact_omegas(tree, cfg, np.asarray(data.s1), np.asarray(data.ee1))
+    labels = np.asarray(data.omega_star, np.int8)
+    lines = []
+    for split, rows in zip(SPLITS, (clf.train_idx, clf.val_idx), strict=True):
+        if not len(rows):
+            continue
+        figs = fit_figures(clf.predict(positions[rows]), labels[rows], contact[rows])
+        lines.append(
+            {
+                "bench": "generator_fit",
+                "model": "classifier",
+                "split": split,
+                **figs,
+                "readout": cfg.generator.readout,
+                "threshold": clf.threshold,
+                "epochs": epochs,
+                "train_s": round(train_s, 1),
+            }
+        )
+    return lines
+
+
+def _retrain(cfg: config.Config, run: Any, out: Path) -> tuple[Any, dict]:
+    """Train a generator of ``cfg`` on the run's labels into ``out``; it and its summary."""
+    from qgmg.orchestrate import cap_threads
+    from qgmg.trainers import load_generator, train_generator
+
+    cap_threads(cfg.ray.trainer_cpus)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = train_generator(cfg, run, out=out)
+    return load_generator(out), summary
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="a run folder with labels and a generator")
+    ap.add_argument("--retrain", action="store_true", help="train a generator first (see --set)")
+    ap.add_argument(
+        "--set", dest="overrides", action="append", default=[], help="section.key=value"
+    )
+    ap.add_argument("--out", default=None, help="--retrain's folder (default: temporary)")
+    ap.add_argument("--seed", type=int, default=0, help="the samples' seed")
+    ap.add_argument("--classifier-epochs", type=int, default=60, help="classifier epochs")
+    ap.add_argument("--no-classifier", action="store_true", help="skip the classifier baseline")
+    ap.add_argument("--json", action="store_true", help="print JSON lines")
+    args = ap.parse_args(argv)
+    from qgmg.models.checkpoint import GENERATOR_CKPT
+    from qgmg.models.generator import ModelGenerator
+    from qgmg.sim.tree import make_tree
+    from qgmg.store import Run
+    from qgmg.trainers import generator_data
+
+    run = Run.open(args.run)
+    data = generator_data(run)
+    lines: list[dict] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.retrain:
+            cfg = config.override(config.from_dict(run.config), args.overrides)
+            gen, summary = _retrain(cfg, run, Path(args.out or tmp))
+            extra = {"retrained": True, "epochs": summary["epochs"], "train_s": summary["seconds"]}
+        else:
+            if args.overrides:
+                ap.error("--set needs --retrain (the run's model is measured as it is)")
+            with run.local_file(GENERATOR_CKPT) as path:
+                gen = ModelGenerator.load(path)
+            extra = {"retrained": False}
+        tree = make_tree(gen.cfg.tree)
+        lines += [ln | extra for ln in measure(gen, data, tree, args.seed)]
+        if not args.no_classifier:
+            lines += measure_classifier(data, gen.layout, tree, gen.cfg, args.classifier_epochs)
+    for line in lines:
+        print(json.dumps(line) if args.json else line, flush=True)
+    return lines
+
+
+if __name__ == "__main__":
+    main()
