@@ -194,8 +194,10 @@ def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
     assert (nodes[:, 2 * v :, -4:] == 0).all()  # the effector vertices carry none
 
 
-def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
-    cfg = config.preset("tiny")
+@pytest.mark.parametrize("readout", ["mean", "max", "attention"])
+def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout, readout):
+    # Every readout gives one output per segment and keeps the queries of a batch apart.
+    cfg = config.preset("tiny", {"generator.readout": readout})
     pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
     gen = ModelGenerator.create(layout, QueryScales.fit(layout, pos), cfg, seed=0)
     x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
@@ -207,7 +209,7 @@ def test_eps_theta_batched_forward_equals_per_query_forwards(tree, layout):
             for i in (0, 1, 2)
         ]
         repeated = gen.net(x[[1, 1]], t[[1, 1]], gen.batches.build(pos[1:2], repeats=2))
-    assert together.shape == (3, 8)
+    assert together.shape == (3, 8) and torch.isfinite(together).all()
     torch.testing.assert_close(together, torch.cat(alone), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(repeated, together[[1, 1]], atol=1e-5, rtol=1e-5)
     # Changing one query's ω leaves the other queries' predictions alone (no leakage across
@@ -488,20 +490,6 @@ def test_cuda_sampling_matches_cpu(trained):
 
 
 # ---- readouts, fit figures, model selection by fit ---------------------------------------
-
-
-@pytest.mark.parametrize("readout", ["mean", "max", "attention"])
-def test_each_readout_gives_one_output_per_segment_and_keeps_queries_apart(tree, layout, readout):
-    cfg = config.preset("tiny", {"generator.readout": readout})
-    pos = layout.query_positions(*_queries(tree, 3, 5, [[1], [2, 6], [7]]))
-    gen = ModelGenerator.create(layout, QueryScales.fit(layout, pos), cfg, seed=0)
-    x = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
-    t = torch.tensor([1, 7, 20])
-    with torch.no_grad():
-        together = gen.net(x, t, gen.batches.build(pos))
-        alone = gen.net(x[1:2], t[1:2], gen.batches.build(pos[1:2]))
-    assert together.shape == (3, 8) and torch.isfinite(together).all()
-    torch.testing.assert_close(together[1:2], alone, atol=1e-5, rtol=1e-5)
 
 
 def test_max_and_attention_readouts_follow_one_vertex_that_the_mean_dilutes(tree, layout):

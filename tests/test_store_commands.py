@@ -26,7 +26,7 @@ def test_qgmg_info_prints_what_the_run_holds(run, cli, capsys):
     run.write_arrays("interactions", "i0", sample_arrays("interactions", run.dims))
     assert cli(["info", run.uri, "--verify"]) == 0
     out = capsys.readouterr().out
-    assert "schema    v3" in out and "preset=tiny" in out and "K=8" in out
+    assert "schema    v4" in out and "preset=tiny" in out and "K=8" in out
     assert "eval.planned_alone: 3 true / 0 false" in out  # boolean columns counted
     line = next(ln for ln in out.splitlines() if ln.startswith("eval "))
     assert line.split()[1:3] == ["2", "3"]  # shards, rows

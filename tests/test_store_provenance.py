@@ -42,9 +42,9 @@ def test_run_of_another_schema_version_or_config_is_refused(tmp_path, run):
     more_cpus["ray"]["num_cpus"] = 64  # how to compute, not what: resuming is fine
     assert Run.create(run.uri, more_cpus, seed=3).config["ray"]["num_cpus"] == 2
     meta = json.loads(open(run.path("run.json")).read())
-    meta["schema_version"] = 4
+    meta["schema_version"] = 5
     open(run.path("run.json"), "w").write(json.dumps(meta))
-    with pytest.raises(StoreError, match=r"run.json: schema_version 4, this qgmg reads 1, 2, 3"):
+    with pytest.raises(StoreError, match=r"run.json: schema_version 5, this qgmg reads 1, 2, 3, 4"):
         Run.open(run.uri)
 
 

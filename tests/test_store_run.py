@@ -42,7 +42,7 @@ def test_every_table_round_trips(run, table):
     assert back.schema.equals(SCHEMA.table(table).arrow_schema(), check_metadata=False)
     assert back.to_pylist() == rows
     meta = pq.read_schema(run.path(rec.path)).metadata
-    assert meta[b"qgmg.schema_version"] == b"3" and meta[b"qgmg.shard_id"] == b"s0"
+    assert meta[b"qgmg.schema_version"] == b"4" and meta[b"qgmg.shard_id"] == b"s0"
     assert run.rows(table) == 5 and run.committed(table, "table") == {"s0", "s1"}
 
 

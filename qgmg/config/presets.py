@@ -61,6 +61,10 @@ _LOCAL: dict[str, Any] = {
     "stage2.require_progress": True,
     # paired episodes against the prior, an ordered search (measured) decisions.md#stage2-rule
     "stage2.rule": "evidence",
+    # 4 paired episodes at most, at 80 %: a label at ~2.5x the paper rule's episodes, not ~7x
+    "stage2.r_max": 4,  # decisions.md#stage2-evidence
+    "stage2.confidence": 0.8,
+    "stage2.max_episodes": 32,
     "generator.latent": 48,
     "generator.mp_steps": 3,
     "generator.lr": 1e-3,
@@ -72,8 +76,6 @@ _LOCAL: dict[str, Any] = {
     "generator.sample_steps": 10,
     # pool a segment's vertices by attention, not the mean (chosen) decisions.md#gen-readout
     "generator.readout": "attention",
-    # keep the epoch whose samples agree best with held-out ω* (chosen) decisions.md#gen-select
-    "generator.select": "fit",
     "eval.n_test": 100,
     "eval.n_alone": 30,  # 30 planned alone for their times (chosen) decisions.md#eval-n-alone
     "eval.bootstrap": 1000,
