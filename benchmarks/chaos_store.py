@@ -115,7 +115,8 @@ def run_store_storm(
     pause = 0.15
     # Moments after the driver took the lock, spread over the time its writes take.
     span = shards * (pause + 0.1)
-    schedule = [(rng.uniform(0.05, 0.9) * span, kind) for kind in kinds]
+    # A full disk early in the writes: one that fills after the last write hits nothing.
+    schedule = [(rng.uniform(0.05, 0.3 if k == "fill" else 0.9) * span, k) for k in kinds]
     cmd = _writer_cmd(uri, storm.seed, shards, pause)
     for attempt in range(max_runs):
         if attempt:

@@ -160,7 +160,9 @@ def test_a_seeded_storm_on_a_local_disk_that_fills_up_ends_in_the_clean_runs_dig
     storm = store_storm(12, "local", tmp_path, {}, shards=4, kinds=["kill", "fill"])
     assert not storm.problems, (storm.problems, storm.notes)
     assert storm.faults["kill"] == 1 and storm.faults["fill"] == 1, storm.faults
-    assert any("disk full: writer exit" in n and not n.endswith(" 0") for n in storm.notes)
+    assert any("disk full: writer exit" in n and not n.endswith(" 0") for n in storm.notes), (
+        storm.notes
+    )
 
 
 @pytest.mark.slow

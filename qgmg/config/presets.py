@@ -61,8 +61,8 @@ _LOCAL: dict[str, Any] = {
     "stage2.require_progress": True,
     # paired episodes against the prior, an ordered search (measured) decisions.md#stage2-rule
     "stage2.rule": "evidence",
-    # 4 paired episodes at most, at 80 %: a label at ~2.5x the paper rule's episodes, not ~7x
-    "stage2.r_max": 4,  # decisions.md#stage2-evidence
+    # at most 4 paired episodes, at 80 %: ~3.8x the paper rule's episodes a label, not ~7x
+    "stage2.r_max": 4,  # (measured) decisions.md#stage2-evidence
     "stage2.confidence": 0.8,
     "stage2.max_episodes": 32,
     "generator.latent": 48,
