@@ -26,7 +26,7 @@ import numpy as np
 
 from qgmg import seeds
 from qgmg.config import Config
-from qgmg.sim.capsule import axis_vector, capsule_distance
+from qgmg.sim.capsule import nearest_particle
 from qgmg.sim.push import sample_push
 
 if TYPE_CHECKING:
@@ -151,9 +151,7 @@ def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarra
         raise ValueError(
             f"s1 positions must be (P, 3) with P = {tree.n_particles}, got {pos.shape}"
         )
-    axis = axis_vector(sim.capsule_axis)
-    centre = np.asarray(ee_pos, np.float64).reshape(3)
-    nearest = int(np.argmin(capsule_distance(pos, centre, axis, float(sim.capsule_half_length))))
+    nearest = nearest_particle(pos, ee_pos, sim.capsule_axis, sim.capsule_half_length)
     omega = np.zeros(tree.n_segments, np.int8)
     omega[int(tree.segment[nearest])] = 1
     return omega

@@ -62,18 +62,15 @@ def fit_figures(sampled: Any, labels: Any, contact: Any) -> dict[str, Any]:
 
 
 def contact_omegas(tree: Any, cfg: config.Config, s1: np.ndarray, ee1: np.ndarray) -> np.ndarray:
-    """The ``contact`` rule's ω (Q, K) int8 for s1 clouds (Q, P, 3) and effectors (Q, 3): only
-    the segment of the particle nearest the capsule's axis at s1, as
-    ``qgmg.queries.contact_omega`` (a layer above this one) computes it for one query."""
-    from qgmg.sim.capsule import axis_vector, capsule_distance
+    """The ``contact`` rule's ω (Q, K) int8 for s1 clouds (Q, P, 3) and effectors (Q, 3), as
+    ``qgmg.queries.contact_omega`` (a layer above this one) gives it for one query."""
+    from qgmg.sim.capsule import nearest_particle
 
     sim = cfg.sim
-    axis = axis_vector(sim.capsule_axis)
     out = np.zeros((len(s1), tree.n_segments), np.int8)
     for i, (pos, ee) in enumerate(zip(s1, ee1, strict=True)):
-        centre = np.asarray(ee, np.float64).reshape(3)
-        d = capsule_distance(np.asarray(pos, np.float64), centre, axis, sim.capsule_half_length)
-        out[i, int(tree.segment[int(np.argmin(d))])] = 1
+        p = nearest_particle(pos, ee, sim.capsule_axis, sim.capsule_half_length)
+        out[i, int(tree.segment[p])] = 1
     return out
 
 

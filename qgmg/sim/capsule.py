@@ -30,6 +30,13 @@ def capsule_distance(
     return np.linalg.norm(d - t[..., None] * u, axis=-1)
 
 
+def nearest_particle(points: np.ndarray, centre: np.ndarray, axis_name: str, half: float) -> int:
+    """Index of the point (P, 3) nearest the axis of a capsule centred at ``centre`` along the
+    axis named ``axis_name``: the particle the capsule meets first (the ``contact`` segment's)."""
+    c = np.asarray(centre, np.float64).reshape(3)
+    return int(np.argmin(capsule_distance(points, c, axis_vector(axis_name), float(half))))
+
+
 def standoff(direction: np.ndarray, axis: np.ndarray, half: float, reach: float) -> float:
     """L >= 0 such that a capsule centred at p - L * direction has its axis ``reach`` from p.
 
