@@ -17,22 +17,13 @@ import json
 import re
 from typing import Any
 
+from qgmg import seeds
 from qgmg.store.errors import StoreError
 
 CARD_FILE = "README.md"
 TEXT_LIMIT = 160  # characters of any one string from the run that a card prints
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 _MD_SPECIAL = re.compile(r"([\\`*_\[\]#!|~])")
-# How each random thing's seed is derived from the run seed (qgmg.seeds.derive(seed, *parts)).
-SEED_RULES: tuple[tuple[str, str], ...] = (
-    ("query trajectory i of stream S", '"S-trajectories", i'),
-    ("interaction shard", '"interactions", shard id'),
-    ("stage 1 (CMA-ES) of a query", '"stage1", query id'),
-    ("stage 2 MPPI noise, seed r of a query", '"stage2-mpc", query id[, r]'),
-    ("stage 2 candidate draws (paper rule) of a query", '"stage2", query id'),
-    ("evaluation MPPI noise of a query", '"eval-mpc", query id'),
-    ("evaluation generator sample of a query", '"eval-generator", query id'),
-)
 STREAM_KEYS = {
     "train": "n_train_trajectories",
     "validation": "n_val_trajectories",
@@ -440,8 +431,10 @@ def markdown(facts: dict[str, Any]) -> str:
         "",
         "## Seeds and streams",
         "",
-        f"Run seed {facts['seed']}. Every random thing draws from `qgmg.seeds.derive(seed, "
-        "*parts)` of the run seed and the item's id, so a rerun recomputes it exactly. Queries "
+        f"Run seed {facts['seed']}. Every random thing of an item draws from "
+        "`qgmg.seeds.derive(seed, *parts)` of the run seed and the item's id, and the trainers "
+        "from the run seed itself (the table is `qgmg.seeds.RULES`), so a rerun recomputes it "
+        "exactly. Queries "
         "come from three streams of trajectories with seeds of their own; the validation stream "
         "is for tuning and normally not stored.",
         "",
@@ -451,7 +444,8 @@ def markdown(facts: dict[str, Any]) -> str:
         [[s["stream"], _q(s["trajectories"]), s["queries_stored"]] for s in facts["streams"]],
     )
     lines.append("")
-    lines += _md_table(["what", "seed parts"], [[w, f"`{p}`"] for w, p in SEED_RULES])
+    rules = [[md(r.what, 200), _seed_parts(r)] for r in seeds.RULES]
+    lines += _md_table(["what", "seed parts"], rules)
     lines += ["", "## Stages", ""]
     if facts["stages"]:
         head = ["stage", "complete", "items done/planned", "failed", "wall s", "cores", "finished"]
@@ -464,6 +458,11 @@ def markdown(facts: dict[str, Any]) -> str:
             lines += [f"### {kind} `{name}`", "", *_md_table(head, [row(e) for e in entries]), ""]
     lines.append("Units are SI (m, s, m/s); a step is one control step of `sim.dt` seconds.")
     return "\n".join(lines) + "\n"
+
+
+def _seed_parts(rule: seeds.SeedRule) -> str:
+    """A seed rule's parts as code, or in words where the seed is the run seed itself."""
+    return rule.parts_text() if rule.tag is None else f"`{rule.parts_text()}`"
 
 
 def _column_cells(c: dict[str, Any]) -> list[str]:

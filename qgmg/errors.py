@@ -10,6 +10,8 @@ catching this one type never hides a genuine bug behind a ``ValueError``.
 from __future__ import annotations
 
 import errno
+import os
+import select
 import sys
 from collections.abc import Callable
 from typing import TextIO
@@ -23,6 +25,7 @@ USER_OS_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, Perm
 DISK_FULL = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)})  # disk, quota
 USER_ERRNOS = DISK_FULL | {errno.EROFS}
 INTERRUPTED = 130  # the shell's status for a process ended by Ctrl-C (128 + SIGINT)
+CLOSED_PIPE = 141  # the shell's status for a writer whose reader went away (128 + SIGPIPE)
 
 
 class QgmgError(Exception):
@@ -63,10 +66,16 @@ def run_guarded(
 
     A user-caused error (``user_message``) prints ``<prog>: error: <message>`` and returns
     ``USER_ERROR``, Ctrl-C returns ``INTERRUPTED``; with ``debug`` both are raised with their
-    traceback instead, as every bug is.
+    traceback instead, as every bug is. Output into a pipe whose reader stopped reading (``|
+    head``) ends quietly with ``CLOSED_PIPE``, as a command killed by SIGPIPE would.
     """
     try:
         return int(fn() or 0)
+    except BrokenPipeError:
+        if not _stdout_closed():
+            raise  # a socket's peer went away: a bug or a fault, not a reader done reading
+        _drop_stdout()
+        return CLOSED_PIPE
     except KeyboardInterrupt:
         if debug:
             raise
@@ -78,6 +87,28 @@ def run_guarded(
             raise
         print(f"{prog}: error: {message}", file=stream or sys.stderr, flush=True)
         return USER_ERROR
+
+
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has closed it (``qgmg query ... | head``)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False  # not a file (a test's capture): not a pipe anyone closed
+    if not hasattr(select, "poll"):
+        return True  # no poll (Windows): the broken pipe can only have been stdout's
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    # The write end of a pipe with no reader left polls as an error.
+    return any(events & select.POLLERR for _fd, events in poller.poll(0))
+
+
+def _drop_stdout() -> None:
+    """Point stdout at the null device, so the interpreter's last flush of what is still
+    buffered does not fail on the closed pipe again (and print a warning) at exit."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def _ray_task_cause(exc: BaseException) -> BaseException | None:

@@ -111,7 +111,7 @@ def collect_shard(
     """One interaction shard's ``n`` random pushes, drawn from the shard's own seed: its arrays
     (``collect_interactions``' without the counts), the trajectories dropped, and why (unstable
     reasons, plus ``no_start``: no clear capsule start)."""
-    rng = seeds.rng(run_seed, "interactions", shard_id)
+    rng = seeds.INTERACTIONS.rng(run_seed, shard_id)
     reasons: dict[str, int] = {}
     arrays = collect_interactions(world, resolution, cfg, rng, n, reasons=reasons)
     no_start = int(arrays.pop("n_no_start"))
@@ -124,7 +124,7 @@ def shard_row(
 ) -> dict[str, Any]:
     """The interactions table's row of a shard ``collect_shard`` drew."""
     n_traj, steps = arrays["actions"].shape[:2]
-    seed = seeds.derive(run_seed, "interactions", shard_id)
+    seed = seeds.INTERACTIONS.seed(run_seed, shard_id)
     return records.interactions_row(shard_id, n_traj, steps, dropped, seed, wall_s)
 
 

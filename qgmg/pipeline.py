@@ -406,6 +406,10 @@ def run_stages(ctx: Context, stages: list[str] | None = None, *, force: bool = F
         )
     timings: dict[str, float] = {}
     with ctx.run.lock():
+        # Markers of an earlier qgmg named files by their full path: read in today's names.
+        upgraded = resume.upgrade_markers(ctx.run)
+        if upgraded:
+            ctx.log(f"markers upgraded to run-relative identities: {', '.join(upgraded)}")
         for stage in resume.STAGES:
             if stage not in wanted:
                 continue

@@ -139,7 +139,7 @@ def trajectory_rng(seed: int, trajectory_id: int, stream: str = "train") -> np.r
     if seed < 0 or trajectory_id < 0:
         raise ValueError(f"seed and trajectory_id must be >= 0, got {seed}, {trajectory_id}")
     check_stream(stream)
-    return np.random.default_rng(seeds.derive(seed, f"{stream}-trajectories", int(trajectory_id)))
+    return seeds.TRAJECTORY.rng(seed, int(trajectory_id), stream=stream)
 
 
 def contact_omega(tree: Tree, cfg: Config, s1_pos: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:

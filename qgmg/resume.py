@@ -4,14 +4,17 @@ A stage that ends leaves ``stages/<name>.json``: how many items it planned and c
 identity of its outputs (a digest of what they hold, not a token minted at each finish) and the
 identities of the stages it read. A stage is fresh when it completed on the current identities
 of its upstream stages and its outputs still have the identity it left; one whose inputs changed
-is withdrawn (``invalidate``) and redone. The pipeline (``qgmg.pipeline``) runs the stages; this
-module only keeps their records.
+is withdrawn (``invalidate``) and redone. An identity names files by their path in the run, so
+a run copied or moved elsewhere is still fresh; markers written when identities named files by
+their full path are read in today's names by ``upgrade_markers``. The pipeline
+(``qgmg.pipeline``) runs the stages; this module only keeps their records.
 """
 
 from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import Callable
 from typing import Any
 
 from qgmg.store import Run
@@ -70,15 +73,27 @@ def marker(run: Run, stage: str) -> dict | None:
 
 def identity(run: Run, stage: str, *, exact: bool = False) -> str:
     """A digest of what ``stage``'s outputs hold now: the content digests of its shards
-    (measured times left out, unless ``exact``) and the sha256 of every file it wrote."""
+    (measured times left out, unless ``exact``) and the sha256 of every file it wrote, each file
+    named by its path in the run (so a copied or moved run keeps its identities)."""
+    return _identity(run, stage, exact, lambda path: _relative(run, path))
+
+
+def legacy_identity(run: Run, stage: str, *, exact: bool = False) -> str:
+    """``identity`` as markers written before it named files by their path in the run held it:
+    files named by their full path where the run is now (``upgrade_markers`` reads it)."""
+    return _identity(run, stage, exact, lambda path: path)
+
+
+def _identity(run: Run, stage: str, exact: bool, name: Callable[[str], str]) -> str:
+    """The digest of ``identity``, each file written under the name ``name`` gives its path."""
     h = hashlib.sha256(stage.encode())
     out = OUTPUTS[stage]
-    for name in out.get("shards", ()):
-        h.update(f"\nshards {name} {run.content_digest(name, exact=exact)}".encode())
+    for table in out.get("shards", ()):
+        h.update(f"\nshards {table} {run.content_digest(table, exact=exact)}".encode())
     for rel in out.get("files", ()):
         h.update(f"\nfiles {rel}".encode())
         for path in _files_under(run, rel):
-            h.update(f"\n{path} {sfs.sha256_hex(sfs.read_file(run.fs, path))}".encode())
+            h.update(f"\n{name(path)} {sfs.sha256_hex(sfs.read_file(run.fs, path))}".encode())
     return "sha256:" + h.hexdigest()
 
 
@@ -92,6 +107,14 @@ def _files_under(run: Run, rel: str) -> list[str]:
         return []
     found = sfs.list_dir(run.fs, path, recursive=True)
     return sorted(i.path for i in found if sfs.is_file(i) and ".tmp-" not in i.path)
+
+
+def _relative(run: Run, path: str) -> str:
+    """``path`` (one ``_files_under`` found) relative to the run's root."""
+    root = run.root.rstrip("/") + "/"
+    if not path.startswith(root):
+        raise ValueError(f"{path} is not under the run's root {run.root}")
+    return path[len(root) :]
 
 
 def current_inputs(run: Run, stage: str) -> dict[str, str | None] | None:
@@ -120,6 +143,65 @@ def is_fresh(run: Run, stage: str) -> bool:
         and inputs_match(run, stage, mark)
         and identity(run, stage) == mark.get("identity")
     )
+
+
+def upgrade_markers(run: Run) -> list[str]:
+    """Rewrite the markers written when identities named files by their full path
+    (``legacy_identity``) in today's identities, where the run still is where they were written:
+    a stage's own identities and those its downstream stages recorded as their inputs. Returns
+    the stages whose markers changed. A run moved since keeps such markers (its outputs cannot
+    be told from changed ones), and the stages that wrote files are redone."""
+    if run.read_only:
+        return []  # a run of an older schema is not resumed (and cannot be written)
+    marks = {stage: marker(run, stage) for stage in STAGES}
+    renamed: dict[str, dict[str, str]] = {}  # stage -> {legacy identity: identity}
+    for stage in STAGES:
+        if not OUTPUTS[stage].get("files"):
+            continue  # without files both identities are one
+        now, exact = identity(run, stage), identity(run, stage, exact=True)
+        if _held_identities(marks, stage) <= {now, exact}:
+            continue  # nothing holds an identity of the old kind (the usual case)
+        renamed[stage] = {
+            legacy_identity(run, stage): now,
+            legacy_identity(run, stage, exact=True): exact,
+        }
+    changed = []
+    for stage, mark in marks.items():
+        if mark is None:
+            continue
+        upgraded = _renamed(stage, mark, renamed)
+        if upgraded != mark:
+            run.write_json(marker_name(stage), upgraded)
+            changed.append(stage)
+    return changed
+
+
+def _held_identities(marks: dict[str, dict | None], stage: str) -> set[str]:
+    """Every identity of ``stage`` a marker holds: its own marker's, and those its downstream
+    stages recorded as their inputs."""
+    held = set()
+    for name, mark in marks.items():
+        if mark is None:
+            continue
+        if name == stage:
+            held |= {mark[k] for k in ("identity", "exact") if mark.get(k) is not None}
+        elif stage in (mark.get("inputs") or {}) and mark["inputs"][stage] is not None:
+            held.add(mark["inputs"][stage])
+    return held
+
+
+def _renamed(stage: str, mark: dict, renamed: dict[str, dict[str, str]]) -> dict:
+    """``stage``'s ``mark`` with its own identities and its inputs' in the new names that
+    ``renamed`` gives each stage's old ones; one it does not name is kept as it is."""
+    out = dict(mark)
+    own = renamed.get(stage, {})
+    for key in ("identity", "exact"):
+        if out.get(key) in own:
+            out[key] = own[out[key]]
+    inputs = mark.get("inputs")
+    if isinstance(inputs, dict):
+        out["inputs"] = {up: renamed.get(up, {}).get(v, v) for up, v in inputs.items()}
+    return out
 
 
 def invalidate(run: Run, stage: str) -> None:

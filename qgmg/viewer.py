@@ -96,7 +96,7 @@ def load_episode(run: Any, query_id: str, method: str | None = None, threads: in
     if not isinstance(query_id, str) or not query_id:
         raise ViewError(f"query id must be a non-empty string, got {query_id!r}")
     try:
-        cfg = config.from_dict(run.config)
+        cfg = config.from_dict(run.config, source=run.uri)  # an old run warns once
     except config.ConfigError as e:
         raise ViewError(f"{run.uri}: run.json holds a config this qgmg cannot use ({e})") from None
     query = _load_query(run, query_id)

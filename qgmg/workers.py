@@ -247,12 +247,12 @@ class Worker:
         from qgmg.queries import contact_omega
 
         qid = query.query_id
-        mpc_seed = seeds.derive(self.run.seed, "eval-mpc", qid)
+        mpc_seed = seeds.EVAL_MPC.seed(self.run.seed, qid)
         if method in ("generator", "generator+contact"):
             gen, gcfg = self.generator(generator_ckpt), self.cfg.generator
             # Both generator methods draw the same sample: the hybrid's omega is the paper's
             # plus the contact segment, so the two differ by that segment alone.
-            gen_seed = seeds.derive(self.run.seed, "eval-generator", qid)
+            gen_seed = seeds.EVAL_GENERATOR.seed(self.run.seed, qid)
             add_contact = method == "generator+contact"
 
             def sample(state, goal) -> np.ndarray:

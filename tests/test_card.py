@@ -77,6 +77,18 @@ def test_the_card_says_what_the_run_holds_and_where_it_came_from(run):
     assert "\n".join(load_snippet(run.uri)) in card
 
 
+def test_the_card_lists_every_seed_rule_of_the_one_table(run):
+    from qgmg import seeds
+    from qgmg.card import md
+
+    card = markdown(gather(run))
+    seeds_section = card[card.index("## Seeds and streams") : card.index("## Stages")]
+    for rule in seeds.RULES:
+        parts = rule.parts_text() if rule.tag is None else f"`{rule.parts_text()}`"
+        assert f"| {md(rule.what, 200)} | {parts} |" in seeds_section, rule.what
+    assert "| stage 2 candidates of a query" in seeds_section  # the row the card once lacked
+
+
 def test_the_cards_five_lines_load_the_labels(run):
     pytest.importorskip("qgmg.data")
     code = load_snippet(run.uri)

@@ -9,6 +9,13 @@ import pytest
 from qgmg import config
 
 
+def test_the_packages_docstring_names_every_preset_and_counts_them():
+    doc = " ".join(config.__doc__.split())
+    assert all(f"``{name}``" in doc for name in config.PRESETS)
+    count = {3: "three", 4: "four", 5: "five", 6: "six"}[len(config.PRESETS)]
+    assert f"all {count}" in doc
+
+
 def test_paper_preset_holds_the_papers_numbers():
     cfg = config.preset("paper")
     assert cfg.tree.n_particles == 1317 and cfg.tree.n_segments == 8
@@ -435,6 +442,50 @@ def test_a_stored_config_of_an_older_qgmg_reads_in_todays_keys():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # today's keys read without a word
         assert config.from_dict(config.to_dict(cfg)) == cfg
+
+
+def _old_config() -> dict:
+    """The tiny preset as a run.json of before the renames held it."""
+    old = config.to_dict(config.preset("tiny"))
+    old["stage2"]["seeds"] = old["stage2"].pop("repeats")
+    old["eval"]["n_timed"] = old["eval"].pop("n_alone")
+    return old
+
+
+def _renamed_warnings(seen: list) -> list[str]:
+    return [str(w.message) for w in seen if issubclass(w.category, config.RenamedKeyWarning)]
+
+
+def test_an_old_run_warns_of_each_renamed_key_once_however_often_it_is_read(tmp_path):
+    from qgmg.store import Run
+    from qgmg.viewer import ViewError, load_episode
+
+    uri = Run.create(str(tmp_path / "old"), _old_config(), seed=3).uri
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")  # Python's own once-per-line rule out of the way
+        for _ in range(3):
+            run = Run.open(uri)  # each read opens the run again, as each command does
+            with pytest.raises(ViewError, match="no query"):
+                load_episode(run, "test-0-1")  # the viewer reads the whole config first
+            assert config.section("stage2", run.config["stage2"], source=run.uri).repeats == 1
+            assert config.from_dict(run.config, source=run.uri).stage2.repeats == 1
+    told = _renamed_warnings(seen)
+    assert len(told) == 2 and all(m.startswith(f"{uri}: config key") for m in told)
+    assert {m.split("'")[1] for m in told} == {"eval.n_timed", "stage2.seeds"}
+    # Another run of the same config is another run: told again, once.
+    other = Run.create(str(tmp_path / "other"), _old_config(), seed=3)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for _ in range(2):
+            config.from_dict(other.config, source=other.uri)
+            config.section("stage2", other.config["stage2"], source=other.uri)
+    assert len(_renamed_warnings(seen)) == 2
+    # A config given by hand (a file, --set) names no source: told every time.
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for _ in range(2):
+            config.from_dict(_old_config())
+    assert len(_renamed_warnings(seen)) == 4
 
 
 def test_no_earlier_key_is_a_key_of_today():

@@ -176,7 +176,12 @@ def test_the_checks_catch_a_missing_file_a_wrong_anchor_and_a_stale_name(tmp_pat
 def test_readme_is_a_front_page():
     lines = (ROOT / "README.md").read_text().splitlines()
     assert len(lines) <= 200, f"README.md has {len(lines)} lines; move detail into docs/"
-    for section in ("## Quick start", "## Use the data", "## Run on a cluster"):
+    for section in (
+        "## Quick start",
+        "## Use the data",
+        "## Use the models",
+        "## Run on a cluster",
+    ):
         assert section in lines, section
 
 

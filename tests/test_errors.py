@@ -152,3 +152,9 @@ def test_a_job_prints_one_line_for_a_user_error_and_a_traceback_with_debug(tmp_p
     proc = _job("stage1.py", *args, "--debug")
     assert proc.returncode == 1 and "Traceback (most recent call last)" in proc.stderr
     assert "qgmg.config.ConfigError: plan.replan_every=4" in proc.stderr
+
+
+def test_a_broken_pipe_that_is_not_stdout_keeps_its_traceback():
+    # A socket's peer that went away is no reader done reading: only a closed stdout is quiet.
+    with pytest.raises(BrokenPipeError):
+        _guarded(_raise(BrokenPipeError(errno.EPIPE, "Broken pipe")))

@@ -32,7 +32,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("data", ("qgmg.interactions", "qgmg.records")),  # what the workers compute and store
     ("datasets", ("qgmg.data",)),  # the torch datasets and statistics over a stored run
     ("trainers", ("qgmg.trainers",)),
-    ("evaluate", ("qgmg.evaluate", "qgmg.viewer")),  # the viewer draws evaluation episodes
+    # the viewer draws evaluation episodes; ``use`` plans them for a query of the user's
+    ("evaluate", ("qgmg.evaluate", "qgmg.viewer", "qgmg.use")),
     ("workers", ("qgmg.workers",)),
     ("pipeline", ("qgmg.pipeline", "qgmg.resume", "qgmg.card")),  # the card names the stages
     # ``qgmg info`` renders the card and ``qgmg view`` the viewer: store.commands is an entry.

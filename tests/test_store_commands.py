@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pyarrow.parquet as pq
 import pytest
 from store_helpers import eval_run, new_run, sample_arrays, store_cli
 
+from qgmg.errors import CLOSED_PIPE
 from qgmg.store import Run
 
 
@@ -78,3 +80,16 @@ def test_qgmg_query_without_duckdb_says_how_to_get_it(run, cli, capsys, monkeypa
     assert "pip install 'qgmg[query]'" in capsys.readouterr().err
     assert cli(["query", run.uri, "--table", "eval", "--where", "method = 'minimal'"]) == 0
     assert "(1 row)" in capsys.readouterr().out
+
+
+def test_qgmg_query_into_a_pipe_closed_early_ends_quietly(run):
+    # `qgmg query RUN SQL --limit 0 | head -1`: the reader leaves after a line.
+    pytest.importorskip("duckdb")
+    sql = "SELECT * FROM range(200000)"  # far more than a pipe's buffer holds
+    argv = [sys.executable, "-m", "qgmg.cli", "query", run.uri, sql, "--limit", "0"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout.readline().split() == [b"range"]
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == CLOSED_PIPE  # as a writer killed by SIGPIPE
+    assert "Traceback" not in err and "BrokenPipeError" not in err and err == ""

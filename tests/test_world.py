@@ -351,17 +351,19 @@ def test_numpy_reference_matches_taichi(tiny):
     np.testing.assert_array_equal(got.ee_pos, want.ee_pos)
 
 
-def test_demo_world_makes_both_pictures(tmp_path, taichi):
-    from qgmg.sim.tree import Tree
-    from qgmg.sim.viz import demo_world
+def test_the_tree_and_push_pictures_and_the_push_figures(tmp_path, taichi):
+    # What `qgmg show-tree` and `qgmg show-push` draw.
+    from qgmg.sim.viz import plot_push, plot_tree, run_push
 
-    out = demo_world(config.preset("tiny"), tmp_path / "demo")
-    for key in ("tree", "push"):
-        assert out[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (
-        Tree.load(out["tree_npz"]).n_particles == make_tree(config.preset("tiny").tree).n_particles
-    )
-    assert out["push_max_m"] > 0.05 and out["push_residual_m"] < 0.01 and not out["unstable"]
+    cfg = config.preset("tiny")
+    tree = make_tree(cfg.tree)
+    run = run_push(tree, cfg.sim)
+    for path in (
+        plot_tree(tree, tmp_path / "tree.png"),
+        plot_push(tree, cfg.sim, run, tmp_path / "push.png"),
+    ):
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert run.max_disp > 0.05 and run.residual < 0.01 and not run.unstable
 
 
 _THREADS_SCRIPT = """

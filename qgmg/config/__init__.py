@@ -1,7 +1,8 @@
 """Every number of qgmg in one typed, frozen config tree: the one public face of the package.
 
 The defaults are the paper's numbers (preset ``paper``). ``local`` scales the paper down so the
-whole pipeline finishes on 2 CPU cores in minutes; ``tiny`` is for tests. Same code, all three.
+whole pipeline finishes on 2 CPU cores in minutes; ``local-large`` is ``local`` with more training
+labels; ``tiny`` is for tests. Same code, all four (``PRESETS``).
 
 A field's allowed range lives in its metadata (``num(default, lo, hi)``); ``validate`` checks every
 field, and ``override`` parses ``section.key=value`` strings against the field's declared type.
@@ -124,19 +125,20 @@ def dumps(cfg: Config) -> str:
     return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
 
 
-def from_dict(data: dict[str, Any], base: str = "paper") -> Config:
+def from_dict(data: dict[str, Any], base: str = "paper", *, source: str | None = None) -> Config:
     """Rebuild and validate a config from ``to_dict`` output (or a hand-written part of one).
 
     The values start from the preset the data names in ``preset`` (else from ``base``), and the
     data's own values replace that preset's: a full ``to_dict`` output comes back exactly, and
     ``{"preset": "tiny", "sim": {"substeps": 30}}`` is the tiny preset with 30 substeps.
     ``custom`` starts from the paper's values. Keys of earlier layouts are read in today's
-    (``qgmg.config.migrate``); unknown keys and misplaced values are errors.
+    (``qgmg.config.migrate``); unknown keys and misplaced values are errors. ``source`` names
+    where stored data came from (a run's URI): its renamed keys are warned of once per process.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"expected an object of config sections, got {type(data).__name__}")
     flat: dict[str, Any] = {}
-    for key, value in _migrate.migrate(data).items():
+    for key, value in _migrate.migrate(data, source).items():
         if key in _SECTIONS:
             _fields.flatten(getattr(Config(), key), key, value, flat)
         elif isinstance(value, dict):
@@ -183,14 +185,15 @@ def validate(cfg: Config) -> Config:
     return cfg
 
 
-def section(name: str, values: dict[str, Any]) -> Any:
+def section(name: str, values: dict[str, Any], *, source: str | None = None) -> Any:
     """One config section (e.g. ``store``) from a {key: value} dict, every field checked as in
-    ``validate``; ConfigError naming the key. Lets a layer check its own section alone."""
+    ``validate``; ConfigError naming the key. Lets a layer check its own section alone.
+    ``source`` as in ``from_dict``."""
     default = getattr(Config(), name, None)
     if not dataclasses.is_dataclass(default):
         raise ConfigError(f"unknown config section {name!r}")
     if isinstance(values, dict):
-        values = _migrate.rename_section(name, values)
+        values = _migrate.rename_section(name, values, source)
     return _fields.check_section(default, name, values)
 
 

@@ -102,24 +102,37 @@ def gone_reason(key: str) -> str | None:
     return None
 
 
-def _warn_renamed(old: str, value: Any) -> None:
+# The renamed keys of stored configs already warned of in this process, by (source, old key):
+# a run's config is read again at every access (the viewer, each model it loads), and its reader
+# needs telling once, not at every read.
+_TOLD: set[tuple[str, str]] = set()
+
+
+def _warn_renamed(old: str, value: Any, source: str | None = None) -> None:
+    """Warn that ``old`` was read as its new key; once per ``source`` and key when given."""
+    if source is not None:
+        if (source, old) in _TOLD:
+            return
+        _TOLD.add((source, old))
     new = RENAMED[old]
+    where = "" if source is None else f"{source}: "
     warnings.warn(
-        f"config key {old!r} is now {new!r}: read as {new}={value!r} (write {new})",
+        f"{where}config key {old!r} is now {new!r}: read as {new}={value!r} (write {new})",
         RenamedKeyWarning,
         stacklevel=4,
     )
 
 
-def rename_pairs(pairs: Iterable[tuple[str, Any]]) -> dict[str, Any]:
+def rename_pairs(pairs: Iterable[tuple[str, Any]], source: str | None = None) -> dict[str, Any]:
     """Dotted (key, value) pairs as a dict in today's keys: a renamed key is read as its new
-    one, with a warning; an old and a new name of one key with different values disagree."""
+    one, with a warning (once per process for a stored config named by ``source``, such as a
+    run's URI); an old and a new name of one key with different values disagree."""
     out: dict[str, Any] = {}
     spelled: dict[str, str] = {}  # the name each key of ``out`` was given by
     for key, value in pairs:
         new = RENAMED.get(key, key)
         if new != key:
-            _warn_renamed(key, value)
+            _warn_renamed(key, value, source)
         if new in out and spelled[new] != key and out[new] != value:
             given = {key: value, spelled[new]: out[new]}  # the old name and the new one
             old = next(k for k in given if k != new)
@@ -131,16 +144,17 @@ def rename_pairs(pairs: Iterable[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def rename_section(name: str, values: dict[str, Any]) -> dict[str, Any]:
-    """The {key: value} dict of section ``name`` with its renamed keys read as the new ones."""
-    pairs = rename_pairs((f"{name}.{k}", v) for k, v in values.items())
+def rename_section(name: str, values: dict[str, Any], source: str | None = None) -> dict[str, Any]:
+    """The {key: value} dict of section ``name`` with its renamed keys read as the new ones
+    (``source`` as in ``rename_pairs``)."""
+    pairs = rename_pairs(((f"{name}.{k}", v) for k, v in values.items()), source)
     return {k[len(name) + 1 :]: v for k, v in pairs.items()}
 
 
-def migrate(data: dict[str, Any]) -> dict[str, Any]:
+def migrate(data: dict[str, Any], source: str | None = None) -> dict[str, Any]:
     """``from_dict`` data with every renamed or moved key in its new place and every gone key
-    dropped (a copy; the rest untouched). An old key given beside its new one with another
-    value is a ConfigError."""
+    dropped (a copy; the rest untouched; ``source`` as in ``rename_pairs``). An old key given
+    beside its new one with another value is a ConfigError."""
     out = dict(data)
     for old in GONE:
         sec, key = old.split(".")
@@ -150,7 +164,7 @@ def migrate(data: dict[str, Any]) -> dict[str, Any]:
     for old in RENAMED:
         sec, key = old.split(".")
         if isinstance(out.get(sec), dict) and key in out[sec]:
-            out[sec] = rename_section(sec, out[sec])
+            out[sec] = rename_section(sec, out[sec], source)
     for old, targets in MOVED.items():
         sec, key = old.split(".")
         if not isinstance(out.get(sec), dict) or key not in out[sec]:

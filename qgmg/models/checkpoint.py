@@ -16,6 +16,7 @@ and read with ``torch.load(..., weights_only=True)``: loading never unpickles co
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Callable
@@ -114,5 +115,8 @@ def read_checkpoint(path: str | Path, fmt: Format, *, resume: bool = False) -> d
 
 
 def checkpoint_config(blob: dict[str, Any]) -> config.Config:
-    """The Config a checkpoint was written with."""
-    return config.from_dict(json.loads(blob["config"]))
+    """The Config a checkpoint was written with (its renamed keys warned of once per process:
+    every worker's every load reads it)."""
+    text = blob["config"]
+    digest = hashlib.sha256(text.encode()).hexdigest()[:12]
+    return config.from_dict(json.loads(text), source=f"a checkpoint's config (sha256:{digest})")

@@ -27,7 +27,7 @@ import torch
 
 from qgmg.config import Stage1Config
 from qgmg.graph import check_omega
-from qgmg.seeds import derive
+from qgmg.seeds import STAGE1
 
 if TYPE_CHECKING:
     from qgmg.config import Config
@@ -224,4 +224,4 @@ def query_prior(
         from qgmg.queries import contact_omega
 
         keep = contact_omega(tree, cfg, query.s1.pos[0], query.s1.ee_pos[0])
-    return stage1(query, dynamics, cfg, derive(run_seed, "stage1", query.query_id), keep)
+    return stage1(query, dynamics, cfg, STAGE1.seed(run_seed, query.query_id), keep)

@@ -28,7 +28,7 @@ import numpy as np
 
 from qgmg.config import Stage2Config
 from qgmg.graph import check_omega
-from qgmg.seeds import derive
+from qgmg.seeds import STAGE2_CANDIDATES, STAGE2_MPC
 
 if TYPE_CHECKING:
     from qgmg.planning.episode import EpisodeResult, EpisodeSpec
@@ -412,8 +412,8 @@ def mpc_seeds(run_seed: int, query_id: str, repeats: int) -> list[int]:
     # Common random numbers: every candidate of a query plans with the same MPPI seeds, so
     # their costs differ by the resolution and not by the draw. (Seed 0 is the one a single
     # episode per candidate always used.)
-    return [derive(run_seed, "stage2-mpc", query_id)] + [
-        derive(run_seed, "stage2-mpc", query_id, r) for r in range(1, repeats)
+    return [STAGE2_MPC.seed(run_seed, query_id)] + [
+        STAGE2_MPC.seed(run_seed, query_id, r) for r in range(1, repeats)
     ]
 
 
@@ -470,7 +470,7 @@ def label_queries(
         episode_runner(run_episodes, queries, mpc),
         priors,
         cfg,
-        [derive(run_seed, "stage2", q) for q in ids],
+        [STAGE2_CANDIDATES.seed(run_seed, q) for q in ids],
         orders,
         round_episodes,
     )

@@ -61,12 +61,6 @@ def qnormalize(q: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def qturn_body(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """q turned by the small body-frame rotation vector theta: q (1, theta / 2), normalised."""
-    half = np.concatenate([np.ones_like(theta[..., :1]), 0.5 * theta], -1)
-    return qnormalize(qmul(q, half))
-
-
 def qturn_world(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """q turned by the small world-frame rotation vector theta: q + (0, theta / 2) q, normalised."""
     half = np.concatenate([np.zeros_like(theta[..., :1]), 0.5 * theta], -1)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from qgmg.config import Config, SimConfig
+from qgmg.config import SimConfig
 from qgmg.sim.tree import Tree
 
 _VIEWS = {"front (x-z)": (0, 2), "side (y-z)": (1, 2)}
@@ -248,30 +248,6 @@ def plot_modes(run, path: str | Path, title: str | None = None) -> ModesPlot:
     drawn = ModesPlot(path, trace_line.get_xydata(), fit_line.get_xydata(), ax.get_title())
     plt.close(fig)
     return drawn
-
-
-def demo_world(cfg: Config, out_dir: str | Path) -> dict:
-    """Make the tree picture and the push picture in ``out_dir``; return their paths and the
-    push's figures (max tip displacement, residual after release, unstable)."""
-    from qgmg.sim.runtime import init_taichi
-    from qgmg.sim.tree import make_tree
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    init_taichi(cfg.sim.arch, cfg.sim.threads)
-    tree = make_tree(cfg.tree)
-    tree.save(out / "tree.npz")
-    tree_png = plot_tree(tree, out / "tree.png")
-    run = run_push(tree, cfg.sim)
-    push_png = plot_push(tree, cfg.sim, run, out / "push.png")
-    return {
-        "tree": tree_png,
-        "push": push_png,
-        "tree_npz": out / "tree.npz",
-        "push_max_m": run.max_disp,
-        "push_residual_m": run.residual,
-        "unstable": run.unstable,
-    }
 
 
 def save_figure(fig: Any, path: str | Path) -> Path:

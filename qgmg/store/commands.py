@@ -210,5 +210,5 @@ def search_picture(run: Any, query_id: str, path: str) -> Path:
     if "stage2_episodes" in run.tables():
         episodes = run.read_table("stage2_episodes", filters=where).to_pylist()
     episodes.sort(key=lambda e: e["episode"])
-    eps_tol = config.section("stage2", run.config.get("stage2", {})).eps_tol
+    eps_tol = config.section("stage2", run.config.get("stage2", {}), source=run.uri).eps_tol
     return search_figure(rows[0], episodes, eps_tol, path)
