@@ -1,7 +1,7 @@
 """A finished run's methods on queries of a stream: the validation stream by default.
 
     python -m benchmarks.fresh_queries --run runs/demo [--stream validation|test]
-        [--trajectories N] [--first I] [--json]
+        [--trajectories N] [--first I] [--generator FILE] [--json]
 
 Settings are tuned here, on the validation stream: trajectories drawn from seeds of their own
 (``qgmg.queries.STREAMS``), never labelled and never evaluated by the run, so a figure read here
@@ -221,8 +221,21 @@ def main(argv: list[str] | None = None) -> dict:
         help=f"plan with another value of one of {', '.join(PLANNING_KEYS)} (repeatable): the "
         "run's models, used another way",
     )
+    ap.add_argument(
+        "--generator",
+        default=None,
+        metavar="FILE",
+        help="a generator checkpoint (e.g. from generator_fit --retrain --out) the generator "
+        "methods sample from instead of the run's",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
+    if args.generator is not None:
+        from pathlib import Path
+
+        if not Path(args.generator).is_file():
+            raise SystemExit(f"--generator {args.generator!r}: expected a checkpoint file")
+        args.generator = str(Path(args.generator).resolve())
     run = Run.open(args.run)
     cfg = config.from_dict(run.config)
     bad = [s for s in args.set if s.split("=", 1)[0].strip() not in PLANNING_KEYS]
@@ -246,7 +259,7 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     ids = range(first, first + args.trajectories)
     timed = cfg.eval.n_alone if args.timed is None else args.timed
-    items = stream_items(cfg, run, args.stream, ids, methods, timed)
+    items = stream_items(cfg, run, args.stream, ids, methods, timed, args.generator)
     outcomes = run_on_workers(cfg, run.uri, "fresh_queries", items, args.workers)
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
@@ -261,6 +274,7 @@ def main(argv: list[str] | None = None) -> dict:
         "n_queries": figures.pop("n_queries"),
         "failed_trajectories": len(failed),
         "set": list(args.set),
+        "generator": args.generator,
         **figures,
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -11,7 +11,10 @@ from torch import nn
 from qgmg.models.diffusion import (
     cosine_schedule,
     diffusion_loss,
+    output_x0,
+    posterior_from_x0,
     posterior_step,
+    predict_x0,
     q_sample,
     respace,
     timestep_embedding,
@@ -123,3 +126,39 @@ def test_diffusion_loss_is_the_mean_squared_noise_error():
     torch.testing.assert_close(half, torch.mean((0.5 * noise) ** 2))
     with pytest.raises(ValueError, match=r"diffusion steps t must lie in \[1, 20\]"):
         diffusion_loss(_Denoiser(1.0), sched, noise, x0, t + 20, noise)
+
+
+def test_x0_target_loss_is_the_cross_entropy_of_logits_against_omega():
+    sched = cosine_schedule(20)
+    gen = torch.Generator().manual_seed(3)
+    omega = np.random.default_rng(1).integers(0, 2, (32, 8))
+    x0 = to_signed(omega)
+    noise = torch.randn(32, 8, generator=gen)
+    t = torch.randint(1, 21, (32,), generator=gen)
+    sure = diffusion_loss(_Denoiser(1.0), sched, 30.0 * x0, x0, t, noise, target="x0")
+    assert float(sure) < 1e-10  # confident logits of the right sign: no loss
+    blind = diffusion_loss(_Denoiser(0.0), sched, x0, x0, t, noise, target="x0")
+    assert float(blind) == pytest.approx(math.log(2), rel=1e-6)  # logit 0 is a coin flip
+    wrong = diffusion_loss(_Denoiser(1.0), sched, -4.0 * x0, x0, t, noise, target="x0")
+    assert float(wrong) == pytest.approx(4.0 + math.log1p(math.exp(-4.0)), rel=1e-5)
+    with pytest.raises(ValueError, match="generator.target must be one of"):
+        diffusion_loss(_Denoiser(1.0), sched, noise, x0, t, noise, target="v")
+
+
+def test_x0_from_either_target_and_the_step_it_drives():
+    sched = cosine_schedule(30)
+    gen = torch.Generator().manual_seed(4)
+    x_t = torch.randn(16, 8, generator=gen)
+    t = torch.randint(1, 31, (16,), generator=gen)
+    out = torch.randn(16, 8, generator=gen) * 3
+    from_eps = output_x0(sched, x_t, t, out, "eps")
+    torch.testing.assert_close(from_eps, predict_x0(sched, x_t, t, out))
+    from_logit = output_x0(sched, x_t, t, out, "x0")
+    torch.testing.assert_close(from_logit, 2 * torch.sigmoid(out) - 1)
+    assert from_logit.abs().max() < 1  # a logit's x̂_0 needs no clip
+    # The ε step is the x̂_0 step on the x̂_0 that ε implies (clipped).
+    z = torch.randn(16, 8, generator=gen)
+    torch.testing.assert_close(
+        posterior_step(sched, x_t, t, out, z),
+        posterior_from_x0(sched, x_t, t, from_eps.clamp(-1, 1), z),
+    )

@@ -26,6 +26,7 @@ from qgmg.models.query_graph import (
     QueryScales,
 )
 from qgmg.models.train_generator import GeneratorData, fit_generator
+from qgmg.sim.capsule import axis_vector, capsule_distance
 from qgmg.sim.tree import make_tree
 
 # Small, fast generator for the learning tests (1 thread): ~15-20 s per training run.
@@ -126,6 +127,30 @@ def test_sampler_with_an_oracle_denoiser_returns_its_omega(tree, layout):
         assert (samples == omega).all() and seconds > 0
 
 
+class _LogitOracle(nn.Module):
+    """An x_0-target network that knows the clean ω: confident logits of its sign."""
+
+    def __init__(self, x0: torch.Tensor) -> None:
+        super().__init__()
+        self.n_segments, self.x0 = x0.shape[-1], x0
+
+    def forward(self, x_t, t, batch):
+        return 12.0 * self.x0.expand(x_t.shape[0], -1)
+
+
+def test_sampler_with_an_x0_oracle_returns_its_omega(tree, layout):
+    cfg = config.preset("tiny", {"generator.target": "x0"})
+    omega = np.array([0, 1, 1, 0, 0, 0, 1, 1], np.int8)
+    s1, sg, ee1, eeg = _queries(tree, 1, 3, [[2]])
+    scales = QueryScales.fit(layout, layout.query_positions(s1, sg, ee1, eeg))
+    gen = ModelGenerator.create(layout, scales, cfg)
+    assert gen.net.target == "x0"
+    gen.net = _LogitOracle(to_signed(omega))
+    for steps in (0, 5, 1):
+        samples, _ = gen.sample(s1[0], sg[0], 16, ee1=ee1[0], eeg=eeg[0], seed=0, steps=steps)
+        assert (samples == omega).all()
+
+
 def test_majority_of_samples_keeps_what_half_of_them_keep_and_what_it_must():
     from qgmg.models.generator import majority
 
@@ -192,6 +217,48 @@ def test_each_tree_vertex_sees_its_own_states_effector(tree, layout):
         assert (np.argmax(near[:, rows], 1) == np.argmin(d, 1)).all()
     assert ((near[:, : 2 * v] > 0) & (near[:, : 2 * v] <= 1)).all()
     assert (nodes[:, 2 * v :, -4:] == 0).all()  # the effector vertices carry none
+
+
+def test_the_segment_token_names_the_segment_nearest_the_effector(tree):
+    cfg = config.preset("tiny", {"generator.segment_token": True})
+    layout = QueryLayout.from_tree(tree, cfg)
+    assert layout.segment_token and QueryLayout.from_dict(layout.to_dict()).segment_token
+    segs = [2, 5, 7]
+    pos = layout.query_positions(*_queries(tree, 3, 8, [[1], [3], [4]], beside=segs))
+    scales = QueryScales.fit(layout, pos)
+    batch = BatchBuilder(layout, scales).build(pos)
+    nodes = batch.static_nodes.reshape(3, layout.n_nodes, -1)
+    plain = BatchBuilder(QueryLayout.from_tree(tree, config.preset("tiny")), scales).build(pos)
+    assert nodes.shape[-1] == plain.static_nodes.shape[-1] + 2 and plain.segment_token is None
+    # The readout's token: each segment's two values at s_1, then at s_G, as its vertices hold.
+    token = batch.segment_token.numpy()
+    assert token.shape == (3, layout.n_segments, 4)
+    near, nearest = nodes[..., -2].numpy(), nodes[..., -1].numpy()
+    v = layout.n_vertices
+    assert layout.capsule_half_length == cfg.sim.capsule_half_length > 0
+    for state, ee_row in ((0, 2 * v), (1, 2 * v + 1)):
+        rows = slice(state * v, (state + 1) * v)
+        axis = axis_vector(cfg.sim.capsule_axis)
+        half = cfg.sim.capsule_half_length
+        d = np.stack([capsule_distance(pos[q, rows], pos[q, ee_row], axis, half) for q in range(3)])
+        for q in range(3):
+            seg_of_min = layout.segment[np.argmin(d[q])]
+            first = layout.segment == seg_of_min
+            # One value per segment, 1 exactly on the nearest one, below 1 elsewhere.
+            np.testing.assert_allclose(nearest[q, rows][first], 1.0)
+            assert (nearest[q, rows][~first] < 1).all()
+            for k in range(layout.n_segments):
+                at = layout.segment == k
+                assert np.ptp(near[q, rows][at]) == 0 and np.ptp(nearest[q, rows][at]) == 0
+                want = scales.effector_scale / (scales.effector_scale + d[q][at].min())
+                assert near[q, rows][at][0] == pytest.approx(want, rel=1e-5)
+                cols = slice(2 * state, 2 * state + 2)
+                np.testing.assert_allclose(token[q, k, cols], nodes[q, rows][at][0, -2:].numpy())
+    # Where the effector starts 2 cm from a segment, that segment is nearest at s_1.
+    assert [layout.segment[np.argmax(nearest[q, :v])] for q in range(3)] == segs
+    assert (nodes[:, 2 * v :, -2:] == 0).all()
+    with pytest.raises(ValueError, match="segment_token"):
+        ModelGenerator.create(layout, scales, config.preset("tiny"))
 
 
 @pytest.mark.parametrize("readout", ["mean", "max", "attention"])
@@ -261,11 +328,18 @@ def test_generator_learns_which_segments_move(tree, trained):
     assert result.loss_png == out / "loss.png" and result.loss_png.stat().st_size > 1000
 
 
-def test_generator_reads_where_the_effector_starts(tree, tmp_path):
+@pytest.mark.parametrize(
+    "variant",
+    [{}, {"generator.target": "x0", "generator.segment_token": True}],
+    ids=["eps", "x0+token"],
+)
+def test_generator_reads_where_the_effector_starts(tree, tmp_path, variant):
     # No segment moves in any query: only the effector's start says which segment ω* keeps at
     # full resolution (the segment it starts beside), so this fails if the effector vertices or
     # their edges do not reach the segment outputs.
-    cfg = config.preset("tiny", {**_LEARN, "generator.max_epochs": 60, "generator.patience": 60})
+    cfg = config.preset(
+        "tiny", {**_LEARN, "generator.max_epochs": 60, "generator.patience": 60, **variant}
+    )
     n, m = 160, 40
     segs = np.random.default_rng(31).integers(1, 8, n + m)
     s1, sg, ee1, eeg = _queries(tree, n + m, seed=32, moves=[[]] * (n + m), beside=segs)
@@ -308,7 +382,7 @@ def test_checkpoint_round_trip(tree, trained):
     b, _ = result.model.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
     assert np.array_equal(a, b)
     blob = torch.load(out / "best.pt", weights_only=True)
-    assert blob["format_version"] == 5 and blob["data_schema_version"] == 1
+    assert blob["format_version"] == 6 and blob["data_schema_version"] == 1
     assert blob["meta"]["epoch"] == result.best_epoch and "resume" not in blob
     assert config.from_dict(json.loads(blob["config"])) == cfg
     blob["format_version"] = 99
@@ -355,7 +429,7 @@ def test_resume_refuses_another_config_other_data_or_an_old_format(tree, trained
     blob = torch.load(out / "last.pt", weights_only=True)
     blob["format_version"] = 3
     torch.save(blob, old / "last.pt")
-    with pytest.raises(ValueError, match="format_version 3; this code writes 5"):
+    with pytest.raises(ValueError, match="format_version 3; this code writes 6"):
         fit_generator(data, tree, cfg, old, progress=False)
 
 
@@ -548,6 +622,26 @@ def test_a_version_4_checkpoint_loads_with_the_mean_readout(trained, tmp_path):
     old = ModelGenerator.load(tmp_path / "v4.pt")
     assert old.cfg.generator.readout == "mean" and old.net.readout == "mean"
     assert old.cfg.generator.select == "loss"
+
+
+def test_a_version_5_checkpoint_loads_as_a_noise_predictor_without_the_token(trained, tmp_path):
+    # Version 5 had no target or segment-token keys: its networks predict the noise and its
+    # layout has no token, whatever the preset named in its config now says.
+    cfg, data, out, result = trained
+    blob = torch.load(out / "best.pt", weights_only=True)
+    old_cfg = json.loads(blob["config"])
+    old_cfg["preset"] = "local"
+    for key in ("target", "segment_token"):
+        old_cfg["generator"].pop(key)
+    layout = {k: v for k, v in blob["model"]["layout"].items() if k != "segment_token"}
+    v5 = {**blob, "format_version": 5, "config": json.dumps(old_cfg)}
+    torch.save({**v5, "model": {**blob["model"], "layout": layout}}, tmp_path / "v5.pt")
+    old = ModelGenerator.load(tmp_path / "v5.pt")
+    assert old.cfg.generator.target == "eps" and old.net.target == "eps"
+    assert not old.cfg.generator.segment_token and not old.layout.segment_token
+    a, _ = old.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    b, _ = result.model.sample(data.s1[0], data.sg[0], 8, seed=3, **_ee(data, 0))
+    assert np.array_equal(a, b)
 
 
 def test_selection_by_fit_keeps_the_epoch_of_best_validation_agreement(tree, tmp_path):

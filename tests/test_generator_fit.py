@@ -62,7 +62,7 @@ def test_the_classifier_learns_to_keep_the_segment_beside_the_effector(tree):
 
 
 def test_the_benchmark_prints_the_fit_of_the_generator_and_the_classifier(tree, tmp_path):
-    from benchmarks.generator_fit import measure, measure_classifier
+    from benchmarks.generator_fit import measure, measure_classifier, pooled
 
     cfg = config.preset("tiny", {"generator.max_epochs": 2, "generator.plot_every": 100})
     data = _beside(tree, 40, seed=5)
@@ -84,6 +84,20 @@ def test_the_benchmark_prints_the_fit_of_the_generator_and_the_classifier(tree, 
     # The effector starts 1 cm from the labelled segment: the contact rule is nearly the label.
     assert lines[0]["contact_rule_agreement"] >= 0.9
     assert (contact == data.omega_star).mean() >= 0.9
+    # Pooled lines are the figures of every line's ω together, per model, split and votes.
+    three = measure(gen, data, tree, seed=1, votes=3)
+    assert [ln["votes"] for ln in three] == [3, 3]
+    pool = pooled(lines + three + lines)
+    assert [(p["model"], p["split"], p["votes"], p["n_seeds"]) for p in pool] == [
+        ("generator", "train", gen.cfg.generator.votes, 2),
+        ("generator", "validation", gen.cfg.generator.votes, 2),
+        ("classifier", "train", None, 2),
+        ("classifier", "validation", None, 2),
+        ("generator", "train", 3, 1),
+        ("generator", "validation", 3, 1),
+    ]
+    assert pool[1]["agreement"] == lines[1]["agreement"] and pool[1]["n_queries"] == 8
+    assert pool[4]["agreement"] == three[0]["agreement"]
 
 
 def test_the_batched_contact_rule_is_the_queries_contact_omega(tree):

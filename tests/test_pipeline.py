@@ -276,7 +276,7 @@ def test_the_report_has_every_method_and_the_eval_tables_numbers(built):
 
 
 @pytest.mark.slow
-def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
+def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built, tmp_path):
     from benchmarks.fresh_queries import main
 
     ctx, out = built.ctx, built.out
@@ -306,6 +306,18 @@ def test_fresh_queries_evaluate_the_runs_models_on_the_validation_stream(built):
     assert other["set"] == ["generator.votes=3", "plan.samples=4"]
     assert set(other["methods"]) == {"full", "generator"}
     assert np.isfinite(other["cost_gap"])
+    # Another generator checkpoint: here a copy of the run's own, which plans the same.
+    copy = tmp_path / "gen.pt"
+    shutil.copyfile(out / "models" / "generator" / "best.pt", copy)
+    again = main(
+        ["--run", str(out), "--trajectories", "1", "--methods", "full,generator", *sets]
+        + ["--generator", str(copy)]
+    )
+    assert again["generator"] == str(copy.resolve())
+    for m in ("full", "generator"):
+        assert again["methods"][m]["cost_mean"] == other["methods"][m]["cost_mean"]
+    with pytest.raises(SystemExit, match="expected a checkpoint file"):
+        main(["--run", str(out), "--generator", str(tmp_path / "missing.pt")])
 
 
 @pytest.mark.slow

@@ -76,6 +76,11 @@ _LOCAL: dict[str, Any] = {
     "generator.sample_steps": 10,
     # pool a segment's vertices by attention, not the mean (chosen) decisions.md#gen-readout
     "generator.readout": "attention",
+    # predict x_0 as logits, with each segment's capsule distance as a token (measured)
+    "generator.target": "x0",  # decisions.md#gen-target
+    "generator.segment_token": True,
+    # omega = majority of 5 samples, not 1 (measured) decisions.md#gen-votes
+    "generator.votes": 5,
     "eval.n_test": 100,
     "eval.n_alone": 30,  # 30 planned alone for their times (chosen) decisions.md#eval-n-alone
     "eval.bootstrap": 1000,

@@ -360,6 +360,12 @@ class GeneratorConfig:
     # a segment's output from its vertices': mean (paper), max or attention pooling (chosen)
     # decisions.md#gen-readout
     readout: str = choice("mean", "mean", "max", "attention")
+    # what the network predicts: the noise ε (paper) or x_0 as a logit (chosen)
+    # decisions.md#gen-target
+    target: str = choice("eps", "eps", "x0")
+    # each segment's nearness to the capsule, on its vertices and in its output (chosen; paper: no)
+    # decisions.md#gen-target
+    segment_token: bool = False
     # best weights and early stop by validation diffusion loss (paper) or by validation fit
     # (per-segment agreement of sampled ω with ω*; chosen) decisions.md#gen-select
     select: str = choice("loss", "loss", "fit")

@@ -3,8 +3,12 @@ the reverse step.
 
 Ho et al. (DDPM) with the cosine β schedule of Nichol & Dhariwal: ω ∈ {0,1} is mapped to {-1,1},
 sampling uses the posterior q(x_{t-1} | x_t, x̂_0) with the fixed-small variance β̃_t and x̂_0
-clipped to [-1,1]; the final sample is thresholded at 0. Plain tensors in, tensors out: nothing
-here knows about graphs or queries.
+clipped to [-1,1]; the final sample is thresholded at 0. The network predicts either the noise ε
+(``target = "eps"``, the paper's) or x_0 itself (``"x0"``): a logit ℓ per element, x̂_0 =
+tanh(ℓ/2) = 2σ(ℓ) - 1, trained with binary cross-entropy against ω. For binary ω the x_0 target
+is a classifier of ω given (x_t, t) at every step, so the conditioning is learned at high noise
+too, where the ε loss barely depends on it. Plain tensors in, tensors out: nothing here knows
+about graphs or queries.
 """
 
 from __future__ import annotations
@@ -124,6 +128,16 @@ def q_sample(
     return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
 
 
+TARGETS = ("eps", "x0")  # what the network predicts: the noise (paper) or the clean sample
+
+
+def check_target(target: str) -> str:
+    """``target`` if it is one of ``TARGETS``; ValueError naming them otherwise."""
+    if target not in TARGETS:
+        raise ValueError(f"generator.target must be one of {TARGETS}, got {target!r}")
+    return target
+
+
 def diffusion_loss(
     net: torch.nn.Module,
     schedule: Schedule,
@@ -131,11 +145,27 @@ def diffusion_loss(
     x0: torch.Tensor,
     t: torch.Tensor,
     noise: torch.Tensor,
+    target: str = "eps",
 ) -> torch.Tensor:
-    """The simplified DDPM loss mean ||ε - ε_θ(x_t, s_1, s_G, t)||² over a batch (per element);
-    ``batch`` is whatever ``net`` reads beside (x_t, t)."""
+    """The training loss over a batch, per element: for ``target`` "eps" the simplified DDPM
+    loss mean ||ε - ε_θ(x_t, s_1, s_G, t)||², for "x0" the binary cross-entropy of the
+    network's logits against ω = (x_0 + 1)/2. ``batch`` is whatever ``net`` reads beside
+    (x_t, t)."""
     x_t = q_sample(schedule, x0, t, noise)
-    return torch.mean((net(x_t, t, batch) - noise) ** 2)
+    out = net(x_t, t, batch)
+    if check_target(target) == "x0":
+        return torch.nn.functional.binary_cross_entropy_with_logits(out, (x0 + 1.0) / 2.0)
+    return torch.mean((out - noise) ** 2)
+
+
+def output_x0(
+    sched: Schedule, x_t: torch.Tensor, t: torch.Tensor, out: torch.Tensor, target: str
+) -> torch.Tensor:
+    """The clean sample x̂_0 a network output implies: from a noise prediction ("eps") or a
+    logit ("x0": tanh(ℓ/2), inside [-1, 1])."""
+    if check_target(target) == "x0":
+        return torch.tanh(out / 2.0)
+    return predict_x0(sched, x_t, t, out)
 
 
 def predict_x0(
@@ -158,14 +188,22 @@ def posterior_step(
 
     Without clipping this equals the paper's update (1/√α_t)(x_t - β_t/√(1-ᾱ_t) ε̂) + σ_t x.
     """
-    if x_t.shape != eps.shape or x_t.shape != noise.shape or x_t.ndim != 2:
-        raise ValueError(
-            f"x_t, eps and noise must all be (B, K), got {x_t.shape}, {eps.shape}, {noise.shape}"
-        )
+    if x_t.shape != eps.shape:
+        raise ValueError(f"x_t and eps must both be (B, K), got {x_t.shape} and {eps.shape}")
     _check_steps(sched, t, x_t.shape[0])
     x0 = predict_x0(sched, x_t, t, eps)
-    if clip:
-        x0 = x0.clamp(-1.0, 1.0)
+    return posterior_from_x0(sched, x_t, t, x0.clamp(-1.0, 1.0) if clip else x0, noise)
+
+
+def posterior_from_x0(
+    sched: Schedule, x_t: torch.Tensor, t: torch.Tensor, x0: torch.Tensor, noise: torch.Tensor
+) -> torch.Tensor:
+    """A draw of the posterior q(x_{t-1} | x_t, x̂_0): μ̃_t(x_t, x̂_0) + √β̃_t · noise."""
+    if x_t.shape != x0.shape or x_t.shape != noise.shape or x_t.ndim != 2:
+        raise ValueError(
+            f"x_t, x0 and noise must all be (B, K), got {x_t.shape}, {x0.shape}, {noise.shape}"
+        )
+    _check_steps(sched, t, x_t.shape[0])
     beta = sched.at("betas", t, x_t)
     ab = sched.at("alpha_bars", t, x_t)
     ab_prev = sched.at("alpha_bars_prev", t, x_t)

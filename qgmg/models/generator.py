@@ -25,7 +25,9 @@ from qgmg import config
 from qgmg.models.checkpoint import Format, checkpoint_config, read_checkpoint, save_checkpoint
 from qgmg.models.diffusion import (
     Schedule,
-    posterior_step,
+    check_target,
+    output_x0,
+    posterior_from_x0,
     respace,
     schedule_from_config,
     timestep_embedding,
@@ -34,11 +36,12 @@ from qgmg.models.diffusion import (
 from qgmg.models.gnn import EncodeProcessDecode
 from qgmg.models.query_graph import (
     EDGE_IN,
-    EFFECTOR_FEATURES,
+    SEGMENT_FEATURES,
     BatchBuilder,
     FlatBatch,
     QueryLayout,
     QueryScales,
+    node_width,
 )
 
 DATA_SCHEMA_VERSION = 1  # of the (s_1, s_G, ω*) examples the generator was trained on
@@ -56,25 +59,30 @@ def _upgrade_v3(blob: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _upgrade_v4(blob: dict[str, Any]) -> dict[str, Any]:
-    """Version 4 had no ``generator.readout`` or ``generator.select``: its models average over
-    each segment and were kept by loss. The keys are written out because a missing key would
-    take the preset's current value, which may differ."""
+def _upgrade_v5(blob: dict[str, Any]) -> dict[str, Any]:
+    """Versions 4 and 5 had no ``generator.target`` (their networks predict the noise) or
+    ``generator.segment_token`` (their vertices carry no segment facts), and 4
+    had no ``generator.readout`` or ``generator.select`` either: its models average over each
+    segment and were kept by loss. The keys are written out because a missing key would take
+    the preset's current value, which may differ."""
     cfg = json.loads(blob["config"])
     gen = cfg.setdefault("generator", {})
     gen.setdefault("readout", "mean")
     gen.setdefault("select", "loss")
+    gen.setdefault("target", "eps")
+    gen.setdefault("segment_token", False)
     return {**blob, "format_version": GENERATOR_FORMAT.version, "config": json.dumps(cfg)}
 
 
 # Versions: 2 added the end-effector vertices, 3 the per-vertex effector offset and proximity,
 # 4 the checkpoint layout shared with the dynamics model (``qgmg.models.checkpoint``), 5 the
-# readout (``generator.readout``) and model selection (``generator.select``) keys.
+# readout (``generator.readout``) and model selection (``generator.select``) keys, 6 the
+# network's target (``generator.target``) and the segment token (``generator.segment_token``).
 GENERATOR_FORMAT = Format(
     "qgmg.generator",
-    5,
+    6,
     DATA_SCHEMA_VERSION,
-    upgrade={3: lambda b: _upgrade_v4(_upgrade_v3(b)), 4: _upgrade_v4},
+    upgrade={3: lambda b: _upgrade_v5(_upgrade_v3(b)), 4: _upgrade_v5, 5: _upgrade_v5},
 )
 READOUTS = ("mean", "max", "attention")
 
@@ -125,7 +133,8 @@ def readout_width(readout: str) -> int:
 
 
 class EpsilonTheta(nn.Module):
-    """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, outputs per vertex, pooled per segment."""
+    """ε_θ(x_t, s_1, s_G, t) on a FlatBatch: shared core, outputs per vertex, pooled per segment
+    (the noise, or with ``generator.target = "x0"`` a logit of ω)."""
 
     def __init__(self, n_segments: int, cfg: config.GeneratorConfig) -> None:
         super().__init__()
@@ -134,10 +143,9 @@ class EpsilonTheta(nn.Module):
         self.n_segments = int(n_segments)
         self.time_embed = int(cfg.time_embed)
         self.readout = str(cfg.readout)
+        self.target = check_target(str(cfg.target))
         self.core = EncodeProcessDecode(
-            # position, ω of its segment, goal flag, segment one-hot, effector flag, offset to
-            # the effector and proximity
-            node_in=3 + 1 + 1 + self.n_segments + 1 + EFFECTOR_FEATURES,
+            node_in=node_width(self.n_segments, cfg.segment_token),
             edge_in=EDGE_IN,
             out_dim=readout_width(self.readout),
             latent=cfg.latent,
@@ -145,9 +153,13 @@ class EpsilonTheta(nn.Module):
             mlp_layers=cfg.mlp_layers,
             global_in=cfg.time_embed,
         )
+        # With the segment token, each segment's token at s_1 and s_G also enters its output
+        # linearly, beside the pooled vertices: "keep the segment the capsule meets" is then
+        # one weight to learn, and the core learns what else matters.
+        self.token_head = nn.Linear(2 * SEGMENT_FEATURES, 1) if cfg.segment_token else None
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, batch: FlatBatch) -> torch.Tensor:
-        """Noise prediction (G, K) for noisy ω x_t (G, K) at steps t (G,)."""
+        """Noise prediction, or x_0 logit, (G, K) for noisy ω x_t (G, K) at steps t (G,)."""
         g, k = batch.n_graphs, self.n_segments
         if x_t.shape != (g, k):
             raise ValueError(f"x_t must be (G, K) = ({g}, {k}), got {tuple(x_t.shape)}")
@@ -158,7 +170,12 @@ class EpsilonTheta(nn.Module):
         nodes = torch.cat([s[:, :3], omega_v, s[:, 3:]], dim=-1)
         glob = timestep_embedding(t, self.time_embed)
         out = self.core(nodes, batch.edges, batch.senders, batch.receivers, glob, batch.node_graph)
-        return segment_pool(out, batch, self.readout, k)
+        pooled = segment_pool(out, batch, self.readout, k)
+        if self.token_head is None:
+            return pooled
+        if batch.segment_token is None:
+            raise ValueError("this ε_θ reads the segment token: build its batches with one")
+        return pooled + self.token_head(batch.segment_token).squeeze(-1)
 
 
 class ModelGenerator:
@@ -175,6 +192,11 @@ class ModelGenerator:
     ) -> None:
         if net.n_segments != layout.n_segments:
             raise ValueError(f"net has K={net.n_segments}, the layout K={layout.n_segments}")
+        if bool(cfg.generator.segment_token) != layout.segment_token:
+            raise ValueError(
+                f"generator.segment_token={cfg.generator.segment_token} but the layout was built "
+                f"with segment_token={layout.segment_token}"
+            )
         self.cfg = cfg
         self.layout = layout
         self.scales = scales
@@ -227,12 +249,14 @@ class ModelGenerator:
         rows = q * int(n)
         # Noise is drawn on the CPU so a seed gives the same samples on any device.
         x = torch.randn(rows, k, generator=gen).to(self.device)
+        target = self.cfg.generator.target
         for i in range(len(trained), 0, -1):
             t = torch.full((rows,), trained[i - 1], dtype=torch.int64, device=self.device)
-            eps = self.net(x, t, batch)
+            out = self.net(x, t, batch)
             noise = torch.randn(rows, k, generator=gen).to(self.device)
             step = torch.full((rows,), i, dtype=torch.int64, device=self.device)
-            x = posterior_step(sched, x, step, eps, noise)
+            x0 = output_x0(sched, x, step, out, target).clamp(-1.0, 1.0)
+            x = posterior_from_x0(sched, x, step, x0, noise)
         return x.reshape(q, int(n), k)
 
     def sample_positions(

@@ -7,7 +7,11 @@ correspondence edges between every z_1 vertex and its z_G twin (both directions,
 direction as attributes). Each tree vertex gets its position, its segment, and where its state's
 end-effector is from it (offset and a proximity in (0, 1]), so the segment under the effector is a
 per-vertex fact rather than something message passing must carry from the few vertices joined to
-it. The noisy ω of each vertex's segment is added by ε_θ (``qgmg.models.generator``).
+it. With ``generator.segment_token`` each tree vertex also carries two facts of its whole segment:
+how near the segment comes to the effector, and how much farther that is than the nearest
+segment (1 on the segment the effector meets first), so which segment is under the effector needs
+no comparison across segments. The noisy ω of each vertex's segment is added by ε_θ
+(``qgmg.models.generator``).
 """
 
 from __future__ import annotations
@@ -31,6 +35,15 @@ N_EDGE_TYPES = 4
 EDGE_IN = 3 + 1 + 3 + N_EDGE_TYPES
 # Node features from the effector of the vertex's own state: offset (3) and proximity (1).
 EFFECTOR_FEATURES = 4
+# With ``QueryLayout.segment_token``: the segment's proximity to that effector and its nearness
+# relative to the nearest segment (``BatchBuilder._segment_features``).
+SEGMENT_FEATURES = 2
+
+
+def node_width(n_segments: int, segment_token: bool) -> int:
+    """Per-node inputs of ε_θ: position (3), ω of its segment (1), goal flag (1), segment one-hot
+    (K), effector flag (1), offset to the effector and proximity, and the segment token."""
+    return 3 + 1 + 1 + n_segments + 1 + EFFECTOR_FEATURES + SEGMENT_FEATURES * bool(segment_token)
 
 
 @dataclass(frozen=True)
@@ -50,6 +63,11 @@ class QueryLayout:
     n_segments: int  # K
     n_particles: int  # P of the tree the point clouds come from
     effector_k: int  # tree vertices each effector vertex is joined to
+    segment_token: bool = False  # per-vertex facts of its segment (generator.segment_token)
+    # The capsule the token measures from: its fixed axis (unit, world frame) and half length;
+    # the effector vertex is its centre.
+    capsule_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    capsule_half_length: float = 0.0
 
     def __post_init__(self) -> None:
         v = len(self.particles)
@@ -76,6 +94,7 @@ class QueryLayout:
         """BuildGraph's full-resolution topology of ``tree`` (ω = 1^K) as a query layout."""
         from qgmg.graph.build import GraphBuilder
         from qgmg.graph.resolution import make_resolution
+        from qgmg.sim.capsule import axis_vector
 
         res = resolution if resolution is not None else make_resolution(tree, cfg.graph)
         topo = GraphBuilder(tree, res, cfg.graph, cfg.sim).topology(
@@ -89,6 +108,9 @@ class QueryLayout:
             n_segments=int(tree.n_segments),
             n_particles=int(tree.n_particles),
             effector_k=min(int(cfg.generator.effector_k), len(topo.particles)),
+            segment_token=bool(cfg.generator.segment_token),
+            capsule_axis=tuple(float(a) for a in axis_vector(cfg.sim.capsule_axis)),
+            capsule_half_length=float(cfg.sim.capsule_half_length),
         )
 
     @property
@@ -195,6 +217,9 @@ class QueryLayout:
             "n_segments": self.n_segments,
             "n_particles": self.n_particles,
             "effector_k": self.effector_k,
+            "segment_token": self.segment_token,
+            "capsule_axis": list(self.capsule_axis),
+            "capsule_half_length": self.capsule_half_length,
         }
 
     @classmethod
@@ -207,6 +232,10 @@ class QueryLayout:
             n_segments=int(d["n_segments"]),
             n_particles=int(d["n_particles"]),
             effector_k=int(d["effector_k"]),
+            # absent before format 6 (no token, so no capsule to measure from)
+            segment_token=bool(d.get("segment_token", False)),
+            capsule_axis=tuple(float(a) for a in d.get("capsule_axis", (1.0, 0.0, 0.0))),
+            capsule_half_length=float(d.get("capsule_half_length", 0.0)),
             **arr,
         )
 
@@ -302,8 +331,8 @@ class QueryScales:
 class FlatBatch:
     """G query graphs z_{1-G} concatenated into one flat graph, as tensors ready for ε_θ."""
 
-    # (N, 3 + 1 + K + 1 + 4): position, goal flag, segment, effector flag, effector offset and
-    # proximity (zero on the effector vertices themselves)
+    # (N, 3 + 1 + K + 1 + 4 [+ 2]): position, goal flag, segment, effector flag, effector offset
+    # and proximity [and the segment token] (zero on the effector vertices themselves)
     static_nodes: torch.Tensor
     node_graph: torch.Tensor  # (N,) int64 graph of each node
     # (N,) int64 graph * K + segment: where a tree vertex's ω sits in x_t.flatten(); the
@@ -314,6 +343,9 @@ class FlatBatch:
     senders: torch.Tensor  # (E,) int64
     receivers: torch.Tensor  # (E,) int64
     n_graphs: int
+    # (G, K, 4) each segment's token at s_1 and at s_G (``BatchBuilder.segment_values``), or
+    # None without ``QueryLayout.segment_token``
+    segment_token: torch.Tensor | None = None
 
 
 class BatchBuilder:
@@ -349,6 +381,8 @@ class BatchBuilder:
         self.node_segment = seg  # (2V,) segments of the tree rows
         self.centre = torch.tensor(scales.pos_centre, dtype=torch.float32, device=dev)
         self.seg_count = torch.bincount(seg, minlength=k).to(torch.float32)
+        self.tree_segment = torch.from_numpy(layout.segment).to(dev)  # (V,)
+        self.capsule_axis = torch.tensor(layout.capsule_axis, dtype=torch.float32, device=dev)
 
     def _effector_features(self, offsets: torch.Tensor) -> torch.Tensor:
         """(Q, 2V + 2, 4): each tree vertex's offset to its state's effector (in pos_scale units)
@@ -357,6 +391,39 @@ class BatchBuilder:
         near = scale / (scale + offsets.norm(dim=-1, keepdim=True))
         tree = torch.cat([offsets / self.scales.pos_scale, near], dim=-1)
         return torch.cat([tree, tree.new_zeros(tree.shape[0], 2, EFFECTOR_FEATURES)], dim=1)
+
+    def capsule_distance(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(Q, 2, V): each tree vertex's distance to the axis segment of its state's capsule
+        (centred on the effector vertex), as ``qgmg.sim.capsule.capsule_distance``."""
+        q, v = offsets.shape[0], self.layout.n_vertices
+        d = -offsets  # from the capsule's centre to the vertex
+        u = self.capsule_axis
+        h = self.layout.capsule_half_length
+        along = (d @ u).clamp(-h, h).unsqueeze(-1)
+        return (d - along * u).norm(dim=-1).view(q, 2, v)
+
+    def segment_values(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(Q, 2, K, 2): per state (s_1, s_G) and segment, the segment's proximity
+        s / (s + d_k) to that state's capsule, d_k the least capsule distance of its vertices,
+        and s / (s + d_k - min_j d_j), 1 on the segment the capsule meets first."""
+        q, v, k = offsets.shape[0], self.layout.n_vertices, self.layout.n_segments
+        dist = self.capsule_distance(offsets)
+        index = self.tree_segment.expand(q, 2, v)
+        d_seg = dist.new_full((q, 2, k), float("inf")).scatter_reduce(
+            2, index, dist, "amin", include_self=True
+        )
+        scale = self.scales.effector_scale
+        gap = d_seg - d_seg.min(dim=2, keepdim=True).values
+        return torch.stack([scale / (scale + d_seg), scale / (scale + gap)], dim=-1)
+
+    def _segment_features(self, per_seg: torch.Tensor) -> torch.Tensor:
+        """(Q, 2V + 2, 2): ``segment_values`` at each tree vertex's segment; 0 on the
+        effectors."""
+        q, v = per_seg.shape[0], self.layout.n_vertices
+        index = self.tree_segment.expand(q, 2, v).unsqueeze(-1)
+        tree = per_seg.gather(2, index.expand(q, 2, v, SEGMENT_FEATURES))
+        tree = tree.reshape(q, 2 * v, SEGMENT_FEATURES)
+        return torch.cat([tree, tree.new_zeros(q, 2, SEGMENT_FEATURES)], dim=1)
 
     def build(self, positions: np.ndarray | torch.Tensor, repeats: int = 1) -> FlatBatch:
         """A FlatBatch of queries (Q, 2V + 2, 3), each repeated ``repeats`` times (n ω samples)."""
@@ -376,19 +443,24 @@ class BatchBuilder:
         direction = d / length.clamp_min(1e-6)
         onehot = self.type_onehot.expand(q, -1, -1)
         edges = torch.cat([d, length, direction, onehot], dim=-1)
-        nodes = torch.cat(
-            [
-                (pos - self.centre) / self.scales.pos_scale,
-                self.node_static.expand(q, -1, -1),
-                self._effector_features(offsets),
-            ],
-            dim=-1,
-        )
+        parts = [
+            (pos - self.centre) / self.scales.pos_scale,
+            self.node_static.expand(q, -1, -1),
+            self._effector_features(offsets),
+        ]
+        token = None
+        if self.layout.segment_token:
+            per_seg = self.segment_values(offsets)
+            parts.append(self._segment_features(per_seg))
+            # (Q, K, 4): each segment's values at s_1 then at s_G, for ε_θ's readout
+            token = per_seg.permute(0, 2, 1, 3).reshape(q, k, 2 * SEGMENT_FEATURES)
+        nodes = torch.cat(parts, dim=-1)
         if repeats > 1:
             edges = edges.repeat_interleave(repeats, 0)
             nodes = nodes.repeat_interleave(repeats, 0)
             senders = senders.repeat_interleave(repeats, 0)
             receivers = receivers.repeat_interleave(repeats, 0)
+            token = None if token is None else token.repeat_interleave(repeats, 0)
         g = nodes.shape[0]
         base = (torch.arange(g, device=self.device) * n_nodes).unsqueeze(1)
         node_graph = torch.arange(g, device=self.device).repeat_interleave(n_nodes)
@@ -403,4 +475,5 @@ class BatchBuilder:
             senders=(senders + base).reshape(-1),
             receivers=(receivers + base).reshape(-1),
             n_graphs=g,
+            segment_token=token,
         )

@@ -195,7 +195,8 @@ class GeneratorTask:
 
     name = "generator"
     fmt = GENERATOR_FORMAT
-    loss_label = "||ε - ε_θ||² (per element)"
+    # the y label of loss.png, by generator.target
+    LOSS_LABELS = {"eps": "||ε - ε_θ||² (per element)", "x0": "BCE(ω, σ(ℓ_θ)) (per element)"}
 
     def __init__(
         self,
@@ -207,6 +208,8 @@ class GeneratorTask:
         tree: Any = None,  # the examples' Tree, for the contact rule (None: cfg's)
     ) -> None:
         self.cfg, self.layout, self.device = cfg, layout, device
+        self.target = cfg.generator.target
+        self.loss_label = self.LOSS_LABELS[self.target]
         self.positions = layout.query_positions(data.s1, data.sg, data.ee1, data.eeg)  # once
         self.x0 = to_signed(np.asarray(data.omega_star, dtype=np.int8))
         self._fingerprint = data.fingerprint()
@@ -267,7 +270,7 @@ class GeneratorTask:
             eps = torch.randn(len(rows), k, generator=self.rng)
             x0 = self.x0[rows].to(dev)
             loss = diffusion_loss(
-                self.gen.net, self.gen.schedule, batch, x0, t.to(dev), eps.to(dev)
+                self.gen.net, self.gen.schedule, batch, x0, t.to(dev), eps.to(dev), self.target
             )
             yield loss, len(rows)
 
@@ -298,7 +301,7 @@ class GeneratorTask:
             x = self.x0[idx].to(self.device).repeat_interleave(repeats, 0)
             t = t_all[rows].to(self.device)
             eps = eps_all[rows].to(self.device)
-            loss = diffusion_loss(gen.net, gen.schedule, batch, x, t, eps)
+            loss = diffusion_loss(gen.net, gen.schedule, batch, x, t, eps, self.target)
             total += float(loss) * x.numel()
             count += x.numel()
         return total / count
