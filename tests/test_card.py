@@ -90,7 +90,6 @@ def test_the_card_lists_every_seed_rule_of_the_one_table(run):
 
 
 def test_the_cards_five_lines_load_the_labels(run):
-    pytest.importorskip("qgmg.data")
     code = load_snippet(run.uri)
     assert len(code) == 5
     scope: dict = {}

@@ -11,6 +11,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import ray
 
 from qgmg import orchestrate
 from qgmg.config import ConfigError
@@ -18,7 +19,6 @@ from qgmg.errors import run_guarded
 
 ROOT = Path(__file__).resolve().parents[1]
 
-ray = pytest.importorskip("ray")
 # Workers cannot import this test module: ship its classes by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 

@@ -18,6 +18,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import ray
 
 from qgmg import config, orchestrate, pipeline, resume
 from qgmg.evaluate import METHODS, eval_episodes, eval_plan, fixed_omegas
@@ -26,7 +27,6 @@ from qgmg.queries import query_ids
 from qgmg.records import episode_id, labels_view
 from qgmg.store import Run, StoreError
 
-ray = pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
 OVERRIDES = [
     "queries.n_train_trajectories=3",
