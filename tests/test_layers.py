@@ -138,3 +138,24 @@ def test_the_walk_sees_lazy_and_type_checking_imports(tmp_path):
 )
 def test_the_layers_are_designs_order(low, high):
     assert layer_of(low) < layer_of(high)
+
+
+# Modules allowed past MAX_LINES, each with the reason it is one piece (none today).
+LONG_MODULES: dict[str, str] = {}
+MAX_LINES = 500  # a module longer than this does more than one job (count; chosen)
+ROOTS = ("qgmg", "benchmarks", "jobs")
+
+
+def test_no_module_is_longer_than_the_limit_unless_it_says_why():
+    repo = PACKAGE.parent
+    long = {}
+    for root in ROOTS:
+        for path in sorted((repo / root).rglob("*.py")):
+            rel = path.relative_to(repo).as_posix()
+            n = len(path.read_text(encoding="utf-8").splitlines())
+            if n > MAX_LINES and rel not in LONG_MODULES:
+                long[rel] = n
+    assert not long, f"over {MAX_LINES} lines: {long} (split them, or say why in LONG_MODULES)"
+    stale = [m for m in LONG_MODULES if not (repo / m).exists()]
+    assert not stale, f"LONG_MODULES names modules that are gone: {stale}"
+    assert all(why.strip() for why in LONG_MODULES.values()), "each exemption states its reason"
