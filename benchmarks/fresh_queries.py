@@ -28,6 +28,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -231,8 +232,6 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     args = ap.parse_args(argv)
     if args.generator is not None:
-        from pathlib import Path
-
         if not Path(args.generator).is_file():
             raise SystemExit(f"--generator {args.generator!r}: expected a checkpoint file")
         args.generator = str(Path(args.generator).resolve())

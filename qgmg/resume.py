@@ -60,6 +60,11 @@ OUTPUTS: dict[str, dict[str, tuple[str, ...]]] = {
 READS_MEASURED: frozenset[str] = frozenset({"report"})
 
 
+# What a marker's identities name files by: their path in the run. Markers without it were
+# written when identities named files by their full path (``upgrade_markers``).
+PATHS = "run"
+
+
 def marker_name(stage: str) -> str:
     """The run-relative file of ``stage``'s marker."""
     return f"stages/{stage}.json"
@@ -149,31 +154,49 @@ def upgrade_markers(run: Run) -> list[str]:
     """Rewrite the markers written when identities named files by their full path
     (``legacy_identity``) in today's identities, where the run still is where they were written:
     a stage's own identities and those its downstream stages recorded as their inputs. Returns
-    the stages whose markers changed. A run moved since keeps such markers (its outputs cannot
-    be told from changed ones), and the stages that wrote files are redone."""
+    the stages whose identities changed. Today's markers say so (``PATHS``), so a run written
+    since costs no digest here. A run moved since keeps such markers (its outputs cannot be told
+    from changed ones), and the stages that wrote files are redone."""
     if run.read_only:
         return []  # a run of an older schema is not resumed (and cannot be written)
     marks = {stage: marker(run, stage) for stage in STAGES}
+    marks = {s: m for s, m in marks.items() if m is not None}
+    old = {s: m for s, m in marks.items() if m.get("paths") != PATHS}
+    if not old:
+        return []  # the usual case: every marker was written by today's code
+    today: dict[str, set[str]] = {}  # file-writing stage -> its identities now
     renamed: dict[str, dict[str, str]] = {}  # stage -> {legacy identity: identity}
     for stage in STAGES:
         if not OUTPUTS[stage].get("files"):
             continue  # without files both identities are one
         now, exact = identity(run, stage), identity(run, stage, exact=True)
-        if _held_identities(marks, stage) <= {now, exact}:
-            continue  # nothing holds an identity of the old kind (the usual case)
+        today[stage] = {now, exact}
+        if _held_identities(old, stage) <= today[stage]:
+            continue  # nothing holds an identity of the old kind
         renamed[stage] = {
             legacy_identity(run, stage): now,
             legacy_identity(run, stage, exact=True): exact,
         }
     changed = []
-    for stage, mark in marks.items():
-        if mark is None:
-            continue
+    for stage, mark in old.items():
         upgraded = _renamed(stage, mark, renamed)
         if upgraded != mark:
-            run.write_json(marker_name(stage), upgraded)
             changed.append(stage)
+        if _current(stage, upgraded, today):
+            upgraded["paths"] = PATHS  # nothing left to upgrade: not looked at again
+        if upgraded != mark:
+            run.write_json(marker_name(stage), upgraded)
     return changed
+
+
+def _current(stage: str, mark: dict, today: dict[str, set[str]]) -> bool:
+    """Whether every identity ``mark`` holds, its own and its inputs', is one of today's
+    (``today``: the file-writing stages' identities now; the others have only one kind)."""
+    own = {mark.get(k) for k in ("identity", "exact")} - {None}
+    if stage in today and not own <= today[stage]:
+        return False
+    inputs = mark.get("inputs") or {}
+    return all(v is None or up not in today or v in today[up] for up, v in inputs.items())
 
 
 def _held_identities(marks: dict[str, dict | None], stage: str) -> set[str]:
@@ -217,6 +240,7 @@ def mark_started(run: Run, stage: str) -> None:
     """Until it ends, the marker says what ``stage`` runs on and that it is not complete: nothing
     downstream trusts it, and a rerun after a crash knows whether to resume or redo."""
     started = {"stage": stage, "inputs": current_inputs(run, stage), "complete": False}
+    started["paths"] = PATHS
     run.write_json(marker_name(stage), {**started, "started": time.time()})
 
 
@@ -229,6 +253,7 @@ def mark_finished(
         "identity": identity(run, stage),
         "exact": identity(run, stage, exact=True),
         "inputs": current_inputs(run, stage),
+        "paths": PATHS,
         "planned": planned,
         "committed": committed,
         "failed": failed,

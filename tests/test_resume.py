@@ -144,9 +144,10 @@ def _write_old_markers(run: Run) -> None:
         key = "exact" if stage in resume.READS_MEASURED else "identity"
         inputs = {up: _old_identity(run, up, key == "exact") for up in resume.UPSTREAM[stage]}
         old = _old_identity(run, stage), _old_identity(run, stage, True)
+        earlier = {k: v for k, v in mark.items() if k != "paths"}  # an earlier qgmg wrote none
         run.write_json(
             resume.marker_name(stage),
-            {**mark, "identity": old[0], "exact": old[1], "inputs": inputs},
+            {**earlier, "identity": old[0], "exact": old[1], "inputs": inputs},
         )
 
 
